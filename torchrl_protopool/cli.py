@@ -1,0 +1,166 @@
+"""``protopool``: train a teacher, collect its dataset, distil, evaluate, or run the demo."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.envs import make_env
+from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
+from torchrl_protopool.modules.shared_pwnet import SharedPWNet
+from torchrl_protopool.modules.teacher import wrap_teacher
+from torchrl_protopool.pipeline import DemoConfig, format_table, load_wrapped_teacher, run_demo, write_metrics
+from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_teacher
+from torchrl_protopool.teachers.ppo import PPOConfig, train_ppo_teacher
+from torchrl_protopool.training.distiller import DistillConfig, Distiller
+from torchrl_protopool.training.schedules import ProjectionSchedule
+
+TEACHER_HELP = "'demo' (the bundled LunarLander teacher) or the teacher.pt written by train-teacher"
+
+
+def _train_teacher(args: argparse.Namespace) -> dict:
+    cfg = PPOConfig(env_name=args.env, total_frames=args.frames, num_envs=args.num_envs, seed=args.seed)
+    actor, summary = train_ppo_teacher(cfg, args.out)
+    env = make_env(args.env)
+    res = run_episodes(lambda: make_env(args.env), actor, args.eval_episodes, seed=args.seed + 10_000)
+    teacher = wrap_teacher(actor, env=env)
+    metrics = {"teacher": res, "train": summary, "latent_dim": teacher.latent_dim, "config": asdict(cfg)}
+    print(f"teacher return over {res['episodes']} episodes: {res['return_mean']:.2f} ± {res['return_se']:.2f}")
+    return metrics
+
+
+def _collect(args: argparse.Namespace) -> dict:
+    env = make_env(args.env, from_pixels=args.frame_size is not None)
+    teacher = wrap_teacher(load_teacher(args.teacher, env), env=env)
+    exploration = args.exploration if args.exploration in ("deterministic", "sample") else float(args.exploration)
+    size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
+    data = collect_teacher_dataset(
+        env, teacher, args.episodes, Path(args.out) / "data", exploration=exploration, frame_size=size, seed=args.seed
+    )
+    mean, se = mean_se(data.meta["teacher_returns"])
+    print(f"{len(data)} states from {data.meta['episodes']} episodes, teacher return {mean:.2f}")
+    return {"teacher": {"return_mean": mean, "return_se": se, "episodes": data.meta["episodes"]}, "states": len(data)}
+
+
+def _distill(args: argparse.Namespace) -> dict:
+    teacher = load_wrapped_teacher(args.teacher, args.env)
+    dataset = TeacherDataset.load(args.data, batch_size=args.batch_size)
+    cfg = DistillConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        freeze_last=args.freeze_last,
+        init=args.init,
+        seed=args.seed,
+        projection=ProjectionSchedule(start=args.projection_start, every=args.projection_every),
+    )
+    student = SharedPWNet(teacher, args.prototypes, args.slots)
+    student.check_env(make_env(args.env))
+    history = Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger).fit(resume=not args.restart)
+    metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
+    if args.eval_episodes > 0:
+        metrics.update(_evaluate_pair(teacher, student, args, dataset))
+    return metrics
+
+
+def _evaluate_pair(teacher, student, args: argparse.Namespace, dataset: TeacherDataset | None) -> dict:
+    results = evaluate(
+        lambda: make_env(args.env),
+        {"teacher": teacher.actor, "student": student},
+        args.eval_episodes,
+        seed=args.seed + 10_000,
+        teacher=teacher,
+        dataset=dataset,
+    )
+    print(format_table(results))
+    return results
+
+
+def _evaluate(args: argparse.Namespace) -> dict:
+    teacher = load_wrapped_teacher(args.teacher, args.env)
+    student = SharedPWNet.load(args.student, teacher)
+    dataset = TeacherDataset.load(args.data) if args.data else None
+    return _evaluate_pair(teacher, student, args, dataset)
+
+
+def _demo(args: argparse.Namespace) -> None:
+    cfg = DemoConfig(seed=args.seed)
+    if args.epochs is not None:
+        cfg.distill.epochs = args.epochs
+    metrics = run_demo(args.out, cfg)
+    print(format_table({k: metrics[k] for k in ("teacher", "student")}))
+    print(f"wall time {metrics['wall_s']:.0f} s; results in {Path(args.out).resolve()}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="protopool", description=__doc__)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny nets run fastest on 1)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def command(name: str, fn, help_: str, out: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.set_defaults(fn=fn)
+        p.add_argument("--out", default=out, help=f"output folder (default: {out})")
+        p.add_argument("--seed", type=int, default=0)
+        return p
+
+    p = command(
+        "train-teacher", _train_teacher, "train a PPO teacher with TorchRL (resumes from --out)", "runs/teacher"
+    )
+    p.add_argument("--env", default=DEMO_TEACHER_ENV)
+    p.add_argument("--frames", type=int, default=1_500_000)
+    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--eval-episodes", type=int, default=20)
+
+    for name, fn, help_, out in (
+        ("collect", _collect, "collect a teacher dataset into a replay buffer on disk", "runs/collect"),
+        ("distill", _distill, "distil a teacher dataset into Shared-PW-Net (resumes from --out)", "runs/distill"),
+        ("evaluate", _evaluate, "evaluate a distilled student against its teacher", "runs/evaluate"),
+    ):
+        p = command(name, fn, help_, out)
+        p.add_argument("--teacher", default="demo", help=TEACHER_HELP)
+        p.add_argument("--env", default=DEMO_TEACHER_ENV)
+        if name == "collect":
+            p.add_argument("--episodes", type=int, default=30)
+            p.add_argument("--exploration", default="deterministic", help="deterministic, sample, or an epsilon")
+            p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
+        if name in ("distill", "evaluate"):
+            p.add_argument("--data", default=None if name == "evaluate" else "runs/collect/data")
+            p.add_argument("--eval-episodes", type=int, default=30)
+        if name == "evaluate":
+            p.add_argument("--student", default="runs/distill/student.pt")
+        if name == "distill":
+            p.add_argument("--prototypes", type=int, default=8)
+            p.add_argument("--slots", type=int, default=2)
+            p.add_argument("--init", choices=("kmeans", "random"), default="kmeans")
+            p.add_argument("--epochs", type=int, default=100)
+            p.add_argument("--batch-size", type=int, default=32)
+            p.add_argument("--lr", type=float, default=0.01)
+            p.add_argument("--freeze-last", type=int, default=20)
+            p.add_argument("--projection-start", type=int, default=10)
+            p.add_argument("--projection-every", type=int, default=2)
+            p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
+            p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+
+    p = command("demo", _demo, "bundled teacher → 30 episodes → Shared-PW-Net → evaluation", "runs/demo")
+    p.add_argument("--epochs", type=int, default=None, help="distillation epochs (default 40)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    metrics = args.fn(args)
+    if metrics is not None:  # the demo writes its own
+        write_metrics(Path(args.out), metrics)
+    print(f"metrics: {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,300 @@
+"""Teacher datasets: states the teacher visits, its latents and answers, in a TorchRL
+replay buffer on disk (``LazyMemmapStorage``, ``SamplerWithoutReplacement`` for epochs).
+
+Layout of a dataset folder::
+
+    path/meta.json    what the dataset holds (sizes, keys, teacher returns)
+    path/buffer/      TensorDictReplayBuffer.dumps() output
+
+Each row holds ``latent`` (encoded once: the encoder is frozen), ``("teacher", "action")``
+(the teacher's deterministic answer on that state, the distillation label),
+``("teacher", "logits")`` for discrete teachers, ``action`` (what was executed, which
+differs from the label under epsilon-greedy exploration), ``episode``, ``step``, the
+observation keys, and optionally a small rendered ``frame`` (uint8, H×W×3).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs import EnvBase, ExplorationType
+from torchrl.modules import EGreedyModule
+from tqdm.auto import tqdm
+
+from torchrl_protopool.modules.teacher import Teacher
+
+__all__ = ["DatasetError", "TeacherDataset", "action_index", "collect_teacher_dataset"]
+
+FORMAT = "torchrl_protopool.teacher_dataset/1"
+LABEL_KEY = ("teacher", "action")
+LOGITS_KEY = ("teacher", "logits")
+
+
+class DatasetError(RuntimeError):
+    """A teacher dataset folder is missing, empty, corrupt or holds invalid values."""
+
+
+def _new_buffer(size: int, scratch_dir: Path | None, batch_size: int) -> TensorDictReplayBuffer:
+    return TensorDictReplayBuffer(
+        storage=LazyMemmapStorage(size, scratch_dir=scratch_dir),
+        sampler=SamplerWithoutReplacement(drop_last=False),
+        batch_size=batch_size,
+    )
+
+
+class TeacherDataset:
+    """A teacher dataset on disk: the replay buffer and its metadata.
+
+    Iterating over :attr:`buffer` gives one epoch of shuffled batches
+    (``SamplerWithoutReplacement``); :meth:`iter_chunks` streams it in order.
+    """
+
+    def __init__(self, buffer: TensorDictReplayBuffer, meta: dict, path: Path | None = None) -> None:
+        self.buffer, self.meta, self.path = buffer, meta, path
+
+    def __len__(self) -> int:
+        return len(self.buffer)
+
+    @property
+    def storage(self) -> TensorDictBase:
+        """The stored rows as one TensorDict (memory-mapped while collecting)."""
+        return self.buffer.storage[: len(self)]
+
+    @property
+    def latent_key(self):
+        key = self.meta["latent_key"]
+        return tuple(key) if isinstance(key, list) else key
+
+    @property
+    def discrete(self) -> bool:
+        return self.meta["discrete"]
+
+    def batches(self, batch_size: int) -> TensorDictReplayBuffer:
+        """A buffer over the same storage whose iteration is one epoch of shuffled batches."""
+        return TensorDictReplayBuffer(
+            storage=self.buffer.storage,
+            sampler=SamplerWithoutReplacement(drop_last=False),
+            batch_size=batch_size,
+        )
+
+    def iter_chunks(self, chunk_size: int = 16384) -> Iterator[tuple[int, TensorDictBase]]:
+        """Yield ``(start, rows[start:start + chunk_size])`` in dataset order."""
+        for start in range(0, len(self), chunk_size):
+            yield start, self.buffer.storage[start : min(start + chunk_size, len(self))]
+
+    def labels(self) -> torch.Tensor:
+        """The teacher's actions: class indices [n] (discrete) or actions [n, N]."""
+        out = [action_index(c.get(LABEL_KEY)) if self.discrete else c.get(LABEL_KEY) for _, c in self.iter_chunks()]
+        return torch.cat(out)
+
+    def save(self, path: str | Path) -> None:
+        """Write the buffer (``dumps``) and ``meta.json`` under ``path``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        self.buffer.dumps(path / "buffer")
+        (path / "meta.json").write_text(json.dumps(self.meta, indent=2))
+        self.path = path
+
+    @classmethod
+    def load(cls, path: str | Path, batch_size: int = 32, check_finite: bool = True) -> TeacherDataset:
+        """Load and validate a dataset written by :func:`collect_teacher_dataset`.
+
+        Raises:
+            DatasetError: the folder is not a dataset, is empty or corrupt, or holds NaN/inf.
+        """
+        path = Path(path)
+        meta_file = path / "meta.json"
+        if not meta_file.is_file():
+            raise DatasetError(
+                f"{path} is not a teacher dataset (no meta.json): create one with "
+                "`protopool collect` or torchrl_protopool.collect_teacher_dataset."
+            )
+        try:
+            meta = json.loads(meta_file.read_text())
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{meta_file} is corrupt ({err}): collect the dataset again.") from err
+        if meta.get("format") != FORMAT:
+            raise DatasetError(f"{path} holds format {meta.get('format')!r}, expected {FORMAT!r}.")
+        if meta.get("size", 0) < 1:
+            raise DatasetError(f"{path} is an empty dataset: collect at least one teacher episode.")
+        buffer = _new_buffer(meta["size"], None, batch_size)
+        try:
+            buffer.loads(path / "buffer")
+        except Exception as err:  # memmap/json/pickle errors of a damaged folder
+            raise DatasetError(
+                f"the replay buffer under {path / 'buffer'} is corrupt or incomplete "
+                f"({type(err).__name__}: {err}): collect the dataset again."
+            ) from err
+        if len(buffer) != meta["size"]:
+            raise DatasetError(
+                f"{path} should hold {meta['size']} rows but its buffer has {len(buffer)}: "
+                "it was truncated; collect the dataset again."
+            )
+        dataset = cls(buffer, meta, path)
+        if check_finite:
+            dataset.check_finite()
+        return dataset
+
+    def check_finite(self) -> None:
+        """Raise :class:`DatasetError` naming the first row and key holding NaN or inf."""
+        keys = [self.latent_key, LABEL_KEY] + ([LOGITS_KEY] if self.meta.get("has_logits") else [])
+        for start, chunk in self.iter_chunks():
+            for key in keys:
+                value = chunk.get(key)
+                if value.is_floating_point() and not torch.isfinite(value).all():
+                    row = start + int((~torch.isfinite(value)).flatten(1).any(1).nonzero()[0])
+                    raise DatasetError(
+                        f"dataset {self.path or ''} holds NaN/inf in {key!r} at row {row}: check the teacher "
+                        "and its encoder on that state, then collect again."
+                    )
+
+
+def action_index(action: torch.Tensor) -> torch.Tensor:
+    """Discrete actions as class indices, whether one-hot [.., n] or categorical."""
+    if action.ndim >= 2 and action.shape[-1] > 1:
+        return action.argmax(-1)
+    return action.reshape(action.shape[0]).long()
+
+
+def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """[B, H, W, 3] uint8 → [B, h, w, 3] uint8 (area average: no torchvision needed)."""
+    x = pixels.permute(0, 3, 1, 2).float()
+    return F.interpolate(x, size=size, mode="area").round().clamp(0, 255).byte().permute(0, 2, 3, 1)
+
+
+def collect_teacher_dataset(
+    env: EnvBase,
+    teacher: Teacher,
+    episodes: int = 30,
+    path: str | Path | None = None,
+    *,
+    exploration: str | float = "deterministic",
+    frame_size: tuple[int, int] | None = None,
+    max_frames: int = 1_000_000,
+    frames_per_batch: int = 1000,
+    seed: int = 0,
+    progress: bool = True,
+) -> TeacherDataset:
+    """Run the teacher with a :class:`~torchrl.collectors.Collector` and store its states.
+
+    Args:
+        env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``;
+            with ``frame_size`` it must render ``"pixels"`` (``from_pixels=True``).
+        teacher: the wrapped teacher.
+        episodes: complete episodes to keep (the paper: 30).
+        path: dataset folder; the dataset is saved there when given.
+
+    Keyword Args:
+        exploration: how the teacher acts: ``"deterministic"`` (mode / greedy, the default),
+            ``"sample"`` (draws from its distribution), or a float epsilon for
+            epsilon-greedy (the paper's Pong protocol: 0.0495). The stored label is always
+            the teacher's deterministic answer.
+        frame_size: (height, width) of a small frame stored per state for visualisation.
+        max_frames: safety bound on collected states.
+        frames_per_batch: collector batch size.
+        seed: env and exploration seed.
+        progress: show a tqdm bar over episodes.
+
+    Examples:
+        >>> env = make_env("LunarLander-v3")
+        >>> teacher = wrap_teacher(load_demo_teacher(env), env=env)
+        >>> data = collect_teacher_dataset(env, teacher, episodes=2, path="/tmp/ll-data")
+        >>> data.storage["latent"].shape[-1]
+        64
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be ≥ 1, got {episodes}.")
+    if env.batch_size != torch.Size([]):
+        raise ValueError(f"collect_teacher_dataset needs an unbatched env, got batch_size {tuple(env.batch_size)}.")
+    policy: TensorDictModuleBase = teacher.actor
+    exploration_type = ExplorationType.DETERMINISTIC
+    if exploration == "sample":
+        exploration_type = ExplorationType.RANDOM
+    elif isinstance(exploration, float):
+        if not teacher.discrete:
+            raise ValueError("epsilon-greedy exploration needs a discrete teacher.")
+        greedy = EGreedyModule(teacher.action_spec, eps_init=exploration, eps_end=exploration)
+        policy, exploration_type = TensorDictSequential(teacher.actor, greedy), ExplorationType.RANDOM
+    elif exploration != "deterministic":
+        raise ValueError(f"exploration must be 'deterministic', 'sample' or a float epsilon, got {exploration!r}.")
+    torch.manual_seed(seed)
+    env.set_seed(seed)
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=max_frames,
+        exploration_type=exploration_type,
+        auto_register_policy_transforms=False,
+    )
+    scratch = Path(path) / ".scratch" if path is not None else None
+    buffer = _new_buffer(max_frames, scratch, 32)
+    keys = [*teacher.in_keys, teacher.latent_key, LABEL_KEY, "action", "episode", "step", ("next", "reward")]
+    keys += [LOGITS_KEY] if teacher.logits_key is not None else []
+    keys += ["frame"] if frame_size is not None else []
+    done_eps, returns = 0, []
+    bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
+    for batch in collector:
+        done = batch["next", "done"].reshape(-1)
+        batch["episode"] = done_eps + torch.cumsum(done.long(), 0) - done.long()
+        batch["step"] = batch["step_count"].reshape(-1)
+        keep = batch["episode"] < episodes
+        ended = (done & keep).nonzero().reshape(-1)
+        returns += batch["next", "episode_reward"].reshape(-1)[ended].tolist()
+        batch = batch[keep]
+        teacher.label(batch)
+        if frame_size is not None:
+            batch["frame"] = _shrink_frame(batch["pixels"], frame_size)
+        buffer.extend(batch.select(*keys))
+        done_eps += len(ended)
+        bar.update(len(ended))
+        if done_eps >= episodes:
+            break
+    collector.shutdown()
+    bar.close()
+    if done_eps < episodes:
+        raise RuntimeError(
+            f"only {done_eps} of {episodes} teacher episodes ended within max_frames={max_frames}: "
+            "raise max_frames or check that the env terminates."
+        )
+    dataset = _compact(buffer, teacher, returns, exploration, seed)
+    if path is not None:
+        dataset.save(path)
+        shutil.rmtree(scratch, ignore_errors=True)
+    return dataset
+
+
+def _compact(
+    buffer: TensorDictReplayBuffer, teacher: Teacher, returns: list[float], exploration: str | float, seed: int
+) -> TeacherDataset:
+    """Copy the rows into a buffer of exactly their size (the scratch one is sized
+    for ``max_frames``), chunk by chunk so memory stays bounded."""
+    size = len(buffer)
+    final = _new_buffer(size, None, 32)
+    for start in range(0, size, 16384):
+        final.extend(buffer.storage[start : min(start + 16384, size)])
+    latent_key = teacher.latent_key
+    meta = {
+        "format": FORMAT,
+        "size": size,
+        "episodes": len(returns),
+        "teacher_returns": returns,
+        "latent_key": list(latent_key) if isinstance(latent_key, tuple) else latent_key,
+        "latent_dim": teacher.latent_dim,
+        "discrete": teacher.discrete,
+        "num_actions": teacher.num_actions,
+        "has_logits": teacher.logits_key is not None,
+        "exploration": exploration,
+        "seed": seed,
+    }
+    return TeacherDataset(final, meta)

@@ -1,0 +1,51 @@
+"""Environment factories shared by teachers, datasets, students and evaluation.
+
+Every factory returns a TorchRL env with a :class:`~torchrl.envs.transforms.RewardSum`
+(``episode_reward``) and a :class:`~torchrl.envs.transforms.StepCounter` so that
+collection and evaluation read episode returns and step indices the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from torchrl.envs import EnvBase, GymEnv, RewardSum, StepCounter, TransformedEnv
+
+__all__ = ["ENV_FACTORIES", "make_env", "make_lunarlander"]
+
+
+def _with_counters(env: EnvBase) -> TransformedEnv:
+    env = TransformedEnv(env, StepCounter())
+    env.append_transform(RewardSum())
+    return env
+
+
+def make_lunarlander(continuous: bool = False, from_pixels: bool = False, **kwargs) -> TransformedEnv:
+    """``LunarLander-v3`` (gymnasium 1.4, Box2D), discrete by default.
+
+    Args:
+        continuous: the continuous-action variant (2 actions in [-1, 1]).
+        from_pixels: also return rendered frames under ``"pixels"``.
+        **kwargs: forwarded to :class:`~torchrl.envs.GymEnv`.
+    """
+    env = GymEnv(
+        "LunarLander-v3",
+        continuous=continuous,
+        from_pixels=from_pixels,
+        pixels_only=False,
+        **kwargs,
+    )
+    return _with_counters(env)
+
+
+ENV_FACTORIES: dict[str, Callable[..., EnvBase]] = {
+    "LunarLander-v3": make_lunarlander,
+    "LunarLanderContinuous-v3": lambda **kw: make_lunarlander(continuous=True, **kw),
+}
+
+
+def make_env(name: str, **kwargs) -> EnvBase:
+    """Build a registered env by name, or any gymnasium id wrapped the same way."""
+    if name in ENV_FACTORIES:
+        return ENV_FACTORIES[name](**kwargs)
+    return _with_counters(GymEnv(name, **kwargs))

@@ -1,0 +1,190 @@
+"""Evaluate students against their teacher: return, and fidelity to the teacher."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase, ExplorationType, SerialEnv
+from tqdm.auto import tqdm
+
+from torchrl_protopool.data.teacher_dataset import LABEL_KEY, TeacherDataset, action_index
+from torchrl_protopool.modules.shared_pwnet import check_action_spec
+from torchrl_protopool.modules.teacher import Teacher
+
+__all__ = ["dataset_fidelity", "evaluate", "mean_se", "run_episodes"]
+
+
+def mean_se(values: list[float]) -> tuple[float, float | None]:
+    """Mean and standard error (sample std / sqrt(n)); the error is ``None`` for n < 2."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    return mean, math.sqrt(var / n)
+
+
+def _agreement(teacher: Teacher, tds: TensorDictBase, actions: torch.Tensor) -> tuple[float, int]:
+    """Sum of per-state agreement (discrete: equal actions; continuous: squared error
+    averaged over action dimensions) and the number of states."""
+    target = tds.get(LABEL_KEY)
+    if teacher.discrete:
+        return (action_index(target) == action_index(actions)).float().sum().item(), len(actions)
+    return (target - actions).pow(2).mean(-1).sum().item(), len(actions)
+
+
+def _fidelity(teacher: Teacher, total: float, count: int, prefix: str = "") -> dict[str, float]:
+    name = "accuracy" if teacher.discrete else "mse"
+    return {f"{prefix}{name}": total / max(count, 1), f"{prefix}states": count}
+
+
+@torch.no_grad()
+def run_episodes(
+    env_factory: Callable[[], EnvBase],
+    policy: TensorDictModuleBase,
+    episodes: int,
+    seed: int = 0,
+    *,
+    teacher: Teacher | None = None,
+    num_envs: int = 8,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+    progress: bool = False,
+    desc: str = "eval",
+) -> dict:
+    """Run ``episodes`` complete episodes of ``policy`` on ``num_envs`` envs stepping together.
+
+    Env ``i`` plays episodes ``i, i + num_envs, …``; the kept episodes are fixed in advance
+    (not the first to end, which would favour short ones), so two policies evaluated with
+    the same seed start from the same states. With ``teacher``, the teacher labels every
+    state the policy visits in the kept episodes (fidelity on the policy's own states).
+
+    Returns:
+        ``{"returns": [...], "return_mean", "return_se", "episodes", "steps"}`` plus
+        ``"fidelity"`` when ``teacher`` is given.
+    """
+    n = min(num_envs, episodes)
+    per_env = math.ceil(episodes / n)
+    env = SerialEnv(n, env_factory)
+    env.set_seed(seed)
+    torch.manual_seed(seed)
+    for spec in (teacher.action_spec if teacher is not None else None, getattr(policy, "action_spec", None)):
+        if spec is not None:
+            check_action_spec(spec, env.action_spec)
+    was_training = getattr(policy, "training", False)
+    policy.eval()
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=n * 250,
+        total_frames=-1,
+        exploration_type=exploration_type,
+        auto_register_policy_transforms=False,
+    )
+    returns: list[list[float]] = [[] for _ in range(n)]
+    agree, count, steps = 0.0, 0, 0
+    env_id = torch.arange(n).unsqueeze(-1)
+    bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress)
+    for batch in collector:
+        done = batch["next", "done"][..., 0]
+        before = torch.tensor([len(r) for r in returns]).unsqueeze(-1)
+        episode = before + torch.cumsum(done.long(), -1) - done.long()
+        kept = episode * n + env_id < episodes
+        steps += int(kept.sum())
+        if teacher is not None and kept.any():
+            rows = batch[kept]
+            a, c = _agreement(teacher, teacher.label(rows.copy()), rows.get("action"))
+            agree, count = agree + a, count + c
+        ends = batch["next", "episode_reward"][..., 0]
+        for i in range(n):
+            returns[i] += ends[i][done[i] & kept[i]].tolist()
+        bar.n = sum(len(r) for r in returns)
+        bar.refresh()
+        if all(len(r) * n + i >= episodes for i, r in enumerate(returns)):
+            break
+    collector.shutdown()
+    bar.close()
+    policy.train(was_training)
+    ordered = [returns[i][j] for j in range(per_env) for i in range(n) if j * n + i < episodes]
+    mean, se = mean_se(ordered)
+    out = {"returns": ordered, "return_mean": mean, "return_se": se, "episodes": len(ordered), "steps": steps}
+    if teacher is not None:
+        out["fidelity"] = _fidelity(teacher, agree, count)
+    return out
+
+
+@torch.no_grad()
+def dataset_fidelity(policy: TensorDictModuleBase, teacher: Teacher, dataset: TeacherDataset) -> dict[str, float]:
+    """Fidelity of ``policy`` to the teacher's labels on the teacher's own states."""
+    was_training = getattr(policy, "training", False)
+    policy.eval()
+    agree, count = 0.0, 0
+    for _, chunk in dataset.iter_chunks(4096):
+        td = chunk.select(*teacher.in_keys).copy()
+        a, c = _agreement(teacher, chunk, policy(td).get("action"))
+        agree, count = agree + a, count + c
+    policy.train(was_training)
+    return _fidelity(teacher, agree, count, prefix="dataset_")
+
+
+def evaluate(
+    env_factory: Callable[[], EnvBase],
+    policies: Mapping[str, TensorDictModuleBase],
+    episodes: int = 30,
+    seed: int = 0,
+    *,
+    teacher: Teacher | None = None,
+    dataset: TeacherDataset | None = None,
+    num_envs: int = 8,
+    progress: bool = True,
+) -> dict[str, dict]:
+    """Evaluate several policies on the same episodes (same seed, same start states).
+
+    Args:
+        env_factory: builds one env (e.g. ``lambda: make_env("LunarLander-v3")``).
+        policies: name → policy; name a policy ``"teacher"`` to get return ratios.
+        episodes: episodes per policy.
+        seed: env seed shared by all policies.
+
+    Keyword Args:
+        teacher: the wrapped teacher; enables fidelity on each student's own states.
+        dataset: the teacher dataset; enables fidelity on the teacher's states.
+        num_envs: envs stepping together (one batched policy call per step).
+
+    Returns:
+        name → :func:`run_episodes` result; students also get ``return_ratio`` (their mean
+        return over the teacher's) and ``fidelity`` with ``accuracy`` / ``mse`` on their
+        own states and ``dataset_accuracy`` / ``dataset_mse`` on the teacher dataset.
+
+    Examples:
+        >>> results = evaluate(lambda: make_env("LunarLander-v3"),
+        ...                    {"teacher": teacher.actor, "student": student},
+        ...                    episodes=30, teacher=teacher, dataset=dataset)
+        >>> results["student"]["fidelity"]["accuracy"]  # doctest: +SKIP
+    """
+    results: dict[str, dict] = {}
+    for name, policy in policies.items():
+        is_teacher = teacher is not None and policy is teacher.actor
+        res = run_episodes(
+            env_factory,
+            policy,
+            episodes,
+            seed,
+            teacher=None if is_teacher else teacher,
+            num_envs=num_envs,
+            progress=progress,
+            desc=f"eval {name}",
+        )
+        if dataset is not None and teacher is not None and not is_teacher:
+            res["fidelity"].update(dataset_fidelity(policy, teacher, dataset))
+        results[name] = res
+    if "teacher" in results:
+        base = results["teacher"]["return_mean"]
+        for name, res in results.items():
+            if name != "teacher":
+                res["return_ratio"] = res["return_mean"] / base if base else None
+    return results

@@ -1,0 +1,157 @@
+"""The prototype head of Shared-PW-Net: a pool of prototypes shared by per-action slots.
+
+Shapes: B states, D latent size, M prototypes, N actions (or action dimensions),
+K slots per action.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["ACTIVATIONS", "PrototypeHead", "default_projection", "log_similarity", "pairwise_sq_distance"]
+
+ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+    "identity": lambda x: x,
+    "tanh": torch.tanh,
+    "relu": torch.relu,
+    "sigmoid": torch.sigmoid,
+}
+
+
+def default_projection(latent_dim: int, hidden: int = 50) -> nn.Sequential:
+    """φ of the paper: Linear(D, 50) → per-row normalisation → ReLU → Linear(50, 50).
+
+    The reference applies ``InstanceNorm1d(50)`` to (B, 50) rows, which normalises each row
+    over its own features: that is a LayerNorm without affine parameters.
+    """
+    return nn.Sequential(
+        nn.Linear(latent_dim, hidden),
+        nn.LayerNorm(hidden, elementwise_affine=False),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+    )
+
+
+def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """[B, M] squared distances; unlike ``cdist(...)**2`` its gradient is finite at 0,
+    which matters right after a prototype is projected onto a training state."""
+    sq = x.pow(2).sum(-1, keepdim=True) + y.pow(2).sum(-1) - 2 * x @ y.T
+    return sq.clamp_min(0.0)
+
+
+def log_similarity(sq_distance: torch.Tensor) -> torch.Tensor:
+    """PW-Net's similarity ``log((d² + 1) / (d² + 1e-5))``: large when close, → 0 when far."""
+    return torch.log((sq_distance + 1.0) / (sq_distance + 1e-5))
+
+
+class PrototypeHead(nn.Module):
+    """Latent → prototype similarities → slot similarities → per-action output.
+
+    Args:
+        latent_dim: size D of the teacher's latent.
+        num_actions: N, discrete actions or continuous action dimensions.
+        num_prototypes: M, the size of the shared pool (≥ 1).
+        num_slots: K, slots per action (≥ 1).
+        projection: φ, applied to latents and prototypes alike; defaults to
+            :func:`default_projection`.
+        activations: one name per action dimension among :data:`ACTIVATIONS`, or one name
+            for all (``"identity"`` gives logits).
+
+    Forward returns ``(output [B, N], similarity [B, M], sq_distance [B, M],
+    slot_similarity [B, N, K], assignment [B, N, M, K])``; the assignment is the same for
+    every state (an expanded view), a Gumbel-softmax sample in training mode and the hard
+    argmax over prototypes in eval mode.
+    """
+
+    def __init__(
+        self,
+        latent_dim: int,
+        num_actions: int,
+        num_prototypes: int,
+        num_slots: int,
+        projection: nn.Module | None = None,
+        activations: str | Sequence[str] = "identity",
+    ) -> None:
+        super().__init__()
+        if num_prototypes < 1 or num_slots < 1 or num_actions < 1:
+            raise ValueError(
+                f"need at least one prototype, slot and action; got M={num_prototypes}, K={num_slots}, N={num_actions}."
+            )
+        names = [activations] * num_actions if isinstance(activations, str) else list(activations)
+        unknown = [a for a in names if a not in ACTIVATIONS]
+        if len(names) != num_actions or unknown:
+            raise ValueError(
+                f"activations must be one of {sorted(ACTIVATIONS)} per action dimension "
+                f"({num_actions}); got {list(names)}."
+            )
+        self.latent_dim, self.num_actions = latent_dim, num_actions
+        self.num_prototypes, self.num_slots = num_prototypes, num_slots
+        self.activations = names
+        self.projection = projection if projection is not None else default_projection(latent_dim)
+        self.prototypes = nn.Parameter(torch.empty(num_prototypes, latent_dim))
+        self.assignment_logits = nn.Parameter(torch.empty(num_actions, num_prototypes, num_slots))
+        own = torch.block_diag(*[torch.ones(1, num_slots)] * num_actions)
+        self.register_buffer("own_slots", own)  # [N, N*K], 1 where a slot belongs to the action
+        self.weight = nn.Parameter(own.clone())
+        self.register_buffer("gumbel_scale", torch.tensor(1.0))
+        self.register_buffer("gumbel_tau", torch.tensor(1.0))
+        # dataset index of the state each prototype was last projected onto (-1: never)
+        self.register_buffer("prototype_index", torch.full((num_prototypes,), -1, dtype=torch.long))
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """Prototypes ~ N(0, 1), assignment logits xavier-normal (as the reference), W = 1 on
+        each action's own slots and 0 elsewhere, φ re-initialised by its own layers."""
+        nn.init.normal_(self.prototypes)
+        nn.init.xavier_normal_(self.assignment_logits)
+        self.weight.copy_(self.own_slots)
+        self.prototype_index.fill_(-1)
+        for m in self.projection.modules():
+            if m is not self.projection and hasattr(m, "reset_parameters"):
+                m.reset_parameters()
+
+    def set_gumbel(self, scale: float, tau: float) -> None:
+        """Set the Gumbel-softmax logit scale and temperature (see ``GumbelSchedule``)."""
+        self.gumbel_scale.fill_(scale)
+        self.gumbel_tau.fill_(tau)
+
+    def assignment(self) -> torch.Tensor:
+        """[N, M, K] weights of each prototype in each slot (sums to 1 over M)."""
+        if self.training:
+            return F.gumbel_softmax(self.assignment_logits * self.gumbel_scale, tau=float(self.gumbel_tau), dim=1)
+        return F.one_hot(self.assignment_logits.argmax(1), self.num_prototypes).transpose(1, 2).float()
+
+    def assigned_prototypes(self) -> torch.Tensor:
+        """[N, K] index of the prototype each slot holds at evaluation (hard argmax)."""
+        return self.assignment_logits.argmax(1)
+
+    def sq_distance(self, latent: torch.Tensor) -> torch.Tensor:
+        """[B, M] squared L2 distances in φ space between states and prototypes."""
+        return pairwise_sq_distance(self.projection(latent), self.projection(self.prototypes))
+
+    def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if latent.shape[-1] != self.latent_dim:
+            raise ValueError(
+                f"latent of size {latent.shape[-1]} given to a head built for latent_dim="
+                f"{self.latent_dim}: build the student from the same teacher/encoder as the data."
+            )
+        batch = latent.shape[:-1]
+        flat = latent.reshape(-1, self.latent_dim)
+        sq_dist = self.sq_distance(flat)
+        sim = log_similarity(sq_dist)
+        assign = self.assignment()
+        slot_sim = torch.einsum("bm,nmk->bnk", sim, assign)
+        out = slot_sim.flatten(1) @ self.weight.T
+        out = torch.stack([ACTIVATIONS[a](out[:, i]) for i, a in enumerate(self.activations)], -1)
+        return (
+            out.reshape(*batch, self.num_actions),
+            sim.reshape(*batch, -1),
+            sq_dist.reshape(*batch, -1),
+            slot_sim.reshape(*batch, self.num_actions, self.num_slots),
+            assign.expand(*batch, *assign.shape),
+        )

@@ -1,0 +1,246 @@
+"""Wrap any TorchRL actor as a black-box *teacher* with a frozen encoder.
+
+The prototype students never touch the teacher's head: they read the latent the encoder
+writes (``"latent"`` by default) and learn their own, interpretable head on top of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    ProbabilisticTensorDictSequential,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Categorical, OneHot, TensorSpec
+from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from torchrl.modules import QValueModule
+
+__all__ = ["Teacher", "TeacherSplitError", "wrap_teacher"]
+
+_OPTIONS = (
+    "pass encoder=<a TensorDictModule writing the latent key, or an nn.Module applied to the "
+    "actor's in_keys>, or encoder='identity' to distil from the raw observation"
+)
+
+
+class TeacherSplitError(ValueError):
+    """The teacher actor cannot be split into an encoder and a head automatically."""
+
+
+def _freeze(module: nn.Module) -> nn.Module:
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module.eval()
+
+
+@dataclass
+class Teacher:
+    """A black-box teacher: the actor as it acts, and a frozen encoder to its latent.
+
+    Attributes:
+        actor: the teacher as a TorchRL policy (writes ``"action"``).
+        encoder: frozen module from the actor's observation keys to ``latent_key``.
+        action_spec: the teacher's action spec.
+        latent_key: where the encoder writes the latent.
+        latent_dim: size of the latent's last dimension.
+        logits_key: for discrete teachers, where the actor writes logits / Q-values
+            (``None`` if it writes none, e.g. continuous teachers).
+    """
+
+    actor: TensorDictModuleBase
+    encoder: TensorDictModuleBase
+    action_spec: TensorSpec
+    latent_key: NestedKey
+    latent_dim: int
+    logits_key: NestedKey | None
+
+    @property
+    def discrete(self) -> bool:
+        return isinstance(self.action_spec, (OneHot, Categorical))
+
+    @property
+    def num_actions(self) -> int:
+        """Number of discrete actions, or of continuous action dimensions."""
+        return self.action_spec.space.n if self.discrete else self.action_spec.shape[-1]
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return list(self.encoder.in_keys)
+
+    @torch.no_grad()
+    def label(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the teacher's deterministic answer on each state of ``tensordict``:
+        ``("teacher", "action")`` (and ``("teacher", "logits")`` for discrete teachers)
+        plus ``latent_key``. The input's own ``"action"`` (what was executed) is kept."""
+        td = tensordict.select(*self.actor.in_keys, strict=False).copy()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            self.actor(td)
+            self.encoder(td)
+        tensordict.set(("teacher", "action"), td.get("action"))
+        if self.logits_key is not None:
+            tensordict.set(("teacher", "logits"), td.get(self.logits_key))
+        tensordict.set(self.latent_key, td.get(self.latent_key))
+        return tensordict
+
+
+def _head_network(actor: TensorDictModuleBase) -> TensorDictModuleBase:
+    """Strip what follows the deterministic network: a distribution, a QValueModule."""
+    if isinstance(actor, ProbabilisticTensorDictSequential):
+        mods = list(actor.module[:-1])
+        return mods[0] if len(mods) == 1 else TensorDictSequential(*mods)
+    if isinstance(actor, TensorDictSequential):
+        mods = [m for m in actor.module if not isinstance(m, QValueModule)]
+        return mods[0] if len(mods) == 1 else TensorDictSequential(*mods)
+    return actor
+
+
+def _logits_key(actor: TensorDictModuleBase) -> NestedKey | None:
+    for m in actor.modules():
+        if isinstance(m, QValueModule):
+            return m.action_value_key
+    if isinstance(actor, ProbabilisticTensorDictSequential):
+        keys = actor.module[-1].in_keys
+        return keys[0] if list(keys) in (["logits"], ["probs"]) else None
+    return None
+
+
+def _split_sequential(seq: nn.Sequential) -> tuple[nn.Module, nn.Module]:
+    """Encoder = every layer before the last one with parameters (trailing parameter-free
+    layers, e.g. an activation or NormalParamExtractor, go with the head)."""
+    layers = list(seq)
+    last = max((i for i, m in enumerate(layers) if any(True for _ in m.parameters())), default=-1)
+    if last < 1:
+        raise TeacherSplitError(f"the actor's nn.Sequential has no layer with parameters before its head: {_OPTIONS}.")
+    return nn.Sequential(*layers[:last]), nn.Sequential(*layers[last:])
+
+
+def _auto_encoder(actor: TensorDictModuleBase, latent_key: NestedKey) -> tuple[TensorDictModuleBase, nn.Module]:
+    net = _head_network(actor)
+    if isinstance(net, TensorDictSequential) and len(net.module) >= 2:
+        body, head = list(net.module[:-1]), net.module[-1]
+        enc = TensorDictSequential(*body)
+        if len(head.in_keys) != 1:
+            raise TeacherSplitError(
+                f"the actor's last module reads {head.in_keys}; an automatic split needs one latent key: {_OPTIONS}."
+            )
+        return _rename_out(enc, head.in_keys[0], latent_key), head
+    inner = getattr(net, "module", None)
+    if isinstance(net, TensorDictModule) and isinstance(inner, nn.Sequential):
+        enc_net, head = _split_sequential(inner)
+        return TensorDictModule(enc_net, in_keys=list(net.in_keys), out_keys=[latent_key]), head
+    raise TeacherSplitError(
+        f"cannot split {type(actor).__name__} (network {type(inner or net).__name__}) into encoder and head: "
+        f"{_OPTIONS}."
+    )
+
+
+def _rename_out(enc: TensorDictSequential, key: NestedKey, latent_key: NestedKey) -> TensorDictModuleBase:
+    if key == latent_key:
+        return enc
+    copy = TensorDictModule(nn.Identity(), in_keys=[key], out_keys=[latent_key])
+    return TensorDictSequential(enc, copy, selected_out_keys=None)
+
+
+def _first_in_features(module: nn.Module) -> int | None:
+    for m in module.modules():
+        if isinstance(m, nn.Linear) and not isinstance(m, nn.LazyLinear):
+            return m.in_features
+    return None
+
+
+def _find_spec(actor: TensorDictModuleBase) -> TensorSpec | None:
+    for m in [actor, *actor.modules()]:
+        spec = getattr(m, "spec", None)
+        if isinstance(spec, TensorSpec):
+            return spec.get("action") if hasattr(spec, "keys") and "action" in spec.keys() else spec
+    return None
+
+
+def wrap_teacher(
+    actor: TensorDictModuleBase,
+    encoder: TensorDictModuleBase | nn.Module | str | None = None,
+    *,
+    env: EnvBase | None = None,
+    action_spec: TensorSpec | None = None,
+    latent_key: NestedKey = "latent",
+    latent_dim: int | None = None,
+) -> Teacher:
+    """Wrap a TorchRL actor as a :class:`Teacher` with a frozen encoder.
+
+    The encoder is found, in this order: given explicitly (a TensorDictModule writing
+    ``latent_key``, or a plain ``nn.Module`` applied to the actor's ``in_keys``); the string
+    ``"identity"`` (distil from the observation itself); or split automatically: in a
+    TensorDictSequential network everything before its last module, in a TensorDictModule
+    around an ``nn.Sequential`` everything before its last layer with parameters. Works on
+    ``Actor``, ``ProbabilisticActor``, ``QValueActor`` and plain TensorDict modules.
+
+    Args:
+        actor: the teacher policy. It is frozen (``requires_grad=False``, eval mode).
+        encoder: see above; ``None`` splits automatically.
+
+    Keyword Args:
+        env: an env of the teacher; gives the action spec and the latent size.
+        action_spec: the teacher's action spec, if neither ``env`` nor the actor has one.
+        latent_key: where the encoder writes the latent. Defaults to ``"latent"``.
+        latent_dim: the latent's size, if it cannot be inferred.
+
+    Raises:
+        TeacherSplitError: the actor cannot be split; the message names the options.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv
+        >>> from torchrl_protopool import wrap_teacher
+        >>> from torchrl_protopool.teachers import load_demo_teacher
+        >>> env = GymEnv("LunarLander-v3")
+        >>> teacher = wrap_teacher(load_demo_teacher(env), env=env)
+        >>> teacher.latent_dim, teacher.num_actions
+        (64, 4)
+    """
+    _freeze(actor)
+    in_keys = list(_head_network(actor).in_keys)
+    head: nn.Module | None = None
+    if encoder is None:
+        enc, head = _auto_encoder(actor, latent_key)
+    elif isinstance(encoder, str):
+        if encoder != "identity":
+            raise TeacherSplitError(f"unknown encoder {encoder!r}: {_OPTIONS}.")
+        if len(in_keys) != 1:
+            raise TeacherSplitError(f"encoder='identity' needs an actor with one in_key, got {in_keys}.")
+        enc = TensorDictModule(nn.Identity(), in_keys=in_keys, out_keys=[latent_key])
+    elif isinstance(encoder, TensorDictModuleBase):
+        if latent_key not in encoder.out_keys:
+            raise TeacherSplitError(
+                f"the encoder writes {encoder.out_keys}, not latent_key={latent_key!r}: pass latent_key= to match it."
+            )
+        enc = encoder
+    elif isinstance(encoder, nn.Module):
+        enc = TensorDictModule(encoder, in_keys=in_keys, out_keys=[latent_key])
+    else:
+        raise TeacherSplitError(f"encoder of type {type(encoder).__name__} is not supported: {_OPTIONS}.")
+    _freeze(enc)
+
+    spec = action_spec or (env.action_spec if env is not None else None) or _find_spec(actor)
+    if spec is None:
+        raise ValueError("the teacher's action spec is unknown: pass env= or action_spec= to wrap_teacher.")
+    if latent_dim is None and env is not None:
+        with torch.no_grad():
+            latent_dim = enc(env.fake_tensordict()).get(latent_key).shape[-1]
+    if latent_dim is None and head is not None:
+        latent_dim = _first_in_features(head)
+    if latent_dim is None:
+        raise ValueError("the latent size is unknown: pass env= or latent_dim= to wrap_teacher.")
+    return Teacher(
+        actor=actor,
+        encoder=enc,
+        action_spec=spec,
+        latent_key=latent_key,
+        latent_dim=int(latent_dim),
+        logits_key=_logits_key(actor),
+    )

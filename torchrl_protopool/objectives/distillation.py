@@ -1,0 +1,175 @@
+"""The distillation objective of Shared-PW-Net as a TorchRL ``LossModule``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+
+from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY, action_index
+from torchrl_protopool.modules.shared_pwnet import PROTOPOOL_KEY, SharedPWNet
+
+__all__ = ["PrototypeDistillationLoss", "slot_orthogonality"]
+
+
+def slot_orthogonality(assignment: torch.Tensor) -> torch.Tensor:
+    """Mean pairwise cosine similarity between the slots of the same action.
+
+    ``assignment`` is [N, M, K]; each slot is a distribution over the M prototypes and
+    the cosine is taken over that prototype axis (ProtoPool / the paper's Eq. 7; the
+    reference code takes it over the slot axis, between prototypes). The mean runs over
+    the N·K·(K−1) ordered pairs of distinct slots; 0 for a single slot.
+    """
+    n, _, k = assignment.shape
+    if k < 2:
+        return assignment.new_zeros(())
+    unit = F.normalize(assignment, dim=1)
+    cos = torch.einsum("nmk,nml->nkl", unit, unit)
+    off_diagonal = cos.sum() - cos.diagonal(dim1=1, dim2=2).sum()
+    return off_diagonal / (n * k * (k - 1))
+
+
+class PrototypeDistillationLoss(LossModule):
+    """Distil a teacher into a prototype student (Shared-PW-Net and the PW-Net family).
+
+    Terms, each already multiplied by its coefficient (so their sum is the total loss):
+
+    - ``loss_distill``: MSE to the teacher's action (continuous); cross-entropy against
+      the teacher's action, or KL(teacher ‖ student) to the teacher's logits with
+      ``distill="kl"`` (discrete).
+    - ``loss_orthogonality``: :func:`slot_orthogonality` of the slot assignment.
+    - ``loss_cluster``: per state, squared φ distance to the nearest prototype assigned to
+      its action (pulls states towards their own prototypes).
+    - ``loss_separation``: minus the squared φ distance to the nearest prototype *not*
+      assigned to its action (pushes states away from the others). Both are computed on
+      distances as ProtoPool does; the reference code feeds similarities, which inverts them.
+    - ``loss_l1``: L1 norm of W's weights from a slot to an action it does not belong to.
+
+    A state's action is the teacher's action (discrete), or for continuous teachers the
+    dimension with the largest |action| relative to that dimension's mean |action| in the
+    batch.
+
+    Args:
+        student: a :class:`~torchrl_protopool.SharedPWNet` (or its ``prototype_module``).
+
+    Keyword Args:
+        distill: ``"ce"`` or ``"kl"`` (discrete), ``"mse"`` (continuous). Defaults to
+            ``"ce"`` / ``"mse"``.
+        orthogonality_coeff: defaults to 1.0 (the paper).
+        cluster_coeff: defaults to 0.008 (the paper's Pong setting; CarRacing used 0.08).
+        separation_coeff: defaults to 0.0008 (enters with a minus sign).
+        l1_coeff: defaults to 1e-5.
+
+    Examples:
+        >>> loss_fn = PrototypeDistillationLoss(student)
+        >>> losses = loss_fn(dataset.buffer.sample())
+        >>> sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys.
+
+        Attributes:
+            teacher_action: the teacher's action (label). Defaults to ``("teacher", "action")``.
+            teacher_logits: the teacher's logits, for ``distill="kl"``. Defaults to
+                ``("teacher", "logits")``.
+            output: the student's logits / pre-clamp action. Defaults to the student's.
+            distance: squared φ distances. Defaults to ``("protopool", "distance")``.
+            assignment: slot assignment. Defaults to ``("protopool", "assignment")``.
+        """
+
+        teacher_action: NestedKey = LABEL_KEY
+        teacher_logits: NestedKey = LOGITS_KEY
+        output: NestedKey = "logits"
+        distance: NestedKey = (PROTOPOOL_KEY, "distance")
+        assignment: NestedKey = (PROTOPOOL_KEY, "assignment")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ("loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1")
+    student_network: TensorDictModule
+    student_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        student: SharedPWNet | TensorDictModule,
+        *,
+        distill: str | None = None,
+        orthogonality_coeff: float = 1.0,
+        cluster_coeff: float = 0.008,
+        separation_coeff: float = 0.0008,
+        l1_coeff: float = 1e-5,
+    ) -> None:
+        super().__init__()
+        network = student.prototype_module if isinstance(student, SharedPWNet) else student
+        self.discrete = student.discrete if isinstance(student, SharedPWNet) else distill != "mse"
+        distill = distill or ("ce" if self.discrete else "mse")
+        if distill not in (("ce", "kl") if self.discrete else ("mse",)):
+            kind = "discrete" if self.discrete else "continuous"
+            raise ValueError(f"distill={distill!r} does not apply to a {kind} student.")
+        self.distill = distill
+        self.coeffs = {
+            "orthogonality": orthogonality_coeff,
+            "cluster": cluster_coeff,
+            "separation": separation_coeff,
+            "l1": l1_coeff,
+        }
+        self.convert_to_functional(network, "student_network")
+        self.set_keys(output=network.out_keys[0])
+        self.register_buffer("off_action", 1.0 - network.module.own_slots)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = [*self.student_network.in_keys, self.tensor_keys.teacher_action]
+        return keys + ([self.tensor_keys.teacher_logits] if self.distill == "kl" else [])
+
+    def _distill(self, output: torch.Tensor, td: TensorDictBase) -> torch.Tensor:
+        target = td.get(self.tensor_keys.teacher_action)
+        if self.distill == "mse":
+            return F.mse_loss(output, target.to(output.dtype))
+        if self.distill == "kl":
+            teacher_logp = td.get(self.tensor_keys.teacher_logits).log_softmax(-1)
+            return F.kl_div(output.log_softmax(-1), teacher_logp, log_target=True, reduction="batchmean")
+        return F.cross_entropy(output, action_index(target))
+
+    def _state_actions(self, td: TensorDictBase) -> torch.Tensor:
+        target = td.get(self.tensor_keys.teacher_action)
+        if self.discrete:
+            return action_index(target)
+        magnitude = target.abs()
+        return (magnitude / magnitude.mean(0).clamp_min(1e-8)).argmax(-1)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = tensordict.copy()
+        with self.student_network_params.to_module(self.student_network):
+            td = self.student_network(td)
+        output = td.get(self.tensor_keys.output)
+        sq_dist = td.get(self.tensor_keys.distance)
+        assignment = td.get(self.tensor_keys.assignment).reshape(-1, *td.get(self.tensor_keys.assignment).shape[-3:])[0]
+        # prototypes present in any slot of each action: [N, M], soft while training
+        present = assignment.sum(-1).clamp(max=1.0)[self._state_actions(td)]
+        max_dist = sq_dist.detach().max()
+        cluster = (max_dist - ((max_dist - sq_dist) * present).max(-1).values).mean()
+        separation = (max_dist - ((max_dist - sq_dist) * (1 - present)).max(-1).values).mean()
+        weight = self.student_network_params["module", "weight"]
+        c = self.coeffs
+        return TensorDict(
+            {
+                "loss_distill": self._distill(output, td),
+                "loss_orthogonality": c["orthogonality"] * slot_orthogonality(assignment),
+                "loss_cluster": c["cluster"] * cluster,
+                "loss_separation": -c["separation"] * separation,
+                "loss_l1": c["l1"] * (weight * self.off_action).abs().sum(),
+            },
+            batch_size=[],
+        )

@@ -1,0 +1,94 @@
+"""The end-to-end steps behind the CLI: collect → distill → evaluate → report."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.envs import make_env
+from torchrl_protopool.evaluation import evaluate
+from torchrl_protopool.modules.shared_pwnet import SharedPWNet
+from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
+from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_teacher
+from torchrl_protopool.training.distiller import DistillConfig, Distiller
+
+__all__ = ["DemoConfig", "format_table", "load_wrapped_teacher", "run_demo", "write_metrics"]
+
+
+def load_wrapped_teacher(spec: str, env_name: str) -> Teacher:
+    env = make_env(env_name)
+    return wrap_teacher(load_teacher(spec, env), env=env)
+
+
+def write_metrics(out_dir: Path, metrics: dict) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "metrics.json"
+    path.write_text(json.dumps(metrics, indent=2))
+    return path
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """A plain-text table of return ± SE and fidelity per policy."""
+    rows = ["policy    return (mean ± SE)    ratio    fidelity (own states / teacher dataset)"]
+    for name, res in results.items():
+        se = res["return_se"]
+        ret = f"{res['return_mean']:8.2f} ± {se:6.2f}" if se is not None else f"{res['return_mean']:8.2f}"
+        ratio = f"{res['return_ratio']:.3f}" if res.get("return_ratio") is not None else "  -  "
+        fid = res.get("fidelity")
+        if fid:
+            kind = "accuracy" if "accuracy" in fid else "mse"
+            fid_txt = f"{kind} {fid[kind]:.4f} / {fid.get('dataset_' + kind, float('nan')):.4f}"
+        else:
+            fid_txt = "-"
+        rows.append(f"{name:<9} {ret:<21} {ratio:<8} {fid_txt}")
+    return "\n".join(rows)
+
+
+@dataclass
+class DemoConfig:
+    """The demo's settings: bundled teacher, 30 episodes, Shared-PW-Net M=8 K=2 k-means."""
+
+    teacher: str = "demo"
+    env: str = DEMO_TEACHER_ENV
+    episodes: int = 30
+    eval_episodes: int = 30
+    num_prototypes: int = 8
+    num_slots: int = 2
+    seed: int = 0
+    distill: DistillConfig = field(default_factory=lambda: DistillConfig(epochs=40, freeze_last=10, batch_size=64))
+
+
+def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool = True) -> dict:
+    """Run the whole job and write ``out_dir/{data,student,metrics.json}``; returns metrics."""
+    cfg = cfg or DemoConfig()
+    out_dir = Path(out_dir)
+    t0 = time.time()
+    teacher = load_wrapped_teacher(cfg.teacher, cfg.env)
+    data_dir = out_dir / "data"
+    if (data_dir / "meta.json").exists():
+        dataset = TeacherDataset.load(data_dir, batch_size=cfg.distill.batch_size)
+    else:
+        dataset = collect_teacher_dataset(
+            make_env(cfg.env), teacher, cfg.episodes, data_dir, seed=cfg.seed, progress=progress
+        )
+    student = SharedPWNet(teacher, cfg.num_prototypes, cfg.num_slots)
+    distiller = Distiller(student, dataset, cfg.distill, out_dir=out_dir / "student", progress=progress)
+    history = distiller.fit()
+    results = evaluate(
+        lambda: make_env(cfg.env),
+        {"teacher": teacher.actor, "student": student},
+        cfg.eval_episodes,
+        seed=cfg.seed + 10_000,  # evaluation episodes differ from the collected ones
+        teacher=teacher,
+        dataset=dataset,
+        progress=progress,
+    )
+    metrics: dict = dict(results)
+    metrics["dataset"] = {"states": len(dataset), "episodes": dataset.meta["episodes"]}
+    metrics["distill"] = {"epochs": len(history), "final_loss": history[-1]["loss"]}
+    metrics["wall_s"] = time.time() - t0
+    write_metrics(out_dir, metrics)
+    return metrics

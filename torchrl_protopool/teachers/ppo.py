@@ -1,0 +1,211 @@
+"""Train a teacher with TorchRL's PPO (``ClipPPOLoss`` + GAE + ``Collector``).
+
+The teacher's actor is a TensorDictModule around an ``nn.Sequential`` MLP, so
+:func:`~torchrl_protopool.wrap_teacher` splits it automatically: the encoder is every
+layer before the last, the latent is the last hidden layer.
+
+Checkpoints are written every few batches to ``out_dir/checkpoint.pt`` (atomic rename);
+running again with the same ``out_dir`` resumes from there.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torch.distributions import Categorical as CategoricalDist
+from torchrl.collectors import Collector
+from torchrl.data import Categorical, OneHot
+from torchrl.envs import EnvBase, SerialEnv
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions import NormalParamExtractor, OneHotCategorical
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from torchrl.record.loggers import CSVLogger
+from tqdm.auto import tqdm
+
+from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_protopool.envs import make_env
+
+__all__ = ["PPOConfig", "build_ppo_actor", "load_ppo_teacher", "train_ppo_teacher"]
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters (defaults: rl-zoo's LunarLander PPO, 8 envs instead of 16)."""
+
+    env_name: str = "LunarLander-v3"
+    total_frames: int = 1_000_000
+    num_envs: int = 8
+    frames_per_batch: int = 8192
+    ppo_epochs: int = 4
+    minibatch_size: int = 64
+    lr: float = 3e-4
+    gamma: float = 0.999
+    lmbda: float = 0.98
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    max_grad_norm: float = 0.5
+    hidden: int = 64
+    seed: int = 0
+    checkpoint_every: int = 5
+
+
+def build_ppo_actor(env: EnvBase, hidden: int = 64) -> ProbabilisticActor:
+    """The teacher actor for ``env``: MLP(obs → hidden → hidden → head) + a distribution.
+
+    Discrete specs get a (one-hot) categorical over logits, continuous ones a TanhNormal.
+    """
+    spec = env.action_spec
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    discrete = isinstance(spec, (OneHot, Categorical))
+    n_out = spec.space.n if discrete else 2 * spec.shape[-1]
+    body: list[nn.Module] = [
+        nn.Linear(obs_dim, hidden),
+        nn.Tanh(),
+        nn.Linear(hidden, hidden),
+        nn.Tanh(),
+        nn.Linear(hidden, n_out),
+    ]
+    if discrete:
+        net = TensorDictModule(nn.Sequential(*body), in_keys=["observation"], out_keys=["logits"])
+        dist = OneHotCategorical if isinstance(spec, OneHot) else CategoricalDist
+        return ProbabilisticActor(net, in_keys=["logits"], spec=spec, distribution_class=dist, return_log_prob=True)
+    net = TensorDictModule(
+        nn.Sequential(*body, NormalParamExtractor()),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    return ProbabilisticActor(
+        net,
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+        return_log_prob=True,
+    )
+
+
+def _build_critic(env: EnvBase, hidden: int) -> ValueOperator:
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    mlp = MLP(in_features=obs_dim, out_features=1, num_cells=[hidden, hidden], activation_class=nn.Tanh)
+    return ValueOperator(mlp, in_keys=["observation"])
+
+
+def load_ppo_teacher(path: str | Path, env: EnvBase | None = None) -> ProbabilisticActor:
+    """Load a PPO teacher written by :func:`train_ppo_teacher` (or the bundled one).
+
+    Args:
+        path: a ``checkpoint.pt`` or a ``teacher.pt`` (actor weights + config only).
+        env: the env the actor acts in; built from the stored config when omitted.
+    """
+    ckpt = load_checkpoint(path, required=("config", "actor"), what="PPO teacher")
+    cfg = PPOConfig(**ckpt["config"])
+    env = env if env is not None else make_env(cfg.env_name)
+    actor = build_ppo_actor(env, cfg.hidden)
+    actor.load_state_dict(ckpt["actor"])
+    return actor.eval()
+
+
+def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True) -> tuple[ProbabilisticActor, dict]:
+    """Train (or resume training) a PPO teacher; returns the actor and a summary dict.
+
+    Writes ``out_dir/checkpoint.pt`` (everything needed to resume), ``out_dir/teacher.pt``
+    (the actor and its config only: small enough to ship) and CSV logs.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    env = SerialEnv(cfg.num_envs, lambda: make_env(cfg.env_name))
+    env.set_seed(cfg.seed)
+    actor = build_ppo_actor(env, cfg.hidden)
+    critic = _build_critic(env, cfg.hidden)
+    with torch.no_grad():
+        td = env.fake_tensordict()
+        actor(td)
+        critic(td)
+    loss_module = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=cfg.clip_epsilon,
+        entropy_coeff=cfg.entropy_coeff,
+        normalize_advantage=True,
+    )
+    advantage = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=critic, average_gae=False)
+    optim = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
+    n_batches = math.ceil(cfg.total_frames / cfg.frames_per_batch)
+    ckpt_path = out_dir / "checkpoint.pt"
+    start_batch, wall = 0, 0.0
+    if ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path, required=("actor", "critic", "optim", "batch"), what="PPO checkpoint")
+        actor.load_state_dict(ckpt["actor"])
+        critic.load_state_dict(ckpt["critic"])
+        optim.load_state_dict(ckpt["optim"])
+        start_batch, wall = ckpt["batch"], ckpt.get("wall_s", 0.0)
+        torch.manual_seed(cfg.seed + start_batch)
+        env.set_seed(cfg.seed + start_batch)
+    logger = CSVLogger(exp_name="ppo", log_dir=str(out_dir / "logs"))
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=cfg.frames_per_batch,
+        total_frames=(n_batches - start_batch) * cfg.frames_per_batch,
+    )
+    recent: list[float] = []
+    bar = tqdm(total=n_batches, initial=start_batch, desc="ppo", disable=not progress)
+    t0 = time.time()
+
+    def save(batch: int) -> None:
+        state = {
+            "config": asdict(cfg),
+            "actor": actor.state_dict(),
+            "critic": critic.state_dict(),
+            "optim": optim.state_dict(),
+            "batch": batch,
+            "frames": batch * cfg.frames_per_batch,
+            "wall_s": wall + time.time() - t0,
+        }
+        save_checkpoint(state, ckpt_path)
+        save_checkpoint({"config": asdict(cfg), "actor": actor.state_dict()}, out_dir / "teacher.pt")
+
+    for i, data in enumerate(collector, start=start_batch):
+        frac = 1.0 - i / n_batches
+        for group in optim.param_groups:
+            group["lr"] = cfg.lr * frac
+        with torch.no_grad():
+            advantage(data)
+        flat = data.reshape(-1)
+        for _ in range(cfg.ppo_epochs):
+            for idx in torch.randperm(flat.numel()).split(cfg.minibatch_size):
+                losses = loss_module(flat[idx])
+                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+                optim.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.max_grad_norm)
+                optim.step()
+        collector.update_policy_weights_()
+        done = data["next", "done"].squeeze(-1)
+        recent = (recent + data["next", "episode_reward"][done].squeeze(-1).tolist())[-100:]
+        mean_ret = sum(recent) / len(recent) if recent else float("nan")
+        step = (i + 1) * cfg.frames_per_batch
+        logger.log_scalar("train/return_mean100", mean_ret, step=step)
+        logger.log_scalar("train/loss_objective", losses["loss_objective"].item(), step=step)
+        bar.update(1)
+        bar.set_postfix(ret100=f"{mean_ret:.1f}")
+        if (i + 1) % cfg.checkpoint_every == 0 or i + 1 == n_batches:
+            save(i + 1)
+    collector.shutdown()
+    bar.close()
+    summary = {
+        "frames": n_batches * cfg.frames_per_batch,
+        "wall_s": wall + time.time() - t0,
+        "train_return_mean100": sum(recent) / len(recent) if recent else None,
+    }
+    (out_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    return actor.eval(), summary

@@ -1,0 +1,78 @@
+"""Prototype initialisation: random normal, or the paper's k-means over teacher latents."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from sklearn.cluster import KMeans
+
+from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.modules.prototype_head import PrototypeHead
+
+__all__ = ["action_groups", "init_prototypes", "kmeans_centroids"]
+
+
+def action_groups(labels: torch.Tensor, discrete: bool, num_actions: int) -> list[torch.Tensor]:
+    """Dataset indices of the states that belong to each action.
+
+    Discrete: the states where the teacher chose that action. Continuous: per action
+    dimension, the states whose |action| exceeds that dimension's mean |action| over the
+    dataset (the paper's rule; the reference code takes the threshold from the last
+    transition only, which is a bug).
+    """
+    if discrete:
+        return [(labels == a).nonzero().reshape(-1) for a in range(num_actions)]
+    magnitude = labels.abs()
+    threshold = magnitude.mean(0)
+    return [(magnitude[:, n] > threshold[n]).nonzero().reshape(-1) for n in range(num_actions)]
+
+
+def kmeans_centroids(dataset: TeacherDataset, num_slots: int, seed: int = 0, max_states: int = 50_000) -> torch.Tensor:
+    """[N, K, D] k-means centroids of each action's latents (see :func:`action_groups`).
+
+    At most ``max_states`` states per action are clustered (a seeded subsample).
+
+    Raises:
+        ValueError: an action has fewer states than ``num_slots``.
+    """
+    groups = action_groups(dataset.labels(), dataset.discrete, dataset.meta["num_actions"])
+    gen = torch.Generator().manual_seed(seed)
+    centroids = []
+    for action, idx in enumerate(groups):
+        if len(idx) < num_slots:
+            raise ValueError(
+                f"action {action} has {len(idx)} state(s) in the dataset, fewer than num_slots={num_slots}: "
+                "k-means cannot place one centroid per slot. Collect more episodes, use fewer slots, "
+                "or init='random'."
+            )
+        if len(idx) > max_states:
+            idx = idx[torch.randperm(len(idx), generator=gen)[:max_states]]
+        latents = dataset.buffer.storage[idx.sort().values].get(dataset.latent_key).float().numpy()
+        km = KMeans(n_clusters=num_slots, n_init=10, random_state=seed).fit(latents.astype(np.float64))
+        centroids.append(torch.as_tensor(km.cluster_centers_, dtype=torch.float32))
+    return torch.stack(centroids)
+
+
+@torch.no_grad()
+def init_prototypes(head: PrototypeHead, dataset: TeacherDataset | None, method: str = "kmeans", seed: int = 0) -> None:
+    """Initialise ``head.prototypes`` in place.
+
+    ``"random"``: standard normal (seeded). ``"kmeans"``: the K·N centroids of
+    :func:`kmeans_centroids`, interleaved across actions (slot 0 of every action, then slot
+    1, …) so that the first M cover the actions evenly; when M > K·N, the remaining
+    prototypes are latents of distinct training states drawn with the seed.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    if method == "random":
+        head.prototypes.copy_(torch.randn(head.prototypes.shape, generator=gen))
+        return
+    if method != "kmeans":
+        raise ValueError(f"init must be 'kmeans' or 'random', got {method!r}.")
+    if dataset is None:
+        raise ValueError("k-means initialisation needs the teacher dataset.")
+    centroids = kmeans_centroids(dataset, head.num_slots, seed).transpose(0, 1).reshape(-1, head.latent_dim)
+    m = head.num_prototypes
+    if m > len(centroids):
+        extra = torch.randperm(len(dataset), generator=gen)[: m - len(centroids)].sort().values
+        centroids = torch.cat([centroids, dataset.buffer.storage[extra].get(dataset.latent_key).float()])
+    head.prototypes.copy_(centroids[:m])

@@ -1,0 +1,40 @@
+"""Prototype projection: move each prototype onto the real training state nearest to it."""
+
+from __future__ import annotations
+
+import torch
+
+from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.modules.prototype_head import PrototypeHead, pairwise_sq_distance
+
+__all__ = ["nearest_states", "project_prototypes"]
+
+
+@torch.no_grad()
+def nearest_states(
+    head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Dataset index and squared φ distance of the state nearest each prototype.
+
+    Streams the dataset in chunks: memory is one chunk × M distances, whatever its size.
+    """
+    target = head.projection(head.prototypes)
+    best = torch.full((head.num_prototypes,), float("inf"))
+    index = torch.full((head.num_prototypes,), -1, dtype=torch.long)
+    for start, chunk in dataset.iter_chunks(chunk_size):
+        dist = pairwise_sq_distance(head.projection(chunk.get(dataset.latent_key).float()), target)
+        value, arg = dist.min(0)
+        better = value < best
+        best[better], index[better] = value[better], arg[better] + start
+    return index, best
+
+
+@torch.no_grad()
+def project_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384) -> torch.Tensor:
+    """Replace each prototype by the latent of its nearest training state (in φ space) and
+    record that state's dataset index in ``head.prototype_index``; returns the indices."""
+    index, _ = nearest_states(head, dataset, chunk_size)
+    latents = dataset.buffer.storage[index].get(dataset.latent_key).float()
+    head.prototypes.copy_(latents)
+    head.prototype_index.copy_(index)
+    return index
