@@ -123,7 +123,6 @@ class Distiller:
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.logger = _make_logger(logger, self.out_dir)
         self.progress = progress
-        self.batches = dataset.batches(self.config.batch_size)
         head = student.head
         self.optimizer = torch.optim.Adam(head.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=self.config.lr_gamma)
@@ -176,7 +175,8 @@ class Distiller:
     def _train_epoch(self) -> dict:
         sums: dict[str, float] = {}
         n = 0
-        for batch in self.batches:
+        # a fresh sampler per epoch: its permutation then comes from this epoch's seed only
+        for batch in self.dataset.batches(self.config.batch_size):
             losses = self.loss_module(batch)
             total = sum(v for k, v in losses.items() if k.startswith("loss_"))
             if not torch.isfinite(total):

@@ -44,9 +44,11 @@ class GumbelSchedule:
 class ProjectionSchedule:
     """Epochs after which prototypes are projected onto their nearest training state.
 
-    Default as the reference: every 2 epochs from epoch 10, up to the last epoch before the
-    frozen phase (epochs 10, 12, …, 78 for 100 epochs with the last 20 frozen). ``stop``
-    bounds it explicitly. ``final_only`` projects once, after the last epoch (PW-Net*).
+    Default as the reference: every 2 epochs from epoch 10 (10, 12, …, 78 for 100 epochs
+    with the last 20 frozen), plus always once after the last epoch before the frozen
+    phase (79), so that the prototypes the kept model uses are real training states (the
+    reference trains its prototypes one more epoch after its last projection). ``stop``
+    bounds the periodic part. ``final_only`` keeps only that last projection (PW-Net*).
     """
 
     start: int = 10
@@ -55,7 +57,10 @@ class ProjectionSchedule:
     final_only: bool = False
 
     def epochs(self, num_epochs: int, freeze_last: int) -> list[int]:
+        last_free = num_epochs - freeze_last - 1
+        if last_free < 0:
+            return []
         if self.final_only:
-            return [num_epochs - 1]
-        stop = self.stop if self.stop is not None else num_epochs - freeze_last - 2
-        return list(range(self.start, min(stop, num_epochs - 1) + 1, self.every))
+            return [last_free]
+        stop = min(self.stop if self.stop is not None else last_free - 1, last_free)
+        return sorted({*range(self.start, stop + 1, self.every), last_free})

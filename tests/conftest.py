@@ -1,0 +1,37 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_protopool import collect_teacher_dataset, make_env, wrap_teacher
+from torchrl_protopool.teachers import build_ppo_actor, load_demo_teacher
+
+torch.set_num_threads(1)  # the nets are tiny: one thread is fastest and leaves a core free
+
+
+@pytest.fixture(scope="session")
+def teacher():
+    env = make_env("LunarLander-v3")
+    return wrap_teacher(load_demo_teacher(env), env=env)
+
+
+@pytest.fixture(scope="session")
+def continuous_teacher():
+    """An untrained (seeded) continuous PPO actor: enough for shapes and plumbing."""
+    torch.manual_seed(0)
+    env = make_env("LunarLanderContinuous-v3")
+    return wrap_teacher(build_ppo_actor(env), env=env)
+
+
+@pytest.fixture(scope="session")
+def dataset(teacher, tmp_path_factory):
+    """Three real episodes of the bundled teacher, on disk."""
+    path = tmp_path_factory.mktemp("data") / "ll"
+    return collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 3, path, seed=1, progress=False)
+
+
+@pytest.fixture(scope="session")
+def continuous_dataset(continuous_teacher, tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "llc"
+    env = make_env("LunarLanderContinuous-v3")
+    return collect_teacher_dataset(env, continuous_teacher, 4, path, seed=1, progress=False)

@@ -1,0 +1,92 @@
+"""Teacher datasets: real env + Collector + LazyMemmapStorage on disk."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env
+from torchrl_protopool.data.teacher_dataset import _shrink_frame
+from torchrl_protopool.teachers import build_ppo_actor
+
+
+def test_dataset_rows_are_the_teachers(dataset, teacher):
+    rows = dataset.storage
+    assert len(dataset) == dataset.meta["size"] > 0 and dataset.meta["episodes"] == 3
+    # episodes 0..2, each step index running 0, 1, 2, ... within its episode
+    assert rows["episode"].unique().tolist() == [0, 1, 2]
+    for e in range(3):
+        steps = rows["step"][rows["episode"] == e]
+        assert torch.equal(steps, torch.arange(len(steps)))
+    # the latent is the frozen encoder's, the label the teacher's deterministic action
+    obs = rows.select("observation").to_tensordict()
+    torch.testing.assert_close(teacher.encoder(obs.clone())["latent"], rows["latent"].as_subclass(torch.Tensor))
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        acted = teacher.actor(obs.clone())
+    assert torch.equal(acted["action"], rows["teacher", "action"].as_subclass(torch.Tensor))
+    assert torch.equal(rows["teacher", "logits"].argmax(-1), rows["teacher", "action"].argmax(-1))
+    assert len(dataset.meta["teacher_returns"]) == 3
+
+
+def test_save_load_round_trip(dataset):
+    loaded = TeacherDataset.load(dataset.path, batch_size=7)
+    assert len(loaded) == len(dataset)
+    for key in ("latent", ("teacher", "action"), "episode", "step"):
+        assert torch.equal(loaded.storage[key], dataset.storage[key])
+    seen = torch.cat([b["index"] for b in loaded.batches(7)])
+    assert sorted(seen.tolist()) == list(range(len(loaded)))  # one epoch = every row once
+
+
+def test_epsilon_greedy_keeps_greedy_labels(teacher, tmp_path):
+    data = collect_teacher_dataset(
+        make_env("LunarLander-v3"), teacher, 1, tmp_path / "eps", exploration=0.5, seed=3, progress=False
+    )
+    rows = data.storage
+    executed, label = rows["action"].argmax(-1), rows["teacher", "action"].argmax(-1)
+    assert (executed != label).float().mean() > 0.1  # exploration happened
+    assert torch.equal(label, rows["teacher", "logits"].argmax(-1))  # labels stay greedy
+
+
+def test_frames_are_stored_small(tmp_path):
+    torch.manual_seed(0)
+    env = make_env("LunarLander-v3", from_pixels=True)
+    from torchrl_protopool import wrap_teacher
+
+    crasher = wrap_teacher(build_ppo_actor(env), env=env)  # untrained: crashes within a few hundred steps
+    data = collect_teacher_dataset(env, crasher, 1, tmp_path / "frames", frame_size=(20, 30), progress=False)
+    frames = data.storage["frame"]
+    assert frames.shape == (len(data), 20, 30, 3) and frames.dtype == torch.uint8
+    assert frames.float().std() > 0
+    pixels = torch.arange(4 * 6 * 3, dtype=torch.uint8).reshape(1, 4, 6, 3)
+    assert torch.equal(_shrink_frame(pixels, (2, 3))[0, 0, 0], pixels[0, :2, :2].float().mean((0, 1)).round().byte())
+
+
+def test_bad_folders_are_explained(dataset, tmp_path):
+    with pytest.raises(DatasetError, match="no meta.json"):
+        TeacherDataset.load(tmp_path)
+    broken = tmp_path / "broken"
+    shutil.copytree(dataset.path, broken)
+    shutil.rmtree(broken / "buffer" / "storage")
+    with pytest.raises(DatasetError, match="corrupt or incomplete"):
+        TeacherDataset.load(broken)
+    empty = tmp_path / "empty"
+    shutil.copytree(dataset.path, empty)
+    meta = json.loads((empty / "meta.json").read_text())
+    (empty / "meta.json").write_text(json.dumps({**meta, "size": 0}))
+    with pytest.raises(DatasetError, match="empty"):
+        TeacherDataset.load(empty)
+    (empty / "meta.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="corrupt"):
+        TeacherDataset.load(empty)
+
+
+def test_nan_in_dataset_is_found(dataset, tmp_path):
+    copy = TeacherDataset.load(dataset.path)
+    copy.buffer.storage._storage["latent"][5, 3] = float("nan")
+    copy.save(tmp_path / "nan")
+    with pytest.raises(DatasetError, match=r"NaN/inf in 'latent' at row 5"):
+        TeacherDataset.load(tmp_path / "nan")

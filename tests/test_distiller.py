@@ -1,0 +1,77 @@
+"""Distiller: it learns, resumes exactly, and explains bad input."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_protopool import (
+    CheckpointError,
+    DistillConfig,
+    Distiller,
+    NonFiniteLossError,
+    ProjectionSchedule,
+    SharedPWNet,
+    TeacherDataset,
+    dataset_fidelity,
+)
+
+
+def _config(epochs=8, **kw):
+    return DistillConfig(epochs=epochs, freeze_last=2, batch_size=64, projection=ProjectionSchedule(start=3), **kw)
+
+
+def test_short_distillation_learns(dataset, teacher, tmp_path):
+    student = SharedPWNet(teacher, 8, 2)
+    history = Distiller(student, dataset, _config(), out_dir=tmp_path, progress=False).fit()
+    first, last = history[0]["loss_distill"], history[-1]["loss_distill"]
+    assert last < 0.5 * first
+    assert [h["epoch"] for h in history if h["projected"]] == [3, 5]  # 5: the last epoch before the frozen phase
+    # kept model: prototypes are real training states, its assignment is hard, it agrees with the teacher
+    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    assert torch.equal(student.head.prototypes.detach(), latents[student.head.prototype_index])
+    assert not student.training
+    assert dataset_fidelity(student, teacher, dataset)["dataset_accuracy"] > 0.85
+    assert (tmp_path / "student.pt").exists() and (tmp_path / "history.json").exists()
+    assert any((tmp_path / "logs").rglob("*.csv"))
+    reloaded = SharedPWNet.load(tmp_path / "student.pt", teacher)
+    obs = dataset.storage[:16].select("observation").to_tensordict()
+    assert torch.equal(reloaded(obs.clone())["logits"], student(obs.clone())["logits"])
+
+
+def test_resume_matches_uninterrupted_run(dataset, teacher, tmp_path):
+    whole = SharedPWNet(teacher, 6, 2)
+    Distiller(whole, dataset, _config(6), out_dir=tmp_path / "a", logger=None, progress=False).fit()
+    part = SharedPWNet(teacher, 6, 2)
+    Distiller(part, dataset, _config(6), out_dir=tmp_path / "b", logger=None, progress=False).fit(until_epoch=4)
+    resumed = SharedPWNet(teacher, 6, 2)  # a new process would start from fresh objects
+    history = Distiller(resumed, dataset, _config(6), out_dir=tmp_path / "b", logger=None, progress=False).fit()
+    assert len(history) == 6
+    for (name, a), b in zip(whole.head.state_dict().items(), resumed.head.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_bad_checkpoint_and_mismatches(dataset, teacher, continuous_teacher, tmp_path):
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    distiller = Distiller(SharedPWNet(teacher, 4, 2), dataset, _config(2), out_dir=tmp_path, logger=None)
+    with pytest.raises(CheckpointError, match="corrupt"):
+        distiller.fit()
+    with pytest.raises(ValueError, match="latents have size 64"):
+        Distiller(SharedPWNet(continuous_teacher, 4, 2).__class__(_shrunk(continuous_teacher), 4, 2), dataset)
+    with pytest.raises(CheckpointError, match="not found"):
+        SharedPWNet.load(tmp_path / "missing.pt", teacher)
+
+
+def _shrunk(teacher):
+    """A continuous teacher with a different latent size (the encoder is not re-run)."""
+    from dataclasses import replace
+
+    return replace(teacher, latent_dim=teacher.latent_dim + 1)
+
+
+def test_nan_latents_stop_training_clearly(dataset, teacher, tmp_path):
+    bad = TeacherDataset.load(dataset.path)
+    bad.buffer.storage._storage["latent"][:] = float("nan")
+    distiller = Distiller(SharedPWNet(teacher, 4, 2), bad, _config(2, init="random"), logger=None, progress=False)
+    with pytest.raises(NonFiniteLossError, match="non-finite"):
+        distiller.fit()

@@ -1,0 +1,47 @@
+"""evaluate / run_episodes on batched real envs."""
+
+from __future__ import annotations
+
+import pytest
+
+from torchrl_protopool import SharedPWNet, SpecMismatchError, evaluate, make_env, mean_se, run_episodes
+
+
+def test_mean_se():
+    assert mean_se([1.0, 3.0]) == (2.0, 1.0)
+    assert mean_se([5.0]) == (5.0, None)
+
+
+def test_evaluate_teacher_and_student(teacher, dataset):
+    student = SharedPWNet(teacher, 8, 2)
+    results = evaluate(
+        lambda: make_env("LunarLander-v3"),
+        {"teacher": teacher.actor, "student": student},
+        episodes=3,
+        seed=5,
+        teacher=teacher,
+        dataset=dataset,
+        num_envs=2,
+        progress=False,
+    )
+    t, s = results["teacher"], results["student"]
+    assert t["episodes"] == s["episodes"] == 3 and len(t["returns"]) == 3
+    assert "fidelity" not in t
+    assert 0.0 <= s["fidelity"]["accuracy"] <= 1.0 and s["fidelity"]["states"] == s["steps"]
+    assert s["fidelity"]["dataset_states"] == len(dataset)
+    assert s["return_ratio"] == pytest.approx(s["return_mean"] / t["return_mean"])
+    # same seed, same episodes: a deterministic teacher scores the same again
+    again = run_episodes(lambda: make_env("LunarLander-v3"), teacher.actor, 3, seed=5, num_envs=2)
+    assert again["returns"] == t["returns"]
+
+
+def test_evaluating_on_the_wrong_env_is_explained(teacher):
+    student = SharedPWNet(teacher, 4, 2)
+    with pytest.raises(SpecMismatchError):
+        run_episodes(lambda: make_env("LunarLanderContinuous-v3"), student, 1)
+
+
+def test_bundled_teacher_is_good(teacher):
+    """The shipped demo teacher: mean return ≥ 200 over 20 episodes (deterministic actions)."""
+    res = run_episodes(lambda: make_env("LunarLander-v3"), teacher.actor, 20, seed=10_000)
+    assert res["return_mean"] >= 200, res["returns"]

@@ -1,0 +1,62 @@
+"""k-means initialisation and prototype projection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from sklearn.cluster import KMeans
+
+from torchrl_protopool import SharedPWNet, init_prototypes, project_prototypes
+from torchrl_protopool.training import action_groups, kmeans_centroids, nearest_states
+
+
+def test_kmeans_clusters_each_actions_own_states(dataset):
+    centroids = kmeans_centroids(dataset, num_slots=2, seed=0)
+    labels = dataset.labels()
+    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    assert centroids.shape == (4, 2, 64)
+    for action in range(4):
+        own = latents[labels == action].numpy().astype(np.float64)
+        expected = KMeans(n_clusters=2, n_init=10, random_state=0).fit(own).cluster_centers_
+        torch.testing.assert_close(centroids[action], torch.as_tensor(expected, dtype=torch.float32))
+
+
+def test_init_interleaves_and_fills(dataset, teacher):
+    student = SharedPWNet(teacher, num_prototypes=10, num_slots=2)
+    init_prototypes(student.head, dataset, "kmeans", seed=0)
+    centroids = kmeans_centroids(dataset, 2, seed=0)
+    protos = student.head.prototypes.detach()
+    # first slot of every action, then second slot of every action
+    torch.testing.assert_close(protos[:4], centroids[:, 0])
+    torch.testing.assert_close(protos[4:8], centroids[:, 1])
+    # M > K·N: the rest are real training latents
+    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    for p in protos[8:]:
+        assert (latents == p).all(-1).any()
+
+
+def test_continuous_groups_use_mean_magnitude():
+    actions = torch.tensor([[0.1, -0.9], [0.9, 0.0], [-0.8, 0.1], [0.0, 0.2]])
+    groups = action_groups(actions, discrete=False, num_actions=2)
+    # mean |a| = (0.45, 0.3): dimension 0 → rows 1, 2; dimension 1 → row 0
+    assert groups[0].tolist() == [1, 2] and groups[1].tolist() == [0]
+
+
+def test_too_few_states_for_slots(continuous_dataset, continuous_teacher):
+    student = SharedPWNet(continuous_teacher, 4, num_slots=len(continuous_dataset))
+    with pytest.raises(ValueError, match="fewer than num_slots"):
+        init_prototypes(student.head, continuous_dataset, "kmeans")
+
+
+def test_projection_moves_prototypes_onto_nearest_rows(dataset, teacher):
+    torch.manual_seed(0)
+    student = SharedPWNet(teacher, 8, 2)
+    head = student.head
+    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    brute = head.sq_distance(latents).detach().argmin(0)  # nearest row to each prototype, in φ space
+    idx_small, _ = nearest_states(head, dataset, chunk_size=37)
+    index = project_prototypes(head, dataset, chunk_size=100_000)
+    assert torch.equal(index, idx_small) and torch.equal(index, brute)  # chunking does not change it
+    assert torch.equal(head.prototypes.detach(), latents[index])  # prototypes are real rows
+    assert torch.equal(head.prototype_index, index)

@@ -1,0 +1,104 @@
+"""PrototypeDistillationLoss: terms, semantics and keys."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_protopool import PrototypeDistillationLoss, SharedPWNet, slot_orthogonality
+
+
+def test_orthogonality_hand_computed():
+    # one action, three prototypes, two slots (columns)
+    same = torch.tensor([[[1.0, 1.0], [0.0, 0.0], [0.0, 0.0]]])
+    disjoint = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
+    half = torch.tensor([[[0.5, 1.0], [0.5, 0.0], [0.0, 0.0]]])  # cos = 0.5 / (sqrt(0.5) * 1)
+    assert slot_orthogonality(same).item() == pytest.approx(1.0)
+    assert slot_orthogonality(disjoint).item() == pytest.approx(0.0)
+    assert slot_orthogonality(half).item() == pytest.approx(1 / math.sqrt(2))
+    # mean over actions: (1 + 0) / 2; taken over the prototype axis, not the slot axis
+    assert slot_orthogonality(torch.cat([same, disjoint])).item() == pytest.approx(0.5)
+    assert slot_orthogonality(torch.ones(2, 4, 1)).item() == 0.0
+
+
+def _batch(teacher, n=16):
+    torch.manual_seed(0)
+    labels = torch.randint(0, 4, (n,))
+    return TensorDict(
+        {
+            "latent": torch.randn(n, teacher.latent_dim),
+            ("teacher", "action"): torch.nn.functional.one_hot(labels, 4),
+            ("teacher", "logits"): torch.randn(n, 4),
+        },
+        [n],
+    )
+
+
+def test_terms_and_gradients(teacher):
+    student = SharedPWNet(teacher, 8, 2).train()
+    loss_fn = PrototypeDistillationLoss(student)
+    losses = loss_fn(_batch(teacher))
+    assert set(losses.keys()) == set(loss_fn.out_keys) == {"loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1"}
+    sum(losses.values()).backward()
+    head = student.head
+    assert head.prototypes.grad is not None and head.assignment_logits.grad is not None
+    assert head.weight.grad is not None
+    assert losses["loss_separation"] <= 0  # enters with a minus sign
+    assert losses["loss_l1"] == 0  # W starts at zero off its own slots
+
+
+def test_cluster_uses_distances_of_own_prototypes(teacher):
+    student = SharedPWNet(teacher, 4, 1).eval()
+    head = student.head
+    batch = _batch(teacher, 4)
+    with torch.no_grad():
+        head.prototypes.copy_(batch["latent"])  # state i sits exactly on prototype i
+        head.assignment_logits.copy_(torch.eye(4).unsqueeze(-1) * 10)  # action i holds prototype i
+    batch["teacher", "action"] = torch.eye(4, dtype=torch.long)
+    loss_fn = PrototypeDistillationLoss(student, cluster_coeff=1.0, separation_coeff=1.0)
+    losses = loss_fn(batch)
+    assert losses["loss_cluster"].item() == pytest.approx(0.0, abs=1e-4)
+    assert -losses["loss_separation"].item() > 0.1  # the other prototypes are away
+    # mislabelled states are far from their own prototypes: cluster grows
+    batch["teacher", "action"] = batch["teacher", "action"].roll(1, 0)
+    assert loss_fn(batch)["loss_cluster"].item() > 0.1
+
+
+def test_l1_only_off_action(teacher):
+    student = SharedPWNet(teacher, 4, 2)
+    with torch.no_grad():
+        student.head.weight.add_(student.head.own_slots)  # own slots: no L1
+    loss_fn = PrototypeDistillationLoss(student, l1_coeff=1.0)
+    assert loss_fn(_batch(teacher))["loss_l1"].item() == 0.0
+    with torch.no_grad():
+        student.head.weight[0, -1] = -2.0
+    assert loss_fn(_batch(teacher))["loss_l1"].item() == pytest.approx(2.0)
+
+
+def test_kl_and_mse_and_set_keys(teacher, continuous_teacher):
+    student = SharedPWNet(teacher, 4, 2).eval()
+    batch = _batch(teacher)
+    kl = PrototypeDistillationLoss(student, distill="kl")
+    assert kl(batch)["loss_distill"] >= 0
+    assert kl.in_keys.count(("teacher", "logits")) == 1
+    with pytest.raises(ValueError, match="does not apply"):
+        PrototypeDistillationLoss(student, distill="mse")
+
+    ce = PrototypeDistillationLoss(student)
+    ce.set_keys(teacher_action="expert")
+    batch["expert"] = batch["teacher", "action"].roll(1, 0)
+    moved = ce(batch)["loss_distill"]
+    ce.set_keys(teacher_action=("teacher", "action"))
+    assert moved != ce(batch)["loss_distill"]
+    assert "expert" not in ce.in_keys
+
+    cont = SharedPWNet(continuous_teacher, 4, 2).eval()
+    c_loss = PrototypeDistillationLoss(cont)
+    z = torch.randn(6, continuous_teacher.latent_dim)
+    target = torch.rand(6, 2) * 2 - 1
+    td = TensorDict({"latent": z, ("teacher", "action"): target}, [6])
+    out = cont.prototype_module(td.clone())["protopool", "output"]
+    assert c_loss(td)["loss_distill"].item() == pytest.approx(((out - target) ** 2).mean().item(), rel=1e-5)

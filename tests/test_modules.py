@@ -1,0 +1,90 @@
+"""SharedPWNet: shapes, keys, specs, and use as a TorchRL policy."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+
+from torchrl_protopool import PrototypeHead, SharedPWNet, SpecMismatchError, make_env, wrap_teacher
+from torchrl_protopool.modules.prototype_head import log_similarity
+from torchrl_protopool.teachers import load_demo_teacher
+
+
+@pytest.mark.parametrize("categorical", [False, True])
+def test_discrete_student_keys_and_action_encoding(categorical):
+    env = make_env("LunarLander-v3", categorical_action_encoding=categorical)
+    teacher = wrap_teacher(load_demo_teacher(env), env=env)
+    student = SharedPWNet(teacher, num_prototypes=6, num_slots=3)
+    td = student(env.reset())
+    assert td["logits"].shape == (4,)
+    assert td["protopool", "similarity"].shape == (6,)
+    assert td["protopool", "distance"].shape == (6,)
+    assert td["protopool", "slot_similarity"].shape == (4, 3)
+    assert td["protopool", "assignment"].shape == (4, 6, 3)
+    assert env.action_spec.is_in(td["action"])
+    assert td["action"].shape == (() if categorical else (4,))
+    assert int(td["action"].argmax() if not categorical else td["action"]) == int(td["logits"].argmax())
+
+
+def test_continuous_student_actions_in_spec(continuous_teacher):
+    student = SharedPWNet(continuous_teacher, 4, 2, activations=["tanh", "identity"])
+    with torch.no_grad():
+        student.head.weight.mul_(100.0)  # push the identity output far outside [-1, 1]
+    env = make_env("LunarLanderContinuous-v3")
+    rollout = env.rollout(20, student)
+    assert env.action_spec.is_in(rollout["action"])
+    assert rollout["protopool", "output"].shape == (len(rollout), 2)
+
+
+def test_head_formula_and_modes():
+    torch.manual_seed(0)
+    head = PrototypeHead(latent_dim=5, num_actions=3, num_prototypes=4, num_slots=2)
+    z = torch.randn(7, 5)
+    out, sim, sq, slot_sim, assign = head.eval()(z)
+    phi_z, phi_p = head.projection(z), head.projection(head.prototypes)
+    expected_sq = ((phi_z[:, None] - phi_p[None]) ** 2).sum(-1)
+    torch.testing.assert_close(sq, expected_sq, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(sim, torch.log((expected_sq + 1) / (expected_sq + 1e-5)), rtol=1e-4, atol=1e-4)
+    # eval: each slot holds exactly its argmax prototype
+    hard = assign[0]
+    assert set(hard.unique().tolist()) <= {0.0, 1.0}
+    torch.testing.assert_close(hard.argmax(1), head.assigned_prototypes())
+    # W: 1 on an action's own slots, 0 elsewhere; the output is W · slot similarities
+    assert torch.equal(head.weight, torch.block_diag(*[torch.ones(1, 2)] * 3))
+    torch.testing.assert_close(out, slot_sim.sum(-1))
+    # training: a Gumbel-softmax sample, a distribution over prototypes per slot
+    head.train().set_gumbel(scale=1.0, tau=1.0)
+    soft = head(z)[4][0]
+    torch.testing.assert_close(soft.sum(1), torch.ones(3, 2))
+    assert ((soft > 0) & (soft < 1)).any()
+    assert log_similarity(torch.tensor(0.0)) > log_similarity(torch.tensor(10.0)) > 0
+
+
+def test_bad_construction_is_explained(teacher):
+    with pytest.raises(ValueError, match="at least one prototype"):
+        SharedPWNet(teacher, num_prototypes=0)
+    with pytest.raises(ValueError, match="activations"):
+        SharedPWNet(teacher, 4, 2, activations=["tanh", "bogus", "relu", "relu"])
+    student = SharedPWNet(teacher, 4, 2)
+    with pytest.raises(ValueError, match="latent of size 7"):
+        student.prototype_module(TensorDict({"latent": torch.randn(3, 7)}, [3]))
+
+
+def test_student_is_a_collector_policy(teacher):
+    student = SharedPWNet(teacher, 8, 2).eval()
+    collector = Collector(make_env("LunarLander-v3"), student, frames_per_batch=64, total_frames=128)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2
+    batch = batches[0]
+    assert batch["protopool", "similarity"].shape == (64, 8)
+    assert make_env("LunarLander-v3").action_spec.is_in(batch["action"])
+
+
+def test_spec_mismatch(teacher):
+    student = SharedPWNet(teacher, 4, 2)
+    with pytest.raises(SpecMismatchError, match="action spec"):
+        student.check_env(make_env("LunarLanderContinuous-v3"))
+    student.check_env(make_env("LunarLander-v3"))

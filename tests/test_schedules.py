@@ -1,0 +1,28 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from torchrl_protopool import GumbelSchedule, ProjectionSchedule
+
+
+def test_gumbel_schedule_matches_reference():
+    s = GumbelSchedule()
+    assert s(0) == (1.0, 1.0)  # epoch 0: plain softmax of the logits
+    assert s(15)[0] == pytest.approx(1000 * math.sqrt(0.5))
+    assert s(30)[0] == 1000.0 and s(99)[0] == 1000.0
+    taus = [s(e)[1] for e in (0, 7, 8, 16, 40, 48, 56, 99)]
+    assert taus[:3] == [1.0, 1.0, 0.8]
+    assert taus[3] == pytest.approx(0.64)
+    # × 0.8 every 8 epochs while above 0.3: 0.32768 > 0.3 gives one more step, then it stops
+    assert taus[4] == pytest.approx(0.8**5) and taus[5] == pytest.approx(0.8**6)
+    assert taus[6] == taus[7] == taus[5]
+
+
+def test_projection_schedule():
+    assert ProjectionSchedule().epochs(100, 20) == [*range(10, 79, 2), 79]
+    assert ProjectionSchedule(final_only=True).epochs(10, 0) == [9]
+    assert ProjectionSchedule(final_only=True).epochs(10, 3) == [6]
+    assert ProjectionSchedule(start=2, every=3).epochs(10, 2) == [2, 5, 7]
+    assert ProjectionSchedule(start=2, every=3, stop=4).epochs(10, 2) == [2, 7]

@@ -1,0 +1,71 @@
+"""wrap_teacher on the actor types TorchRL users have."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded, OneHot
+from torchrl.modules import MLP, Actor, QValueActor
+
+from torchrl_protopool import TeacherSplitError, wrap_teacher
+
+
+def _obs(n=5, d=8):
+    return TensorDict({"observation": torch.randn(n, d)}, [n])
+
+
+def test_probabilistic_actor_splits_before_head(teacher):
+    seq = teacher.actor.module[0].module  # the actor's nn.Sequential
+    td = teacher.encoder(_obs())
+    expected = seq[:4](td["observation"])
+    assert teacher.latent_dim == 64 and teacher.num_actions == 4 and teacher.discrete
+    torch.testing.assert_close(td["latent"], expected)
+    assert teacher.logits_key == "logits"
+    assert all(not p.requires_grad for p in teacher.encoder.parameters())
+
+
+def test_actor_sequential_keeps_trailing_activation_with_head():
+    # TD3-like: Linear → ReLU → Linear → ReLU → Linear → Tanh; the latent is the 300-d ReLU output
+    net = nn.Sequential(nn.Linear(8, 40), nn.ReLU(), nn.Linear(40, 30), nn.ReLU(), nn.Linear(30, 2), nn.Tanh())
+    spec = Bounded(-1.0, 1.0, (2,))
+    teacher = wrap_teacher(Actor(net, spec=spec))
+    assert teacher.latent_dim == 30 and not teacher.discrete and teacher.num_actions == 2
+    obs = _obs()
+    torch.testing.assert_close(teacher.encoder(obs)["latent"], net[:4](obs["observation"]))
+
+
+def test_qvalue_actor_and_sequence_split():
+    spec = OneHot(3)
+    qnet = MLP(in_features=8, out_features=3, num_cells=[16, 12])
+    teacher = wrap_teacher(QValueActor(qnet, in_keys=["observation"], spec=spec))
+    assert teacher.latent_dim == 12 and teacher.logits_key == "action_value"
+
+    body = TensorDictModule(nn.Sequential(nn.Linear(8, 10), nn.ReLU()), ["observation"], ["hidden"])
+    head = TensorDictModule(nn.Linear(10, 3), ["hidden"], ["action"])
+    seq_teacher = wrap_teacher(TensorDictSequential(body, head), action_spec=spec)
+    out = seq_teacher.encoder(_obs())
+    assert seq_teacher.latent_dim == 10
+    torch.testing.assert_close(out["latent"], out["hidden"])
+
+
+def test_explicit_and_identity_encoders():
+    net = nn.Linear(8, 3)
+    actor = Actor(net, spec=Bounded(-1.0, 1.0, (3,)))
+    with pytest.raises(TeacherSplitError, match="encoder='identity'"):
+        wrap_teacher(actor)
+    ident = wrap_teacher(actor, encoder="identity", latent_dim=8)
+    obs = _obs()
+    torch.testing.assert_close(ident.encoder(obs)["latent"], obs["observation"])
+    given = wrap_teacher(actor, encoder=nn.Sequential(nn.Linear(8, 6), nn.ReLU()), latent_dim=6)
+    assert given.encoder(obs)["latent"].shape == (5, 6)
+    with pytest.raises(TeacherSplitError, match="latent_key"):
+        wrap_teacher(actor, encoder=TensorDictModule(nn.Identity(), ["observation"], ["z"]), latent_dim=8)
+
+
+def test_missing_spec_is_explained():
+    body = TensorDictModule(nn.Sequential(nn.Linear(8, 10), nn.ReLU(), nn.Linear(10, 2)), ["observation"], ["action"])
+    with pytest.raises(ValueError, match="action_spec"):
+        wrap_teacher(body)
