@@ -66,7 +66,7 @@ def test_frames_are_stored_small(tmp_path):
 
 
 def test_bad_folders_are_explained(dataset, tmp_path):
-    with pytest.raises(DatasetError, match="no meta.json"):
+    with pytest.raises(DatasetError, match=r"no meta\.json"):
         TeacherDataset.load(tmp_path)
     broken = tmp_path / "broken"
     shutil.copytree(dataset.path, broken)

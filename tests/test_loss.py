@@ -41,7 +41,11 @@ def test_terms_and_gradients(teacher):
     student = SharedPWNet(teacher, 8, 2).train()
     loss_fn = PrototypeDistillationLoss(student)
     losses = loss_fn(_batch(teacher))
-    assert set(losses.keys()) == set(loss_fn.out_keys) == {"loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1"}
+    assert (
+        set(losses.keys())
+        == set(loss_fn.out_keys)
+        == {"loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1"}
+    )
     sum(losses.values()).backward()
     head = student.head
     assert head.prototypes.grad is not None and head.assignment_logits.grad is not None

@@ -123,16 +123,32 @@ class Distiller:
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.logger = _make_logger(logger, self.out_dir)
         self.progress = progress
-        head = student.head
-        self.optimizer = torch.optim.Adam(head.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=self.config.lr_gamma)
         cfg = self.config
         self.projection_epochs = set(cfg.projection.epochs(cfg.epochs, cfg.freeze_last))
         last_projection = max(self.projection_epochs, default=-1)
         self.best_from = max(last_projection + 1, cfg.epochs - cfg.freeze_last)
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        cfg = self.config
+        self.optimizer = torch.optim.Adam(self.student.head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=cfg.lr_gamma)
         self.history: list[dict] = []
         self.best: tuple[float, dict] | None = None
         self.epoch = 0
+        self._started = False
+
+    def _start(self, resume: bool) -> None:
+        """Restore the checkpoint, or initialise the student from the seed."""
+        ckpt = self.checkpoint_path
+        if resume and ckpt is not None and ckpt.exists():
+            self._restore(ckpt)
+        else:
+            self._reset_state()
+            torch.manual_seed(self.config.seed)
+            self.student.head.reset_parameters()
+            init_prototypes(self.student.head, self.dataset, self.config.init, self.config.seed)
+        self._started = True
 
     @property
     def checkpoint_path(self) -> Path | None:
@@ -198,7 +214,8 @@ class Distiller:
         """Train, resuming from ``out_dir/checkpoint.pt`` if it exists and ``resume``.
 
         Args:
-            resume: continue from the checkpoint (default); ``False`` starts afresh.
+            resume: continue from the checkpoint (default) or, on a second call, from where
+                this object stopped; ``False`` starts afresh.
             until_epoch: stop after this many epochs in total (as an interruption would);
                 call ``fit`` again to continue.
 
@@ -208,12 +225,8 @@ class Distiller:
         """
         cfg = self.config
         ckpt = self.checkpoint_path
-        if resume and ckpt is not None and ckpt.exists():
-            self._restore(ckpt)
-        else:
-            torch.manual_seed(cfg.seed)
-            self.student.head.reset_parameters()
-            init_prototypes(self.student.head, self.dataset, cfg.init, cfg.seed)
+        if not (self._started and resume):  # a second fit() on this object just continues
+            self._start(resume)
         end = cfg.epochs if until_epoch is None else min(until_epoch, cfg.epochs)
         bar = tqdm(total=cfg.epochs, initial=self.epoch, desc="distill", unit="ep", disable=not self.progress)
         self.student.train()

@@ -1,0 +1,151 @@
+"""Speed of the core pieces, as ratios measured in one process on one machine.
+
+1. Distillation seconds per epoch on the demo's dataset (Shared-PW-Net M=8, K=2).
+2. Forward time of the student vs the teacher, batches of 1 and 256 (ratio student/teacher).
+3. Dataset collection frames/s (TorchRL Collector + labelling + memmap buffer) vs a plain
+   gymnasium loop running the same teacher network (ratio).
+
+    python benchmarks/core_speed.py --data runs/demo/data --out benchmarks/results/core
+
+Writes ``OUT/core_speed.json`` and ``OUT/core_speed.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import matplotlib
+import torch
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from torchrl_protopool import (
+    DistillConfig,
+    Distiller,
+    SharedPWNet,
+    TeacherDataset,
+    collect_teacher_dataset,
+    make_env,
+    mean_se,
+    wrap_teacher,
+)
+from torchrl_protopool.teachers import load_demo_teacher
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+
+def time_call(fn, repeats: int) -> float:
+    """Median seconds of ``fn()`` over ``repeats`` calls (after a warm-up call)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return sorted(times)[len(times) // 2]
+
+
+def forward_ratio(student, teacher, dataset, batch: int, repeats: int) -> dict:
+    obs = dataset.storage[:batch].select("observation").to_tensordict()
+    if batch == 1:
+        obs = obs[0]
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        t_student = time_call(lambda: student(obs.clone()), repeats)
+        t_teacher = time_call(lambda: teacher.actor(obs.clone()), repeats)
+    return {"batch": batch, "student_s": t_student, "teacher_s": t_teacher, "ratio": t_student / t_teacher}
+
+
+def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
+    """Frames/s of a bare gymnasium loop: obs → teacher logits → argmax → step."""
+    env = gym.make("LunarLander-v3")
+    obs, _ = env.reset(seed=seed)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for _ in range(steps):
+            action = int(net(torch.as_tensor(obs)).argmax())
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                obs, _ = env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", default="runs/demo/data", help="the demo's dataset (collected if missing)")
+    parser.add_argument("--out", default="benchmarks/results/core")
+    parser.add_argument("--epochs", type=int, default=5)
+    parser.add_argument("--collect-episodes", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=300)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    env = make_env("LunarLander-v3")
+    teacher = wrap_teacher(load_demo_teacher(env), env=env)
+    if (Path(args.data) / "meta.json").exists():
+        dataset = TeacherDataset.load(args.data)
+    else:
+        dataset = collect_teacher_dataset(env, teacher, 30, args.data)
+
+    # 1. distillation epochs (each timed separately; no projection, no logging)
+    student = SharedPWNet(teacher, 8, 2)
+    cfg = DistillConfig(epochs=args.epochs, freeze_last=0, batch_size=32)
+    distiller = Distiller(student, dataset, cfg, logger=None, progress=False)
+    epoch_s = []
+    for e in range(1, args.epochs + 1):
+        t0 = time.perf_counter()
+        distiller.fit(until_epoch=e)
+        epoch_s.append(time.perf_counter() - t0)
+    epoch_mean, epoch_se = mean_se(epoch_s)
+
+    # 2. forward passes
+    student.eval()
+    forward = [forward_ratio(student, teacher, dataset, b, args.repeats) for b in (1, 256)]
+
+    # 3. collection vs a plain gymnasium loop, same teacher network
+    t0 = time.perf_counter()
+    collected = collect_teacher_dataset(
+        make_env("LunarLander-v3"), teacher, args.collect_episodes, seed=7, progress=False
+    )
+    collect_fps = len(collected) / (time.perf_counter() - t0)
+    gym_fps = plain_gym_fps(teacher.actor.module[0].module, len(collected), seed=7)
+
+    results = {
+        "dataset_states": len(dataset),
+        "distill_epoch_s": {"mean": epoch_mean, "se": epoch_se, "epochs": args.epochs, "batch_size": 32},
+        "forward": forward,
+        "collection": {
+            "states": len(collected),
+            "collector_fps": collect_fps,
+            "plain_gym_fps": gym_fps,
+            "ratio": collect_fps / gym_fps,
+        },
+        "torch_threads": torch.get_num_threads(),
+    }
+    (out / "core_speed.json").write_text(json.dumps(results, indent=2))
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    labels = [
+        "student/teacher\nforward, batch 1",
+        "student/teacher\nforward, batch 256",
+        "collector/plain gym\nframes/s",
+    ]
+    values = [forward[0]["ratio"], forward[1]["ratio"], results["collection"]["ratio"]]
+    ax.bar(labels, values, color=["tab:blue", "tab:blue", "tab:orange"])
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    for i, v in enumerate(values):
+        ax.text(i, v, f"{v:.2f}", ha="center", va="bottom")
+    ax.set_ylabel("ratio (same process)")
+    ax.set_title(f"distillation: {epoch_mean:.2f} s/epoch on {len(dataset)} states")
+    fig.tight_layout()
+    fig.savefig(out / "core_speed.png", dpi=120)
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
