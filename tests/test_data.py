@@ -65,6 +65,11 @@ def test_frames_are_stored_small(tmp_path):
     assert torch.equal(_shrink_frame(pixels, (2, 3))[0, 0, 0], pixels[0, :2, :2].float().mean((0, 1)).round().byte())
 
 
+def test_existing_dataset_is_not_overwritten_silently(dataset, teacher):
+    with pytest.raises(DatasetError, match="overwrite=True"):
+        collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 1, dataset.path, progress=False)
+
+
 def test_bad_folders_are_explained(dataset, tmp_path):
     with pytest.raises(DatasetError, match=r"no meta\.json"):
         TeacherDataset.load(tmp_path)

@@ -40,7 +40,14 @@ def _collect(args: argparse.Namespace) -> dict:
     exploration = args.exploration if args.exploration in ("deterministic", "sample") else float(args.exploration)
     size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
     data = collect_teacher_dataset(
-        env, teacher, args.episodes, Path(args.out) / "data", exploration=exploration, frame_size=size, seed=args.seed
+        env,
+        teacher,
+        args.episodes,
+        Path(args.out) / "data",
+        exploration=exploration,
+        frame_size=size,
+        seed=args.seed,
+        overwrite=args.overwrite,
     )
     mean, se = mean_se(data.meta["teacher_returns"])
     print(f"{len(data)} states from {data.meta['episodes']} episodes, teacher return {mean:.2f}")
@@ -129,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--episodes", type=int, default=30)
             p.add_argument("--exploration", default="deterministic", help="deterministic, sample, or an epsilon")
             p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
+            p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
         if name in ("distill", "evaluate"):
             p.add_argument("--data", default=None if name == "evaluate" else "runs/collect/data")
             p.add_argument("--eval-episodes", type=int, default=30)

@@ -183,6 +183,7 @@ def collect_teacher_dataset(
     max_frames: int = 1_000_000,
     frames_per_batch: int = 1000,
     seed: int = 0,
+    overwrite: bool = False,
     progress: bool = True,
 ) -> TeacherDataset:
     """Run the teacher with a :class:`~torchrl.collectors.Collector` and store its states.
@@ -203,6 +204,7 @@ def collect_teacher_dataset(
         max_frames: safety bound on collected states.
         frames_per_batch: collector batch size.
         seed: env and exploration seed.
+        overwrite: replace a dataset already at ``path`` (otherwise a :class:`DatasetError`).
         progress: show a tqdm bar over episodes.
 
     Examples:
@@ -227,6 +229,11 @@ def collect_teacher_dataset(
         policy, exploration_type = TensorDictSequential(teacher.actor, greedy), ExplorationType.RANDOM
     elif exploration != "deterministic":
         raise ValueError(f"exploration must be 'deterministic', 'sample' or a float epsilon, got {exploration!r}.")
+    if path is not None and (Path(path) / "meta.json").exists() and not overwrite:
+        raise DatasetError(f"{path} already holds a teacher dataset: load it, or pass overwrite=True.")
+    scratch = Path(path) / ".scratch" if path is not None else None
+    if scratch is not None:
+        shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
     torch.manual_seed(seed)
     env.set_seed(seed)
     collector = Collector(
@@ -237,7 +244,6 @@ def collect_teacher_dataset(
         exploration_type=exploration_type,
         auto_register_policy_transforms=False,
     )
-    scratch = Path(path) / ".scratch" if path is not None else None
     buffer = _new_buffer(max_frames, scratch, 32)
     keys = [*teacher.in_keys, teacher.latent_key, LABEL_KEY, "action", "episode", "step", ("next", "reward")]
     keys += [LOGITS_KEY] if teacher.logits_key is not None else []
@@ -269,6 +275,7 @@ def collect_teacher_dataset(
         )
     dataset = _compact(buffer, teacher, returns, exploration, seed)
     if path is not None:
+        shutil.rmtree(Path(path) / "buffer", ignore_errors=True)
         dataset.save(path)
         shutil.rmtree(scratch, ignore_errors=True)
     return dataset

@@ -156,6 +156,7 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         actor,
         frames_per_batch=cfg.frames_per_batch,
         total_frames=(n_batches - start_batch) * cfg.frames_per_batch,
+        auto_register_policy_transforms=False,
     )
     recent: list[float] = []
     bar = tqdm(total=n_batches, initial=start_batch, desc="ppo", disable=not progress)
