@@ -1,0 +1,50 @@
+"""Loaders of the third-party teachers in ../shared/teachers (skipped when absent)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_protopool import CheckpointError
+from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "teachers"
+AC = SHARED / "lunarlander_ac" / "LunarLander_TWO.pth"
+TD3 = SHARED / "lunarlandercont_td3" / "TD3_LunarLanderContinuous-v2_0_solved_actor.pth"
+needs_teachers = pytest.mark.skipif(not AC.exists() or not TD3.exists(), reason="../shared/teachers is absent")
+
+
+@needs_teachers
+def test_actor_critic_loader():
+    teacher, env_factory = load_lunarlander_ac(AC)
+    assert teacher.latent_dim == 128 and teacher.num_actions == 4 and teacher.logits_key == "logits"
+    env = env_factory()
+    td = teacher.actor(env.reset())
+    state = torch.load(AC, map_location="cpu", weights_only=True)
+    latent = torch.relu(td["observation"] @ state["affine.weight"].T + state["affine.bias"])
+    torch.testing.assert_close(teacher.encoder(td.clone())["latent"], latent)
+    torch.testing.assert_close(td["logits"], latent @ state["action_layer.weight"].T + state["action_layer.bias"])
+
+
+@needs_teachers
+def test_td3_loader():
+    teacher, env_factory = load_lunarlander_td3(TD3)
+    assert teacher.latent_dim == 300 and not teacher.discrete and teacher.num_actions == 2
+    env = env_factory()
+    assert env.action_spec.is_in(teacher.actor(env.reset())["action"])
+
+
+@needs_teachers
+def test_wrong_weights_are_named(tmp_path):
+    with pytest.raises(CheckpointError, match=r"missing \['l1.bias'"):
+        load_lunarlander_td3(AC)
+    state = torch.load(AC, map_location="cpu", weights_only=True)
+    state["affine.weight"] = state["affine.weight"][:64]
+    torch.save(state, tmp_path / "bad.pth")
+    with pytest.raises(CheckpointError, match=r"affine.weight: file \(64, 8\) vs model \(128, 8\)"):
+        load_lunarlander_ac(tmp_path / "bad.pth")
+    (tmp_path / "junk.pth").write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="not a readable"):
+        load_lunarlander_ac(tmp_path / "junk.pth")

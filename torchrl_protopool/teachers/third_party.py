@@ -1,0 +1,110 @@
+"""Loaders for pre-trained teachers nobody here wrote.
+
+Each architecture is re-declared here with the layer names of its state dict; the weights
+are read from a path the user passes (e.g. ``../shared/teachers/...``), never shipped.
+Each loader returns a :class:`~torchrl_protopool.Teacher` (actor, frozen encoder to the
+latent the paper wraps, action spec) and the env factory the teacher was trained for.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs import EnvBase
+from torchrl.modules import ProbabilisticActor
+from torchrl.modules.distributions import OneHotCategorical
+
+from torchrl_protopool.checkpoint import CheckpointError
+from torchrl_protopool.envs import make_lunarlander
+from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
+
+__all__ = ["TEACHER_LOADERS", "load_lunarlander_ac", "load_lunarlander_td3", "load_state_dict_checked"]
+
+
+def load_state_dict_checked(module: nn.Module, path: str | Path, what: str) -> None:
+    """Load a plain state dict into ``module``, naming every missing, unexpected or
+    mis-shaped entry instead of PyTorch's first error."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{what} weights not found at {path}: pass the path of the state-dict file.")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # corrupt file: several unrelated exception types
+        raise CheckpointError(f"{what} weights at {path} are not a readable torch file ({err}).") from err
+    if not isinstance(state, Mapping):
+        raise CheckpointError(f"{what} weights at {path} hold a {type(state).__name__}, expected a state dict.")
+    expected = module.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    shapes = [
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state and tuple(state[k].shape) != tuple(v.shape)
+    ]
+    if missing or unexpected or shapes:
+        raise CheckpointError(
+            f"{path} does not match the {what} architecture: missing {missing}, unexpected {unexpected}, "
+            f"wrong shapes {shapes}. Is it the right file for this teacher?"
+        )
+    module.load_state_dict(state)
+
+
+class _ActorCritic(nn.Module):
+    """nikhilbarhate99/Actor-Critic-PyTorch: affine 8→128, action_layer 128→4, value_layer 128→1."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.affine = nn.Linear(8, 128)
+        self.action_layer = nn.Linear(128, 4)
+        self.value_layer = nn.Linear(128, 1)
+
+
+class _TD3Actor(nn.Module):
+    """nikhilbarhate99/TD3-PyTorch-BipedalWalker-v2 actor: l1 8→400, l2 400→300, l3 300→2."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.l1 = nn.Linear(8, 400)
+        self.l2 = nn.Linear(400, 300)
+        self.l3 = nn.Linear(300, 2)
+
+
+def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[[], EnvBase]]:
+    """Discrete LunarLander-v3 actor-critic: ``softmax(action_layer(relu(affine(obs))))``,
+    sampled from a categorical; the latent is ``relu(affine(obs))`` (128-d)."""
+    net = _ActorCritic()
+    load_state_dict_checked(net, path, "lunarlander-ac")
+    encoder = TensorDictModule(nn.Sequential(net.affine, nn.ReLU()), ["observation"], ["latent"])
+    head = TensorDictModule(net.action_layer, ["latent"], ["logits"])
+    env = make_lunarlander()
+    actor = ProbabilisticActor(
+        TensorDictSequential(encoder, head),
+        in_keys=["logits"],
+        spec=env.action_spec,
+        distribution_class=OneHotCategorical,
+        return_log_prob=True,
+    )
+    return wrap_teacher(actor, encoder, env=env), make_lunarlander
+
+
+def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[[], EnvBase]]:
+    """Continuous LunarLander-v3 TD3 actor: ``tanh(l3(relu(l2(relu(l1(obs))))))``; the
+    latent is ``relu(l2(relu(l1(obs))))`` (300-d)."""
+    net = _TD3Actor()
+    load_state_dict_checked(net, path, "lunarlander-td3")
+    encoder = TensorDictModule(nn.Sequential(net.l1, nn.ReLU(), net.l2, nn.ReLU()), ["observation"], ["latent"])
+    head = TensorDictModule(nn.Sequential(net.l3, nn.Tanh()), ["latent"], ["action"])
+    env_factory = lambda: make_lunarlander(continuous=True)  # noqa: E731
+    env = env_factory()
+    actor = TensorDictSequential(encoder, head)
+    return wrap_teacher(actor, encoder, env=env), env_factory
+
+
+TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[[], EnvBase]]]] = {
+    "lunarlander-ac": load_lunarlander_ac,
+    "lunarlander-td3": load_lunarlander_td3,
+}
