@@ -17,21 +17,23 @@ from torchrl_protopool import (
 )
 
 
-def _config(epochs=8, **kw):
-    return DistillConfig(epochs=epochs, freeze_last=2, batch_size=64, projection=ProjectionSchedule(start=3), **kw)
+def _config(epochs=8, batch_size=64, **kw):
+    projection = ProjectionSchedule(start=3)
+    return DistillConfig(epochs=epochs, freeze_last=2, batch_size=batch_size, projection=projection, **kw)
 
 
 def test_short_distillation_learns(dataset, teacher, tmp_path):
     student = SharedPWNet(teacher, 8, 2)
-    history = Distiller(student, dataset, _config(), out_dir=tmp_path, progress=False).fit()
+    history = Distiller(student, dataset, _config(12, batch_size=16), out_dir=tmp_path, progress=False).fit()
     first, last = history[0]["loss_distill"], history[-1]["loss_distill"]
     assert last < 0.5 * first
-    assert [h["epoch"] for h in history if h["projected"]] == [3, 5]  # 5: the last epoch before the frozen phase
+    assert [h["epoch"] for h in history if h["projected"]] == [3, 5, 7, 9]  # 9: the last epoch before the frozen phase
     # kept model: prototypes are real training states, its assignment is hard, it agrees with the teacher
     latents = dataset.storage["latent"].as_subclass(torch.Tensor)
     assert torch.equal(student.head.prototypes.detach(), latents[student.head.prototype_index])
     assert not student.training
-    assert dataset_fidelity(student, teacher, dataset)["dataset_accuracy"] > 0.85
+    accuracy = dataset_fidelity(student, teacher, dataset)["dataset_accuracy"]
+    assert accuracy > 0.85, accuracy
     assert (tmp_path / "student.pt").exists() and (tmp_path / "history.json").exists()
     assert any((tmp_path / "logs").rglob("*.csv"))
     reloaded = SharedPWNet.load(tmp_path / "student.pt", teacher)

@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
 
     p = command("demo", _demo, "bundled teacher → 30 episodes → Shared-PW-Net → evaluation", "runs/demo")
-    p.add_argument("--epochs", type=int, default=None, help="distillation epochs (default 40)")
+    p.add_argument("--epochs", type=int, default=None, help="distillation epochs (default 100)")
     return parser
 
 

@@ -49,7 +49,8 @@ def format_table(results: dict[str, dict]) -> str:
 
 @dataclass
 class DemoConfig:
-    """The demo's settings: bundled teacher, 30 episodes, Shared-PW-Net M=8 K=2 k-means."""
+    """The demo's settings: bundled teacher, 30 episodes, Shared-PW-Net M=8 K=2 k-means,
+    and the paper's training schedule (:class:`DistillConfig` defaults: 100 epochs, batch 32)."""
 
     teacher: str = "demo"
     env: str = DEMO_TEACHER_ENV
@@ -58,7 +59,7 @@ class DemoConfig:
     num_prototypes: int = 8
     num_slots: int = 2
     seed: int = 0
-    distill: DistillConfig = field(default_factory=lambda: DistillConfig(epochs=40, freeze_last=10, batch_size=64))
+    distill: DistillConfig = field(default_factory=DistillConfig)
 
 
 def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool = True) -> dict:
