@@ -181,7 +181,7 @@ def collect_teacher_dataset(
     exploration: str | float = "deterministic",
     frame_size: tuple[int, int] | None = None,
     max_frames: int = 1_000_000,
-    frames_per_batch: int = 1000,
+    frames_per_batch: int = 250,
     seed: int = 0,
     overwrite: bool = False,
     progress: bool = True,
