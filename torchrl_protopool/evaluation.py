@@ -13,7 +13,7 @@ from torchrl.envs import EnvBase, ExplorationType, SerialEnv
 from tqdm.auto import tqdm
 
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, TeacherDataset, action_index
-from torchrl_protopool.modules.shared_pwnet import check_action_spec
+from torchrl_protopool.modules.policy import check_action_spec
 from torchrl_protopool.modules.teacher import Teacher
 
 __all__ = ["dataset_fidelity", "evaluate", "mean_se", "run_episodes"]

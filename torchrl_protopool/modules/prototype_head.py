@@ -12,7 +12,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "PrototypeHead", "default_projection", "log_similarity", "pairwise_sq_distance"]
+__all__ = [
+    "ACTIVATIONS",
+    "PerPrototypeProjection",
+    "PrototypeHead",
+    "default_projection",
+    "log_similarity",
+    "pairwise_sq_distance",
+]
 
 ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "identity": lambda x: x,
@@ -48,23 +55,74 @@ def log_similarity(sq_distance: torch.Tensor) -> torch.Tensor:
     return torch.log((sq_distance + 1.0) / (sq_distance + 1e-5))
 
 
+class PerPrototypeProjection(nn.Module):
+    """PW-Net's projections: one network h_m per prototype, evaluated as one batched op.
+
+    Each h_m is Linear(D, H) → per-row normalisation → ReLU → Linear(H, H), like
+    :func:`default_projection`; states go through every h_m, prototype m through its own.
+    """
+
+    def __init__(self, num_prototypes: int, latent_dim: int, hidden: int = 50) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.w1 = nn.Parameter(torch.empty(num_prototypes, latent_dim, hidden))
+        self.b1 = nn.Parameter(torch.empty(num_prototypes, hidden))
+        self.w2 = nn.Parameter(torch.empty(num_prototypes, hidden, hidden))
+        self.b2 = nn.Parameter(torch.empty(num_prototypes, hidden))
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """As ``nn.Linear`` does, per prototype: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+        for w, b in ((self.w1, self.b1), (self.w2, self.b2)):
+            bound = 1.0 / w.shape[1] ** 0.5
+            nn.init.uniform_(w, -bound, bound)
+            nn.init.uniform_(b, -bound, bound)
+
+    def _mlp(self, h: torch.Tensor, pattern1: str, pattern2: str) -> torch.Tensor:
+        h = torch.einsum(pattern1, h, self.w1) + self.b1
+        h = torch.relu(F.layer_norm(h, (self.hidden,)))
+        return torch.einsum(pattern2, h, self.w2) + self.b2
+
+    def sq_distance(self, latent: torch.Tensor, prototypes: torch.Tensor) -> torch.Tensor:
+        """[B, M] ``‖h_m(z_b) − h_m(p_m)‖²``."""
+        states = self._mlp(latent, "bd,mdh->bmh", "bmh,mhk->bmk")
+        protos = self._mlp(prototypes, "md,mdh->mh", "mh,mhk->mk")
+        return (states - protos).pow(2).sum(-1)
+
+
 class PrototypeHead(nn.Module):
     """Latent → prototype similarities → slot similarities → per-action output.
+
+    The same head serves Shared-PW-Net and the PW-Net baselines; what differs is which
+    parts are learned:
+
+    - Shared-PW-Net: one shared φ, trainable prototypes, assignment learned by
+      Gumbel-softmax, trainable W (all defaults).
+    - PW-Net* / PW-Net**: ``fixed_assignment`` (each prototype owned by one action's slot).
+    - PW-Net: a :class:`PerPrototypeProjection`, ``train_prototypes=False`` and a fixed
+      ``fixed_weight`` W'.
 
     Args:
         latent_dim: size D of the teacher's latent.
         num_actions: N, discrete actions or continuous action dimensions.
-        num_prototypes: M, the size of the shared pool (≥ 1).
+        num_prototypes: M, the size of the prototype pool (≥ 1).
         num_slots: K, slots per action (≥ 1).
         projection: φ, applied to latents and prototypes alike; defaults to
-            :func:`default_projection`.
+            :func:`default_projection`; a :class:`PerPrototypeProjection` gives each
+            prototype its own.
         activations: one name per action dimension among :data:`ACTIVATIONS`, or one name
             for all (``"identity"`` gives logits).
 
+    Keyword Args:
+        fixed_assignment: a [N, M, K] 0/1 tensor; an all-zero column is an empty slot.
+        fixed_weight: a [N, N·K] W' that does not train.
+        train_prototypes: ``False`` keeps the prototypes where they are set.
+
     Forward returns ``(output [B, N], similarity [B, M], sq_distance [B, M],
     slot_similarity [B, N, K], assignment [B, N, M, K])``; the assignment is the same for
-    every state (an expanded view), a Gumbel-softmax sample in training mode and the hard
-    argmax over prototypes in eval mode.
+    every state (an expanded view): with a learned assignment, a Gumbel-softmax sample in
+    training mode and the hard argmax over prototypes in eval mode.
     """
 
     def __init__(
@@ -75,6 +133,10 @@ class PrototypeHead(nn.Module):
         num_slots: int,
         projection: nn.Module | None = None,
         activations: str | Sequence[str] = "identity",
+        *,
+        fixed_assignment: torch.Tensor | None = None,
+        fixed_weight: torch.Tensor | None = None,
+        train_prototypes: bool = True,
     ) -> None:
         super().__init__()
         if num_prototypes < 1 or num_slots < 1 or num_actions < 1:
@@ -91,12 +153,29 @@ class PrototypeHead(nn.Module):
         self.latent_dim, self.num_actions = latent_dim, num_actions
         self.num_prototypes, self.num_slots = num_prototypes, num_slots
         self.activations = names
+        self.train_prototypes = train_prototypes
         self.projection = projection if projection is not None else default_projection(latent_dim)
-        self.prototypes = nn.Parameter(torch.empty(num_prototypes, latent_dim))
-        self.assignment_logits = nn.Parameter(torch.empty(num_actions, num_prototypes, num_slots))
+        self.prototypes = nn.Parameter(torch.empty(num_prototypes, latent_dim), requires_grad=train_prototypes)
         own = torch.block_diag(*[torch.ones(1, num_slots)] * num_actions)
         self.register_buffer("own_slots", own)  # [N, N*K], 1 where a slot belongs to the action
-        self.weight = nn.Parameter(own.clone())
+        if fixed_assignment is None:
+            self.assignment_logits = nn.Parameter(torch.empty(num_actions, num_prototypes, num_slots))
+        else:
+            if tuple(fixed_assignment.shape) != (num_actions, num_prototypes, num_slots):
+                raise ValueError(
+                    f"fixed_assignment must be [N={num_actions}, M={num_prototypes}, K={num_slots}], "
+                    f"got {tuple(fixed_assignment.shape)}."
+                )
+            self.assignment_logits = None
+            self.register_buffer("fixed_assignment", fixed_assignment.float().clone())
+        if fixed_weight is None:
+            self.weight = nn.Parameter(own.clone())
+        else:
+            if tuple(fixed_weight.shape) != tuple(own.shape):
+                raise ValueError(
+                    f"fixed_weight must be [N, N·K] = {tuple(own.shape)}, got {tuple(fixed_weight.shape)}."
+                )
+            self.register_buffer("weight", fixed_weight.float().clone())
         self.register_buffer("gumbel_scale", torch.tensor(1.0))
         self.register_buffer("gumbel_tau", torch.tensor(1.0))
         # dataset index of the state each prototype was last projected onto (-1: never)
@@ -105,15 +184,25 @@ class PrototypeHead(nn.Module):
 
     @torch.no_grad()
     def reset_parameters(self) -> None:
-        """Prototypes ~ N(0, 1), assignment logits xavier-normal (as the reference), W = 1 on
-        each action's own slots and 0 elsewhere, φ re-initialised by its own layers."""
-        nn.init.normal_(self.prototypes)
-        nn.init.xavier_normal_(self.assignment_logits)
-        self.weight.copy_(self.own_slots)
-        self.prototype_index.fill_(-1)
+        """Prototypes ~ N(0, 1), assignment logits xavier-normal (as the reference), a
+        trainable W = 1 on each action's own slots and 0 elsewhere, φ re-initialised by its
+        own layers. Fixed parts (prototypes, W', a fixed assignment) stay as given."""
+        if self.train_prototypes:
+            nn.init.normal_(self.prototypes)
+            self.prototype_index.fill_(-1)
+        if self.assignment_logits is not None:
+            nn.init.xavier_normal_(self.assignment_logits)
+        if isinstance(self.weight, nn.Parameter):
+            self.weight.copy_(self.own_slots)
         for m in self.projection.modules():
-            if m is not self.projection and hasattr(m, "reset_parameters"):
+            if hasattr(m, "reset_parameters"):
                 m.reset_parameters()
+
+    def freeze_representation(self, frozen: bool) -> None:
+        """Freeze (or unfreeze) the prototypes and φ; prototypes built fixed stay fixed."""
+        self.prototypes.requires_grad_(self.train_prototypes and not frozen)
+        for p in self.projection.parameters():
+            p.requires_grad_(not frozen)
 
     def set_gumbel(self, scale: float, tau: float) -> None:
         """Set the Gumbel-softmax logit scale and temperature (see ``GumbelSchedule``)."""
@@ -121,17 +210,25 @@ class PrototypeHead(nn.Module):
         self.gumbel_tau.fill_(tau)
 
     def assignment(self) -> torch.Tensor:
-        """[N, M, K] weights of each prototype in each slot (sums to 1 over M)."""
+        """[N, M, K] weights of each prototype in each slot (sums to 1 over M, or 0 for
+        an empty slot of a fixed assignment)."""
+        if self.assignment_logits is None:
+            return self.fixed_assignment
         if self.training:
             return F.gumbel_softmax(self.assignment_logits * self.gumbel_scale, tau=float(self.gumbel_tau), dim=1)
         return F.one_hot(self.assignment_logits.argmax(1), self.num_prototypes).transpose(1, 2).float()
 
     def assigned_prototypes(self) -> torch.Tensor:
-        """[N, K] index of the prototype each slot holds at evaluation (hard argmax)."""
+        """[N, K] index of the prototype each slot holds at evaluation (-1: empty slot)."""
+        if self.assignment_logits is None:
+            held = self.fixed_assignment.argmax(1)
+            return torch.where(self.fixed_assignment.sum(1) > 0, held, -1)
         return self.assignment_logits.argmax(1)
 
     def sq_distance(self, latent: torch.Tensor) -> torch.Tensor:
         """[B, M] squared L2 distances in φ space between states and prototypes."""
+        if isinstance(self.projection, PerPrototypeProjection):
+            return self.projection.sq_distance(latent, self.prototypes)
         return pairwise_sq_distance(self.projection(latent), self.projection(self.prototypes))
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, ...]:

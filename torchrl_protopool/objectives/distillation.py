@@ -12,7 +12,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY, action_index
-from torchrl_protopool.modules.shared_pwnet import PROTOPOOL_KEY, SharedPWNet
+from torchrl_protopool.modules.policy import PROTOPOOL_KEY, StudentPolicy
+from torchrl_protopool.modules.prototype_head import PrototypeHead
 
 __all__ = ["PrototypeDistillationLoss", "slot_orthogonality"]
 
@@ -55,7 +56,9 @@ class PrototypeDistillationLoss(LossModule):
     batch.
 
     Args:
-        student: a :class:`~torchrl_protopool.SharedPWNet` (or its ``prototype_module``).
+        student: a :class:`~torchrl_protopool.SharedPWNet`, a baseline (``PWNet``,
+            ``PWNetStar``, ``BCMLP``: the latter gets ``loss_distill`` only), or the
+            ``prototype_module`` of one.
 
     Keyword Args:
         distill: ``"ce"`` or ``"kl"`` (discrete), ``"mse"`` (continuous). Defaults to
@@ -92,13 +95,13 @@ class PrototypeDistillationLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ("loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1")
+    out_keys = ("loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1")  # BC-MLP: the first
     student_network: TensorDictModule
     student_network_params: TensorDictParams
 
     def __init__(
         self,
-        student: SharedPWNet | TensorDictModule,
+        student: StudentPolicy | TensorDictModule,
         *,
         distill: str | None = None,
         orthogonality_coeff: float = 1.0,
@@ -107,8 +110,8 @@ class PrototypeDistillationLoss(LossModule):
         l1_coeff: float = 1e-5,
     ) -> None:
         super().__init__()
-        network = student.prototype_module if isinstance(student, SharedPWNet) else student
-        self.discrete = student.discrete if isinstance(student, SharedPWNet) else distill != "mse"
+        network = student.prototype_module if isinstance(student, StudentPolicy) else student
+        self.discrete = student.discrete if isinstance(student, StudentPolicy) else distill != "mse"
         distill = distill or ("ce" if self.discrete else "mse")
         if distill not in (("ce", "kl") if self.discrete else ("mse",)):
             kind = "discrete" if self.discrete else "continuous"
@@ -120,9 +123,12 @@ class PrototypeDistillationLoss(LossModule):
             "separation": separation_coeff,
             "l1": l1_coeff,
         }
+        # heads without prototypes (BC-MLP) get the distillation term only
+        self.has_prototypes = isinstance(network.module, PrototypeHead)
         self.convert_to_functional(network, "student_network")
         self.set_keys(output=network.out_keys[0])
-        self.register_buffer("off_action", 1.0 - network.module.own_slots)
+        if self.has_prototypes:
+            self.register_buffer("off_action", 1.0 - network.module.own_slots)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -154,6 +160,8 @@ class PrototypeDistillationLoss(LossModule):
         with self.student_network_params.to_module(self.student_network):
             td = self.student_network(td)
         output = td.get(self.tensor_keys.output)
+        if not self.has_prototypes:
+            return TensorDict({"loss_distill": self._distill(output, td)}, batch_size=[])
         sq_dist = td.get(self.tensor_keys.distance)
         assignment = td.get(self.tensor_keys.assignment).reshape(-1, *td.get(self.tensor_keys.assignment).shape[-3:])[0]
         # prototypes present in any slot of each action: [N, M], soft while training

@@ -12,7 +12,8 @@ from tqdm.auto import tqdm
 
 from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
-from torchrl_protopool.modules.shared_pwnet import SharedPWNet
+from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.objectives.distillation import PrototypeDistillationLoss
 from torchrl_protopool.training.init import init_prototypes
 from torchrl_protopool.training.projection import project_prototypes
@@ -98,7 +99,7 @@ class Distiller:
 
     def __init__(
         self,
-        student: SharedPWNet,
+        student: StudentPolicy,
         dataset: TeacherDataset,
         config: DistillConfig | None = None,
         *,
@@ -124,7 +125,12 @@ class Distiller:
         self.logger = _make_logger(logger, self.out_dir)
         self.progress = progress
         cfg = self.config
-        self.projection_epochs = set(cfg.projection.epochs(cfg.epochs, cfg.freeze_last))
+        head = student.head
+        # prototype machinery only where there are prototypes that move (not PW-Net, not BC-MLP)
+        self.prototype_head = head if isinstance(head, PrototypeHead) else None
+        self.movable_prototypes = self.prototype_head is not None and head.train_prototypes
+        schedule = cfg.projection.epochs(cfg.epochs, cfg.freeze_last)
+        self.projection_epochs = set(schedule) if self.movable_prototypes else set()
         last_projection = max(self.projection_epochs, default=-1)
         self.best_from = max(last_projection + 1, cfg.epochs - cfg.freeze_last)
         self._reset_state()
@@ -147,18 +153,13 @@ class Distiller:
             self._reset_state()
             torch.manual_seed(self.config.seed)
             self.student.head.reset_parameters()
-            init_prototypes(self.student.head, self.dataset, self.config.init, self.config.seed)
+            if self.movable_prototypes:
+                init_prototypes(self.student.head, self.dataset, self.config.init, self.config.seed)
         self._started = True
 
     @property
     def checkpoint_path(self) -> Path | None:
         return self.out_dir / "checkpoint.pt" if self.out_dir is not None else None
-
-    def _set_frozen(self, frozen: bool) -> None:
-        head = self.student.head
-        head.prototypes.requires_grad_(not frozen)
-        for p in head.projection.parameters():
-            p.requires_grad_(not frozen)
 
     def _state(self) -> dict:
         return {
@@ -234,14 +235,15 @@ class Distiller:
             e = self.epoch
             torch.manual_seed(cfg.seed * 1_000_003 + e)
             scale, tau = cfg.gumbel(e)
-            self.student.head.set_gumbel(scale, tau)
-            self._set_frozen(e >= cfg.epochs - cfg.freeze_last)
+            if self.prototype_head is not None:
+                self.prototype_head.set_gumbel(scale, tau)
+                self.prototype_head.freeze_representation(e >= cfg.epochs - cfg.freeze_last)
             lr = self.optimizer.param_groups[0]["lr"]
             stats = self._train_epoch()
             self.scheduler.step()
             projected = e in self.projection_epochs
             if projected:
-                project_prototypes(self.student.head, self.dataset)
+                project_prototypes(self.prototype_head, self.dataset)
             stats.update(epoch=e, lr=lr, gumbel_scale=scale, gumbel_tau=tau, projected=projected)
             self.history.append(stats)
             if e >= self.best_from and not projected and (self.best is None or stats["loss"] < self.best[0]):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
-from torchrl_protopool.modules.prototype_head import PrototypeHead, pairwise_sq_distance
+from torchrl_protopool.modules.prototype_head import PrototypeHead
 
 __all__ = ["nearest_states", "project_prototypes"]
 
@@ -18,11 +18,10 @@ def nearest_states(
 
     Streams the dataset in chunks: memory is one chunk × M distances, whatever its size.
     """
-    target = head.projection(head.prototypes)
     best = torch.full((head.num_prototypes,), float("inf"))
     index = torch.full((head.num_prototypes,), -1, dtype=torch.long)
     for start, chunk in dataset.iter_chunks(chunk_size):
-        dist = pairwise_sq_distance(head.projection(chunk.get(dataset.latent_key).float()), target)
+        dist = head.sq_distance(chunk.get(dataset.latent_key).float())
         value, arg = dist.min(0)
         better = value < best
         best[better], index[better] = value[better], arg[better] + start

@@ -1,0 +1,161 @@
+"""The student policy skeleton shared by Shared-PW-Net and its baselines:
+frozen encoder → trainable head → action in the env's encoding."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
+from torchrl.envs import EnvBase
+from torchrl.modules import QValueModule
+
+from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_protopool.modules.prototype_head import PrototypeHead
+from torchrl_protopool.modules.teacher import Teacher
+
+__all__ = ["PROTOPOOL_KEY", "SpecMismatchError", "StudentPolicy", "check_action_spec", "default_activations"]
+
+PROTOPOOL_KEY = "protopool"
+PROTOTYPE_OUT_KEYS = [
+    (PROTOPOOL_KEY, "similarity"),
+    (PROTOPOOL_KEY, "distance"),
+    (PROTOPOOL_KEY, "slot_similarity"),
+    (PROTOPOOL_KEY, "assignment"),
+]
+
+
+class SpecMismatchError(ValueError):
+    """The student's action spec is not the env's."""
+
+
+class _ClampToSpec(nn.Module):
+    """Keep continuous actions inside the spec's bounds (the head's output is unclamped)."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("low", low.clone())
+        self.register_buffer("high", high.clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(x, self.high), self.low)
+
+
+def default_activations(teacher: Teacher) -> str | list[str]:
+    """Logits for discrete teachers; ``tanh`` on [-1, 1] action dimensions, else identity."""
+    if teacher.discrete:
+        return "identity"
+    low, high = teacher.action_spec.space.low, teacher.action_spec.space.high
+    bounds = zip(low.tolist(), high.tolist(), strict=True)
+    return ["tanh" if (lo == -1 and hi == 1) else "identity" for lo, hi in bounds]
+
+
+class StudentPolicy(TensorDictSequential):
+    """``observation → latent`` (the teacher's frozen encoder) ``→`` head ``→ "action"``.
+
+    Subclasses build the head and pass the JSON-able keyword arguments that rebuild them
+    as ``config`` (used by :meth:`save` / :meth:`load`). A :class:`PrototypeHead` also writes
+    its intermediates under ``("protopool", ...)``.
+    """
+
+    registry: ClassVar[dict[str, type[StudentPolicy]]] = {}
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        StudentPolicy.registry[cls.__name__] = cls
+
+    def __init__(self, teacher: Teacher, head: nn.Module, config: dict, logits_key: NestedKey = "logits") -> None:
+        output_key = logits_key if teacher.discrete else (PROTOPOOL_KEY, "output")
+        extra = PROTOTYPE_OUT_KEYS if isinstance(head, PrototypeHead) else []
+        head_module = TensorDictModule(head, in_keys=[teacher.latent_key], out_keys=[output_key, *extra])
+        spec = teacher.action_spec
+        if teacher.discrete:
+            to_action: TensorDictModule = QValueModule(
+                action_value_key=output_key,
+                out_keys=["action", output_key, (PROTOPOOL_KEY, "chosen_logit")],
+                spec=spec,
+            )
+        else:
+            to_action = TensorDictModule(
+                _ClampToSpec(spec.space.low, spec.space.high), in_keys=[output_key], out_keys=["action"]
+            )
+        super().__init__(teacher.encoder, head_module, to_action)
+        key = list(logits_key) if isinstance(logits_key, tuple) else logits_key
+        self._config = {**config, "logits_key": key}
+        self.action_spec = spec
+        self.latent_key = teacher.latent_key
+        self.output_key = output_key
+        self.discrete = teacher.discrete
+
+    @property
+    def encoder(self) -> TensorDictModule:
+        return self.module[0]
+
+    @property
+    def prototype_module(self) -> TensorDictModule:
+        """The trainable part as a TensorDictModule reading the latent key."""
+        return self.module[1]
+
+    @property
+    def head(self) -> nn.Module:
+        return self.module[1].module
+
+    def student_config(self) -> dict:
+        """The constructor arguments (besides the teacher) that rebuild this student."""
+        return dict(self._config)
+
+    def save(self, path: str | Path) -> None:
+        """Write the trainable head and its settings (not the teacher's encoder)."""
+        state = {"kind": type(self).__name__, "config": self.student_config(), "head": self.head.state_dict()}
+        save_checkpoint(state, path)
+
+    @classmethod
+    def load(cls, path: str | Path, teacher: Teacher, **kwargs: Any) -> StudentPolicy:
+        """Rebuild a student saved by :meth:`save` on top of ``teacher`` (in eval mode).
+
+        ``kwargs`` go to the constructor (e.g. a custom ``projection=``)."""
+        ckpt = load_checkpoint(path, required=("kind", "config", "head"), what="student checkpoint")
+        kind = StudentPolicy.registry.get(ckpt["kind"])
+        if kind is None or not issubclass(kind, cls):
+            raise CheckpointError(f"{path} holds a {ckpt['kind']}, not a {cls.__name__}.")
+        cfg = dict(ckpt["config"])
+        key = cfg.pop("logits_key")
+        student = kind(teacher, **cfg, **kwargs, logits_key=tuple(key) if isinstance(key, list) else key)
+        try:
+            student.head.load_state_dict(ckpt["head"])
+        except RuntimeError as err:
+            raise CheckpointError(
+                f"{path} does not fit this teacher (latent {teacher.latent_dim}, {teacher.num_actions} actions): {err}"
+            ) from err
+        return student.eval()
+
+    def train(self, mode: bool = True) -> StudentPolicy:
+        super().train(mode)
+        self.encoder.eval()  # frozen: BatchNorm/Dropout of the teacher never change mode
+        return self
+
+    def check_env(self, env: EnvBase) -> None:
+        """Raise :class:`SpecMismatchError` if ``env``'s action spec is not the student's."""
+        check_action_spec(self.action_spec, env.action_spec)
+
+
+def check_action_spec(student: TensorSpec, env: TensorSpec) -> None:
+    """Same class, shape and (for boxes) bounds, or a :class:`SpecMismatchError`.
+
+    ``env`` may be the spec of a batched env: only its trailing dimensions are compared.
+    """
+    nd = len(student.shape)
+    same = type(student) is type(env) and tuple(env.shape[len(env.shape) - nd :]) == tuple(student.shape)
+    if same and isinstance(env, Bounded):
+        same = bool((student.space.low == env.space.low).all() and (student.space.high == env.space.high).all())
+    if same and isinstance(env, (OneHot, Categorical)):
+        same = student.space.n == env.space.n
+    if not same:
+        raise SpecMismatchError(
+            f"the student was built for action spec {student!r} but the env has {env!r}: "
+            "distil a student from a teacher of this env (or build the env the teacher was trained on)."
+        )
