@@ -11,13 +11,18 @@ from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher
 from torchrl_protopool.envs import make_env
 from torchrl_protopool.evaluation import dataset_fidelity, evaluate, mean_se, run_episodes
 from torchrl_protopool.modules import (
+    BCMLP,
     PROTOPOOL_KEY,
     PrototypeHead,
+    PWNet,
+    PWNetStar,
     SharedPWNet,
     SpecMismatchError,
+    StudentPolicy,
     Teacher,
     TeacherSplitError,
     default_projection,
+    select_pwnet_prototypes,
     wrap_teacher,
 )
 from torchrl_protopool.objectives import PrototypeDistillationLoss, slot_orthogonality
@@ -34,6 +39,7 @@ from torchrl_protopool.training import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "BCMLP",
     "PROTOPOOL_KEY",
     "CheckpointError",
     "DatasetError",
@@ -41,11 +47,14 @@ __all__ = [
     "Distiller",
     "GumbelSchedule",
     "NonFiniteLossError",
+    "PWNet",
+    "PWNetStar",
     "ProjectionSchedule",
     "PrototypeDistillationLoss",
     "PrototypeHead",
     "SharedPWNet",
     "SpecMismatchError",
+    "StudentPolicy",
     "Teacher",
     "TeacherDataset",
     "TeacherSplitError",
@@ -58,6 +67,7 @@ __all__ = [
     "mean_se",
     "project_prototypes",
     "run_episodes",
+    "select_pwnet_prototypes",
     "slot_orthogonality",
     "wrap_teacher",
 ]

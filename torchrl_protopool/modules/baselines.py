@@ -139,7 +139,8 @@ class PWNet(StudentPolicy):
 
 class PWNetStar(StudentPolicy):
     """PW-Net* / PW-Net**: shared φ, trainable prototypes each owned by one action slot
-    (prototype ``n·K + k`` in slot k of action n), trainable W.
+    (prototype ``k·N + n`` in slot k of action n: the order in which k-means
+    initialisation lays out each action's centroids), trainable W.
 
     Args:
         teacher: the wrapped teacher.
@@ -161,7 +162,7 @@ class PWNetStar(StudentPolicy):
         assignment = torch.zeros(n, n * num_slots, num_slots)
         for a in range(n):
             for k in range(num_slots):
-                assignment[a, a * num_slots + k, k] = 1.0
+                assignment[a, k * n + a, k] = 1.0
         head = PrototypeHead(
             teacher.latent_dim,
             n,
