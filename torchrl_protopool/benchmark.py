@@ -1,0 +1,220 @@
+"""The paper's evaluation protocol, shared by ``benchmarks/table1.py`` and ``table2.py``.
+
+One teacher dataset; for each model and seed an independently trained student, evaluated
+over its own episodes (the teacher on the same episodes); per-seed results written to disk
+as they finish, so an interrupted sweep resumes; mean ± standard error over seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torchrl.envs import EnvBase
+from tqdm.auto import tqdm
+
+from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.envs import make_env
+from torchrl_protopool.evaluation import evaluate, mean_se
+from torchrl_protopool.modules.baselines import BCMLP, PWNet, PWNetStar, select_pwnet_prototypes
+from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.shared_pwnet import SharedPWNet
+from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
+from torchrl_protopool.teachers import load_demo_teacher
+from torchrl_protopool.teachers.third_party import TEACHER_LOADERS
+from torchrl_protopool.training.distiller import DistillConfig, Distiller
+from torchrl_protopool.training.schedules import ProjectionSchedule
+
+__all__ = ["ModelSpec", "aggregate", "load_named_teacher", "run_protocol", "write_table"]
+
+SHARED_TEACHERS = Path(__file__).resolve().parents[2] / "shared" / "teachers"
+DEFAULT_WEIGHTS = {
+    "lunarlander-ac": SHARED_TEACHERS / "lunarlander_ac" / "LunarLander_TWO.pth",
+    "lunarlander-td3": SHARED_TEACHERS / "lunarlandercont_td3" / "TD3_LunarLanderContinuous-v2_0_solved_actor.pth",
+}
+
+
+def load_named_teacher(name: str, weights: str | Path | None = None) -> tuple[Teacher, Callable[[], EnvBase]]:
+    """``"demo"`` (bundled) or a third-party loader name with its weights path."""
+    if name == "demo":
+        env = make_env("LunarLander-v3")
+        return wrap_teacher(load_demo_teacher(env), env=env), lambda: make_env("LunarLander-v3")
+    if name not in TEACHER_LOADERS:
+        raise ValueError(f"unknown teacher {name!r}: choose 'demo' or one of {sorted(TEACHER_LOADERS)}.")
+    return TEACHER_LOADERS[name](weights or DEFAULT_WEIGHTS[name])
+
+
+@dataclass
+class ModelSpec:
+    """A student family and its training settings.
+
+    ``kind``: ``shared`` (Shared-PW-Net, ``prototypes`` × ``slots``, ``init``), ``pwnet``,
+    ``pwnet_star`` (``slots`` per action; ``final_projection`` for PW-Net*), ``bc_mlp``.
+    """
+
+    name: str
+    kind: str
+    prototypes: int = 8
+    slots: int = 2
+    init: str = "kmeans"
+    final_projection: bool = False
+    config: dict = field(default_factory=dict)
+
+    def build(self, teacher: Teacher, dataset: TeacherDataset) -> tuple[StudentPolicy, DistillConfig]:
+        cfg = dict(self.config)
+        if self.kind == "shared":
+            student: StudentPolicy = SharedPWNet(teacher, self.prototypes, self.slots)
+        elif self.kind == "pwnet":
+            indices, w_prime = select_pwnet_prototypes(dataset)
+            student = PWNet(teacher, indices, w_prime, dataset=dataset)
+        elif self.kind == "pwnet_star":
+            student = PWNetStar(teacher, self.slots)
+            if self.final_projection:
+                cfg["projection"] = ProjectionSchedule(final_only=True)
+        elif self.kind == "bc_mlp":
+            student = BCMLP(teacher)
+        else:
+            raise ValueError(f"unknown model kind {self.kind!r}.")
+        return student, DistillConfig(init=self.init, **cfg)
+
+
+def paper_models(prototypes: int, slots: int) -> list[ModelSpec]:
+    """Table 1's rows: Shared-PW-Net, PW-Net (10 epochs, as Kenny et al.), PW-Net*, PW-Net**, BC-MLP."""
+    pw_config = {"epochs": 10, "freeze_last": 0}
+    return [
+        ModelSpec(f"Shared-PW-Net P{prototypes}-S{slots}", "shared", prototypes, slots),
+        ModelSpec("PW-Net", "pwnet", config=pw_config),
+        ModelSpec("PW-Net*", "pwnet_star", slots=1, final_projection=True),
+        ModelSpec("PW-Net**", "pwnet_star", slots=1),
+        ModelSpec("BC-MLP", "bc_mlp", config={"freeze_last": 0}),
+    ]
+
+
+def _job(args: tuple) -> dict:
+    """Train and evaluate one (model, seed), or evaluate the teacher on that seed's
+    episodes (``spec_dict`` None); runs in a worker process."""
+    teacher_name, weights, data_path, spec_dict, seed, episodes, out_file = args
+    torch.set_num_threads(1)
+    teacher, env_factory = load_named_teacher(teacher_name, weights)
+    dataset = TeacherDataset.load(data_path)
+    if spec_dict is None:
+        name, policy = "teacher", teacher.actor
+    else:
+        spec = ModelSpec(**spec_dict)
+        policy, cfg = spec.build(teacher, dataset)
+        cfg.seed = seed
+        Distiller(policy, dataset, cfg, logger=None, progress=False).fit(resume=False)
+        name = spec.name
+    res = evaluate(
+        env_factory,
+        {name: policy},
+        episodes,
+        seed=10_000 + 1_000 * seed,
+        teacher=teacher,
+        dataset=dataset,
+        progress=False,
+    )
+    row = {"model": name, "seed": seed, **res[name]}
+    Path(out_file).parent.mkdir(parents=True, exist_ok=True)
+    Path(out_file).write_text(json.dumps(row))
+    return row
+
+
+def run_protocol(
+    teacher_name: str,
+    models: list[ModelSpec],
+    seeds: int,
+    episodes: int,
+    out_dir: Path,
+    *,
+    weights: str | Path | None = None,
+    dataset_episodes: int = 30,
+    workers: int = 2,
+) -> list[dict]:
+    """Collect the dataset once (``out_dir/data``), then train/evaluate every (model, seed)
+    not already in ``out_dir/runs``; returns all per-seed rows."""
+    teacher, env_factory = load_named_teacher(teacher_name, weights)
+    data_path = out_dir / "data"
+    if not (data_path / "meta.json").exists():
+        collect_teacher_dataset(env_factory(), teacher, dataset_episodes, data_path)
+    jobs, rows = [], []
+    for spec in [None, *models]:
+        name = "teacher" if spec is None else spec.name
+        for seed in range(seeds):
+            out_file = out_dir / "runs" / name.replace("*", "star").replace(" ", "_") / f"seed{seed}.json"
+            if out_file.exists():
+                rows.append(json.loads(out_file.read_text()))
+            else:
+                spec_dict = None if spec is None else asdict(spec)
+                jobs.append((teacher_name, weights, data_path, spec_dict, seed, episodes, out_file))
+    bar = tqdm(total=len(jobs), desc=f"{teacher_name}: students", unit="run")
+    if workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for row in pool.imap_unordered(_job, jobs):
+                rows.append(row)
+                bar.update(1)
+    else:
+        for job in jobs:
+            rows.append(_job(job))
+            bar.update(1)
+    bar.close()
+    return rows
+
+
+def aggregate(rows: list[dict], discrete: bool) -> list[dict]:
+    """One row per model (the teacher first): return mean ± SE over seeds (each seed's
+    mean over its episodes), fidelity averaged over seeds, return ratio to the teacher."""
+    fid = "accuracy" if discrete else "mse"
+    out = []
+    for model in ["teacher", *dict.fromkeys(r["model"] for r in rows if r["model"] != "teacher")]:
+        mine = [r for r in rows if r["model"] == model]
+        mean, se = mean_se([r["return_mean"] for r in mine])
+        row = {"model": model, "return_mean": mean, "return_se": se, "seeds": len(mine)}
+        if model != "teacher":
+            row[fid] = mean_se([r["fidelity"][fid] for r in mine])[0]
+            row[f"dataset_{fid}"] = mean_se([r["fidelity"]["dataset_" + fid] for r in mine])[0]
+            row["return_ratio"] = mean / out[0]["return_mean"] if out[0]["return_mean"] else None
+        out.append(row)
+    return out
+
+
+def write_table(table: list[dict], out_dir: Path, stem: str, title: str, discrete: bool) -> None:
+    """``stem.json``, ``stem.md`` and a bar plot ``stem.png`` (return ± SE per model)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{stem}.json").write_text(json.dumps(table, indent=2))
+    fid = "accuracy" if discrete else "mse"
+    lines = [
+        f"| model | return (mean ± SE over seeds) | ratio | {fid} (own states) | {fid} (teacher dataset) | seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in table:
+        se = f" ± {row['return_se']:.2f}" if row["return_se"] is not None else ""
+        ratio = f"{row['return_ratio']:.3f}" if row.get("return_ratio") is not None else "–"
+        own = f"{row[fid]:.4f}" if fid in row else "–"
+        data = f"{row['dataset_' + fid]:.4f}" if fid in row else "–"
+        lines.append(f"| {row['model']} | {row['return_mean']:.2f}{se} | {ratio} | {own} | {data} | {row['seeds']} |")
+    (out_dir / f"{stem}.md").write_text(f"# {title}\n\n" + "\n".join(lines) + "\n")
+    fig, ax = plt.subplots(figsize=(1.2 * len(table) + 2, 3.5))
+    names = [r["model"] for r in table]
+    ax.bar(
+        names,
+        [r["return_mean"] for r in table],
+        yerr=[r["return_se"] or 0 for r in table],
+        capsize=4,
+        color=["tab:gray"] + ["tab:blue"] * (len(table) - 1),
+    )
+    ax.set_ylabel("return (mean ± SE over seeds)")
+    ax.set_title(title)
+    ax.tick_params(axis="x", rotation=20)
+    fig.tight_layout()
+    fig.savefig(out_dir / f"{stem}.png", dpi=120)
+    plt.close(fig)
