@@ -50,11 +50,11 @@ def test_terms_and_gradients(teacher):
     head = student.head
     assert head.prototypes.grad is not None and head.assignment_logits.grad is not None
     assert head.weight.grad is not None
-    assert losses["loss_separation"] <= 0  # enters with a minus sign
+    assert losses["loss_separation"] >= 0 and losses["loss_cluster"] <= 0  # similarities are ≥ 0
     assert losses["loss_l1"] == 0  # W starts at zero off its own slots
 
 
-def test_cluster_uses_distances_of_own_prototypes(teacher):
+def test_cluster_pulls_to_own_and_separation_pushes_from_others(teacher):
     student = SharedPWNet(teacher, 4, 1).eval()
     head = student.head
     batch = _batch(teacher, 4)
@@ -64,11 +64,14 @@ def test_cluster_uses_distances_of_own_prototypes(teacher):
     batch["teacher", "action"] = torch.eye(4, dtype=torch.long)
     loss_fn = PrototypeDistillationLoss(student, cluster_coeff=1.0, separation_coeff=1.0)
     losses = loss_fn(batch)
-    assert losses["loss_cluster"].item() == pytest.approx(0.0, abs=1e-4)
-    assert -losses["loss_separation"].item() > 0.1  # the other prototypes are away
-    # mislabelled states are far from their own prototypes: cluster grows
+    on_own = math.log(1 / 1e-5)  # similarity at distance 0
+    assert losses["loss_cluster"].item() == pytest.approx(-on_own, rel=1e-2)  # as low as it gets
+    assert losses["loss_separation"].item() < 0.5 * on_own  # the other prototypes are away
+    # mislabelled: far from their own prototypes, on top of another action's
     batch["teacher", "action"] = batch["teacher", "action"].roll(1, 0)
-    assert loss_fn(batch)["loss_cluster"].item() > 0.1
+    mislabelled = loss_fn(batch)
+    assert mislabelled["loss_cluster"].item() > 0.5 * -on_own
+    assert mislabelled["loss_separation"].item() == pytest.approx(on_own, rel=1e-2)
 
 
 def test_l1_only_off_action(teacher):

@@ -44,11 +44,16 @@ class PrototypeDistillationLoss(LossModule):
       the teacher's action, or KL(teacher ‖ student) to the teacher's logits with
       ``distill="kl"`` (discrete).
     - ``loss_orthogonality``: :func:`slot_orthogonality` of the slot assignment.
-    - ``loss_cluster``: per state, squared φ distance to the nearest prototype assigned to
-      its action (pulls states towards their own prototypes).
-    - ``loss_separation``: minus the squared φ distance to the nearest prototype *not*
-      assigned to its action (pushes states away from the others). Both are computed on
-      distances as ProtoPool does; the reference code feeds similarities, which inverts them.
+    - ``loss_cluster``: per state, minus its similarity to the nearest prototype assigned
+      to its action (pulls states towards their own prototypes).
+    - ``loss_separation``: per state, its similarity to the nearest prototype *not*
+      assigned to its action (pushes states away from the others). These are ProtoPool's
+      terms with the directions ProtoPool intends. ProtoPool writes them on distances that
+      its sigmoid features bound; φ here is unbounded, so on raw distances the separation
+      term diverges (measured: PW-Net* blew up within two epochs), and they are taken on the
+      bounded, monotone similarity instead. The reference code plugs similarities into the
+      distance formulas, which inverts both terms: it pushes states away from their own
+      prototypes.
     - ``loss_l1``: L1 norm of W's weights from a slot to an action it does not belong to.
 
     A state's action is the teacher's action (discrete), or for continuous teachers the
@@ -65,7 +70,7 @@ class PrototypeDistillationLoss(LossModule):
             ``"ce"`` / ``"mse"``.
         orthogonality_coeff: defaults to 1.0 (the paper).
         cluster_coeff: defaults to 0.008 (the paper's Pong setting; CarRacing used 0.08).
-        separation_coeff: defaults to 0.0008 (enters with a minus sign).
+        separation_coeff: defaults to 0.0008.
         l1_coeff: defaults to 1e-5.
 
     Examples:
@@ -83,14 +88,14 @@ class PrototypeDistillationLoss(LossModule):
             teacher_logits: the teacher's logits, for ``distill="kl"``. Defaults to
                 ``("teacher", "logits")``.
             output: the student's logits / pre-clamp action. Defaults to the student's.
-            distance: squared φ distances. Defaults to ``("protopool", "distance")``.
+            similarity: state–prototype similarities. Defaults to ``("protopool", "similarity")``.
             assignment: slot assignment. Defaults to ``("protopool", "assignment")``.
         """
 
         teacher_action: NestedKey = LABEL_KEY
         teacher_logits: NestedKey = LOGITS_KEY
         output: NestedKey = "logits"
-        distance: NestedKey = (PROTOPOOL_KEY, "distance")
+        similarity: NestedKey = (PROTOPOOL_KEY, "similarity")
         assignment: NestedKey = (PROTOPOOL_KEY, "assignment")
 
     tensor_keys: _AcceptedKeys
@@ -162,13 +167,12 @@ class PrototypeDistillationLoss(LossModule):
         output = td.get(self.tensor_keys.output)
         if not self.has_prototypes:
             return TensorDict({"loss_distill": self._distill(output, td)}, batch_size=[])
-        sq_dist = td.get(self.tensor_keys.distance)
+        sim = td.get(self.tensor_keys.similarity)
         assignment = td.get(self.tensor_keys.assignment).reshape(-1, *td.get(self.tensor_keys.assignment).shape[-3:])[0]
         # prototypes present in any slot of each action: [N, M], soft while training
         present = assignment.sum(-1).clamp(max=1.0)[self._state_actions(td)]
-        max_dist = sq_dist.detach().max()
-        cluster = (max_dist - ((max_dist - sq_dist) * present).max(-1).values).mean()
-        separation = (max_dist - ((max_dist - sq_dist) * (1 - present)).max(-1).values).mean()
+        cluster = -(sim * present).max(-1).values.mean()
+        separation = (sim * (1 - present)).max(-1).values.mean()
         weight = self.student_network_params["module", "weight"]
         c = self.coeffs
         return TensorDict(
@@ -176,7 +180,7 @@ class PrototypeDistillationLoss(LossModule):
                 "loss_distill": self._distill(output, td),
                 "loss_orthogonality": c["orthogonality"] * slot_orthogonality(assignment),
                 "loss_cluster": c["cluster"] * cluster,
-                "loss_separation": -c["separation"] * separation,
+                "loss_separation": c["separation"] * separation,
                 "loss_l1": c["l1"] * (weight * self.off_action).abs().sum(),
             },
             batch_size=[],
