@@ -86,7 +86,7 @@ def paper_models(prototypes: int, slots: int) -> list[ModelSpec]:
     """Table 1's rows: Shared-PW-Net, PW-Net (10 epochs, as Kenny et al.), PW-Net*, PW-Net**, BC-MLP."""
     pw_config = {"epochs": 10, "freeze_last": 0}
     return [
-        ModelSpec(f"Shared-PW-Net P{prototypes}-S{slots}", "shared", prototypes, slots),
+        ModelSpec(f"Shared-PW-Net P{prototypes}-S{slots} kmeans", "shared", prototypes, slots),
         ModelSpec("PW-Net", "pwnet", config=pw_config),
         ModelSpec("PW-Net*", "pwnet_star", slots=1, final_projection=True),
         ModelSpec("PW-Net**", "pwnet_star", slots=1),

@@ -1,0 +1,32 @@
+"""The Table 1 / Table 2 harness on a tiny budget: well-formed, resumable results."""
+
+from __future__ import annotations
+
+import json
+
+from torchrl_protopool.benchmark import ModelSpec, aggregate, run_protocol, write_table
+
+
+def test_harness_tiny_run(tmp_path):
+    quick = {"epochs": 2, "freeze_last": 0, "batch_size": 64}
+    models = [
+        ModelSpec("Shared-PW-Net P8-S2 kmeans", "shared", 8, 2, config=quick),
+        ModelSpec("PW-Net", "pwnet", config=quick),
+        ModelSpec("PW-Net*", "pwnet_star", slots=1, final_projection=True, config=quick),
+        ModelSpec("BC-MLP", "bc_mlp", config=quick),
+    ]
+    rows = run_protocol("demo", models, seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1)
+    assert sorted(r["model"] for r in rows) == sorted(["teacher", *(m.name for m in models)])
+    table = aggregate(rows, discrete=True)
+    write_table(table, tmp_path, "table1", "tiny", discrete=True)
+    saved = json.loads((tmp_path / "table1.json").read_text())
+    assert saved[0]["model"] == "teacher"
+    for row in saved:
+        assert {"model", "return_mean", "return_se", "seeds"} <= row.keys()
+        if row["model"] != "teacher":
+            assert 0.0 <= row["accuracy"] <= 1.0 and 0.0 <= row["dataset_accuracy"] <= 1.0
+    assert (tmp_path / "table1.md").read_text().count("\n| ") == len(models) + 2  # header + teacher + models
+    assert (tmp_path / "table1.png").stat().st_size > 0
+    # a second run finds every per-seed result on disk and trains nothing
+    again = run_protocol("demo", models, seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1)
+    assert sorted(json.dumps(r, sort_keys=True) for r in again) == sorted(json.dumps(r, sort_keys=True) for r in rows)
