@@ -162,8 +162,14 @@ class PrototypeDistillationLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         td = tensordict.copy()
-        with self.student_network_params.to_module(self.student_network):
-            td = self.student_network(td)
+        net = self.student_network
+        # Call the head's nn.Module and set its outputs ourselves: TensorDictModule's writer
+        # passes each output through TensorDict.from_any, which runs importlib's
+        # find_spec("pandas") every time (0.3 ms per output when pandas is absent).
+        with self.student_network_params.to_module(net):
+            outputs = net.module(*(td.get(key) for key in net.in_keys))
+        for key, value in zip(net.out_keys, outputs if isinstance(outputs, tuple) else (outputs,), strict=True):
+            td.set(key, value)
         output = td.get(self.tensor_keys.output)
         if not self.has_prototypes:
             return TensorDict({"loss_distill": self._distill(output, td)}, batch_size=[])
