@@ -6,8 +6,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from torchrl.envs import ExplorationType
 
-from torchrl_protopool import CheckpointError
+from torchrl_protopool import CheckpointError, mean_se
+from torchrl_protopool.evaluation import run_seeded_episodes
 from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "teachers"
@@ -48,3 +50,22 @@ def test_wrong_weights_are_named(tmp_path):
     (tmp_path / "junk.pth").write_bytes(b"junk")
     with pytest.raises(CheckpointError, match="not a readable"):
         load_lunarlander_ac(tmp_path / "junk.pth")
+
+
+@needs_teachers
+def test_wrapped_teachers_reproduce_the_measured_returns():
+    """../shared/teachers/README.md, measured with a plain gymnasium loop: actor-critic greedy
+    over seeds 1000-1029 219.1 ± 5.2 and sampling 256.3 ± 9.2 (SE); TD3 deterministic over
+    seeds 0-19 260.5 ± 53.7 (std)."""
+    teacher, env_factory = load_lunarlander_ac(AC)
+    seeds = list(range(1000, 1030))
+    mean, se = mean_se(run_seeded_episodes(env_factory, teacher.actor, seeds))
+    assert abs(mean - 219.1) <= 5.2, (mean, se)
+    torch.manual_seed(0)
+    sampled = run_seeded_episodes(env_factory, teacher.actor, seeds, exploration_type=ExplorationType.RANDOM)
+    mean, se = mean_se(sampled)
+    assert abs(mean - 256.3) <= 9.2, (mean, se)
+    teacher, env_factory = load_lunarlander_td3(TD3)
+    returns = run_seeded_episodes(env_factory, teacher.actor, list(range(20)))
+    mean, se = mean_se(returns)
+    assert abs(mean - 260.5) <= 53.7 / len(returns) ** 0.5, (mean, se)

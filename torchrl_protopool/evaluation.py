@@ -9,14 +9,14 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
-from torchrl.envs import EnvBase, ExplorationType, SerialEnv
+from torchrl.envs import EnvBase, ExplorationType, SerialEnv, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, TeacherDataset, action_index
 from torchrl_protopool.modules.policy import check_action_spec
 from torchrl_protopool.modules.teacher import Teacher
 
-__all__ = ["dataset_fidelity", "evaluate", "mean_se", "run_episodes"]
+__all__ = ["dataset_fidelity", "evaluate", "mean_se", "run_episodes", "run_seeded_episodes"]
 
 
 def mean_se(values: list[float]) -> tuple[float, float | None]:
@@ -115,6 +115,30 @@ def run_episodes(
     if teacher is not None:
         out["fidelity"] = _fidelity(teacher, agree, count)
     return out
+
+
+@torch.no_grad()
+def run_seeded_episodes(
+    env_factory: Callable[[], EnvBase],
+    policy: TensorDictModuleBase,
+    seeds: list[int],
+    *,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+    max_steps: int = 100_000,
+) -> list[float]:
+    """Returns of one episode per seed, each started with ``env.reset(seed=s)``: the same
+    episodes as a plain gymnasium loop calling ``reset(seed=s)`` (tested), to compare with
+    returns measured outside TorchRL. Sequential, on one env."""
+    env = env_factory()
+    policy.eval()
+    returns = []
+    with set_exploration_type(exploration_type):
+        for seed in seeds:
+            start = env.reset(seed=seed)
+            rollout = env.rollout(max_steps, policy, auto_reset=False, tensordict=start, break_when_any_done=True)
+            returns.append(rollout["next", "reward"].sum().item())
+    env.close()
+    return returns
 
 
 @torch.no_grad()
