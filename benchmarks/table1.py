@@ -10,41 +10,17 @@ OUT/table1.json, OUT/table1.md and OUT/table1.png.
 from __future__ import annotations
 
 import argparse
-import time
-from pathlib import Path
 
-from torchrl_protopool.benchmark import aggregate, load_named_teacher, paper_models, run_protocol, write_table
+from torchrl_protopool.benchmark import add_protocol_arguments, paper_models, run_table
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--teacher", default="lunarlander-ac", help="demo, lunarlander-ac or lunarlander-td3")
-    parser.add_argument("--weights", default=None, help="state-dict path (default: ../shared/teachers/...)")
-    parser.add_argument("--seeds", type=int, default=15)
-    parser.add_argument("--episodes", type=int, default=30)
+    add_protocol_arguments(parser)
     parser.add_argument("--prototypes", type=int, default=None, help="Shared-PW-Net P (default: 2 per action)")
     parser.add_argument("--slots", type=int, default=2, help="Shared-PW-Net S")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    out = Path(args.out or f"benchmarks/results/{args.teacher}")
-    teacher, _ = load_named_teacher(args.teacher, args.weights)
-    prototypes = args.prototypes or 2 * teacher.num_actions
-    t0 = time.time()
-    rows = run_protocol(
-        args.teacher,
-        paper_models(prototypes, args.slots),
-        args.seeds,
-        args.episodes,
-        out,
-        weights=args.weights,
-        workers=args.workers,
-    )
-    table = aggregate(rows, teacher.discrete)
-    title = f"Table 1, {args.teacher}: {args.seeds} seeds x {args.episodes} episodes"
-    write_table(table, out, "table1", title, teacher.discrete)
-    print((out / "table1.md").read_text())
-    print(f"wall time of this invocation: {time.time() - t0:.0f} s")
+    run_table(args, lambda t: paper_models(args.prototypes or 2 * t.num_actions, args.slots), "table1", "Table 1")
 
 
 if __name__ == "__main__":

@@ -7,8 +7,10 @@ as they finish, so an interrupted sweep resumes; mean ± standard error over see
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing as mp
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,7 +31,15 @@ from torchrl_protopool.teachers.third_party import TEACHER_LOADERS
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 from torchrl_protopool.training.schedules import ProjectionSchedule
 
-__all__ = ["ModelSpec", "aggregate", "load_named_teacher", "run_protocol", "write_table"]
+__all__ = [
+    "ModelSpec",
+    "add_protocol_arguments",
+    "aggregate",
+    "load_named_teacher",
+    "run_protocol",
+    "run_table",
+    "write_table",
+]
 
 SHARED_TEACHERS = Path(__file__).resolve().parents[2] / "shared" / "teachers"
 DEFAULT_WEIGHTS = {
@@ -218,3 +228,32 @@ def write_table(table: list[dict], out_dir: Path, stem: str, title: str, discret
     fig.tight_layout()
     fig.savefig(out_dir / f"{stem}.png", dpi=120)
     plt.close(fig)
+
+
+def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options every table script shares."""
+    parser.add_argument("--teacher", default="lunarlander-ac", help="demo, lunarlander-ac or lunarlander-td3")
+    parser.add_argument("--weights", default=None, help="state-dict path (default: ../shared/teachers/...)")
+    parser.add_argument("--seeds", type=int, default=15)
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default=None, help="default: benchmarks/results/<teacher>")
+
+
+def run_table(
+    args: argparse.Namespace, models_for: Callable[[Teacher], list[ModelSpec]], stem: str, label: str
+) -> list[dict]:
+    """Run the protocol for ``models_for(teacher)``, write ``OUT/<stem>.{json,md,png}``, print it."""
+    out = Path(args.out or f"benchmarks/results/{args.teacher}")
+    teacher, _ = load_named_teacher(args.teacher, args.weights)
+    t0 = time.time()
+    rows = run_protocol(
+        args.teacher, models_for(teacher), args.seeds, args.episodes, out, weights=args.weights, workers=args.workers
+    )
+    table = aggregate(rows, teacher.discrete)
+    write_table(
+        table, out, stem, f"{label}, {args.teacher}: {args.seeds} seeds x {args.episodes} episodes", teacher.discrete
+    )
+    print((out / f"{stem}.md").read_text())
+    print(f"wall time of this invocation: {time.time() - t0:.0f} s")
+    return table
