@@ -45,3 +45,14 @@ def test_bundled_teacher_is_good(teacher):
     """The shipped demo teacher: mean return ≥ 200 over 20 episodes (deterministic actions)."""
     res = run_episodes(lambda: make_env("LunarLander-v3"), teacher.actor, 20, seed=10_000)
     assert res["return_mean"] >= 200, res["returns"]
+
+
+def test_dataset_fidelity_against_executed_actions(teacher, tmp_path):
+    from torchrl_protopool import collect_teacher_dataset, dataset_fidelity
+
+    data = collect_teacher_dataset(
+        make_env("LunarLander-v3"), teacher, 1, tmp_path / "eps", exploration=0.5, seed=4, progress=False
+    )
+    fid = dataset_fidelity(teacher.actor, teacher, data)  # the teacher against itself
+    assert fid["dataset_accuracy"] == 1.0  # its greedy labels
+    assert 0.4 < fid["dataset_executed_accuracy"] < 0.9  # epsilon 0.5: ~5/8 of executed actions are greedy

@@ -88,3 +88,17 @@ def test_spec_mismatch(teacher):
     with pytest.raises(SpecMismatchError, match="action spec"):
         student.check_env(make_env("LunarLanderContinuous-v3"))
     student.check_env(make_env("LunarLander-v3"))
+
+
+def test_discrete_student_samples_only_when_exploring(teacher):
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    student = SharedPWNet(teacher, 8, 2).eval()
+    td = make_env("LunarLander-v3").reset()
+    with torch.no_grad():
+        student.head.weight.zero_()  # equal logits: a sample is uniform over the 4 actions
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            greedy = {int(student(td.clone())["action"].argmax()) for _ in range(20)}
+        with set_exploration_type(ExplorationType.RANDOM):
+            sampled = {int(student(td.clone())["action"].argmax()) for _ in range(200)}
+    assert len(greedy) == 1 and sampled == {0, 1, 2, 3}

@@ -6,7 +6,6 @@ import math
 from collections.abc import Callable, Mapping
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, ExplorationType, SerialEnv, set_exploration_type
@@ -29,10 +28,9 @@ def mean_se(values: list[float]) -> tuple[float, float | None]:
     return mean, math.sqrt(var / n)
 
 
-def _agreement(teacher: Teacher, tds: TensorDictBase, actions: torch.Tensor) -> tuple[float, int]:
+def _agreement(teacher: Teacher, target: torch.Tensor, actions: torch.Tensor) -> tuple[float, int]:
     """Sum of per-state agreement (discrete: equal actions; continuous: squared error
     averaged over action dimensions) and the number of states."""
-    target = tds.get(LABEL_KEY)
     if teacher.discrete:
         return (action_index(target) == action_index(actions)).float().sum().item(), len(actions)
     return (target - actions).pow(2).mean(-1).sum().item(), len(actions)
@@ -97,7 +95,7 @@ def run_episodes(
         steps += int(kept.sum())
         if teacher is not None and kept.any():
             rows = batch[kept]
-            a, c = _agreement(teacher, teacher.label(rows.copy()), rows.get("action"))
+            a, c = _agreement(teacher, teacher.label(rows.copy()).get(LABEL_KEY), rows.get("action"))
             agree, count = agree + a, count + c
         ends = batch["next", "episode_reward"][..., 0]
         for i in range(n):
@@ -143,16 +141,25 @@ def run_seeded_episodes(
 
 @torch.no_grad()
 def dataset_fidelity(policy: TensorDictModuleBase, teacher: Teacher, dataset: TeacherDataset) -> dict[str, float]:
-    """Fidelity of ``policy`` to the teacher's labels on the teacher's own states."""
+    """Fidelity of ``policy`` (acting deterministically) to the teacher's labels on the
+    teacher's own states; where the teacher explored while collecting (sampling,
+    epsilon-greedy), also to the actions it actually took (``dataset_executed_*``)."""
     was_training = getattr(policy, "training", False)
     policy.eval()
-    agree, count = 0.0, 0
-    for _, chunk in dataset.iter_chunks(4096):
-        td = chunk.select(*teacher.in_keys).copy()
-        a, c = _agreement(teacher, chunk, policy(td).get("action"))
-        agree, count = agree + a, count + c
+    explored = dataset.meta.get("exploration", "deterministic") != "deterministic"
+    agree, executed, count = 0.0, 0.0, 0
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _, chunk in dataset.iter_chunks(4096):
+            actions = policy(chunk.select(*teacher.in_keys).copy()).get("action")
+            a, c = _agreement(teacher, chunk.get(LABEL_KEY), actions)
+            agree, count = agree + a, count + c
+            if explored:
+                executed += _agreement(teacher, chunk.get("action"), actions)[0]
     policy.train(was_training)
-    return _fidelity(teacher, agree, count, prefix="dataset_")
+    out = _fidelity(teacher, agree, count, prefix="dataset_")
+    if explored:  # what the paper measures: agreement with the action the exploring teacher took
+        out.update(_fidelity(teacher, executed, count, prefix="dataset_executed_"))
+    return out
 
 
 def evaluate(
@@ -164,6 +171,7 @@ def evaluate(
     teacher: Teacher | None = None,
     dataset: TeacherDataset | None = None,
     num_envs: int = 8,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     progress: bool = True,
 ) -> dict[str, dict]:
     """Evaluate several policies on the same episodes (same seed, same start states).
@@ -178,6 +186,8 @@ def evaluate(
         teacher: the wrapped teacher; enables fidelity on each student's own states.
         dataset: the teacher dataset; enables fidelity on the teacher's states.
         num_envs: envs stepping together (one batched policy call per step).
+        exploration_type: how every policy acts: ``DETERMINISTIC`` (mode / argmax, the
+            default) or ``RANDOM`` (sampling, for teachers that act best that way).
 
     Returns:
         name → :func:`run_episodes` result; students also get ``return_ratio`` (their mean
@@ -200,6 +210,7 @@ def evaluate(
             seed,
             teacher=None if is_teacher else teacher,
             num_envs=num_envs,
+            exploration_type=exploration_type,
             progress=progress,
             desc=f"eval {name}",
         )

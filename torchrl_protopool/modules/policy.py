@@ -7,12 +7,12 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
 from torchrl.envs import EnvBase
-from torchrl.modules import QValueModule
+from torchrl.modules.distributions import OneHotCategorical
 
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_protopool.modules.prototype_head import PrototypeHead
@@ -74,10 +74,12 @@ class StudentPolicy(TensorDictSequential):
         head_module = TensorDictModule(head, in_keys=[teacher.latent_key], out_keys=[output_key, *extra])
         spec = teacher.action_spec
         if teacher.discrete:
-            to_action: TensorDictModule = QValueModule(
-                action_value_key=output_key,
-                out_keys=["action", output_key, (PROTOPOOL_KEY, "chosen_logit")],
-                spec=spec,
+            # a distribution over the logits, like a TorchRL ProbabilisticActor: argmax under
+            # ExplorationType.DETERMINISTIC, a sample under RANDOM (a student distilled with
+            # KL to a sampling teacher can act as it does)
+            dist = OneHotCategorical if isinstance(spec, OneHot) else torch.distributions.Categorical
+            to_action = ProbabilisticTensorDictModule(
+                in_keys={"logits": output_key}, out_keys=["action"], distribution_class=dist
             )
         else:
             to_action = TensorDictModule(

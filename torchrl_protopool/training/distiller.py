@@ -42,6 +42,7 @@ class DistillConfig:
     lr_gamma: float = 0.97
     freeze_last: int = 20
     init: str = "kmeans"
+    distill: str | None = None  # "ce" / "kl" (discrete), "mse" (continuous); None: ce / mse
     seed: int = 0
     gumbel: GumbelSchedule = field(default_factory=GumbelSchedule)
     projection: ProjectionSchedule = field(default_factory=ProjectionSchedule)
@@ -120,7 +121,7 @@ class Distiller:
                 f"the dataset holds {dataset.meta['num_actions']} {'discrete' if dataset.discrete else 'continuous'} "
                 f"actions, the student {student.head.num_actions} {'discrete' if student.discrete else 'continuous'}."
             )
-        self.loss_module = loss_module or PrototypeDistillationLoss(student)
+        self.loss_module = loss_module or PrototypeDistillationLoss(student, distill=self.config.distill)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.logger = _make_logger(logger, self.out_dir)
         self.progress = progress
