@@ -30,3 +30,16 @@ def test_harness_tiny_run(tmp_path):
     # a second run finds every per-seed result on disk and trains nothing
     again = run_protocol("demo", models, seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1)
     assert sorted(json.dumps(r, sort_keys=True) for r in again) == sorted(json.dumps(r, sort_keys=True) for r in rows)
+
+
+def test_harness_sampling_protocol(tmp_path):
+    spec = ModelSpec("Shared-PW-Net P8-S2 kmeans", "shared", 8, 2, config={"epochs": 1, "freeze_last": 0})
+    rows = run_protocol(
+        "demo", [spec], seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1, acting="sample"
+    )
+    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
+    assert meta["exploration"] == "sample"
+    student = next(r for r in rows if r["model"] == spec.name)
+    assert 0.0 <= student["fidelity"]["dataset_executed_accuracy"] <= 1.0
+    table = aggregate(rows, discrete=True)
+    assert "dataset_executed_accuracy" in table[1]

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, ExplorationType
 from tqdm.auto import tqdm
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
@@ -107,7 +107,7 @@ def paper_models(prototypes: int, slots: int) -> list[ModelSpec]:
 def _job(args: tuple) -> dict:
     """Train and evaluate one (model, seed), or evaluate the teacher on that seed's
     episodes (``spec_dict`` None); runs in a worker process."""
-    teacher_name, weights, data_path, spec_dict, seed, episodes, out_file = args
+    teacher_name, weights, data_path, spec_dict, seed, episodes, out_file, sample = args
     torch.set_num_threads(1)
     teacher, env_factory = load_named_teacher(teacher_name, weights)
     dataset = TeacherDataset.load(data_path)
@@ -117,6 +117,8 @@ def _job(args: tuple) -> dict:
         spec = ModelSpec(**spec_dict)
         policy, cfg = spec.build(teacher, dataset)
         cfg.seed = seed
+        if sample and teacher.discrete and spec.kind != "pwnet":
+            cfg.distill = "kl"  # match the sampling teacher's distribution, then sample from it
         Distiller(policy, dataset, cfg, logger=None, progress=False).fit(resume=False)
         name = spec.name
     res = evaluate(
@@ -126,6 +128,7 @@ def _job(args: tuple) -> dict:
         seed=10_000 + 1_000 * seed,
         teacher=teacher,
         dataset=dataset,
+        exploration_type=ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC,
         progress=False,
     )
     row = {"model": name, "seed": seed, **res[name]}
@@ -144,13 +147,22 @@ def run_protocol(
     weights: str | Path | None = None,
     dataset_episodes: int = 30,
     workers: int = 2,
+    acting: str = "deterministic",
 ) -> list[dict]:
     """Collect the dataset once (``out_dir/data``), then train/evaluate every (model, seed)
-    not already in ``out_dir/runs``; returns all per-seed rows."""
+    not already in ``out_dir/runs``; returns all per-seed rows.
+
+    ``acting="sample"``: the teacher collects and is evaluated sampling its actions, the
+    discrete prototype students are distilled with KL to its logits and sample too
+    (PW-Net's fixed W' keeps cross-entropy). Accuracy stays agreement with the teacher's
+    greedy action; ``dataset_executed_accuracy`` is agreement with the sampled one.
+    """
+    if acting not in ("deterministic", "sample"):
+        raise ValueError(f"acting must be 'deterministic' or 'sample', got {acting!r}.")
     teacher, env_factory = load_named_teacher(teacher_name, weights)
     data_path = out_dir / "data"
     if not (data_path / "meta.json").exists():
-        collect_teacher_dataset(env_factory(), teacher, dataset_episodes, data_path)
+        collect_teacher_dataset(env_factory(), teacher, dataset_episodes, data_path, exploration=acting)
     jobs, rows = [], []
     for spec in [None, *models]:
         name = "teacher" if spec is None else spec.name
@@ -160,7 +172,8 @@ def run_protocol(
                 rows.append(json.loads(out_file.read_text()))
             else:
                 spec_dict = None if spec is None else asdict(spec)
-                jobs.append((teacher_name, weights, data_path, spec_dict, seed, episodes, out_file))
+                job = (teacher_name, weights, data_path, spec_dict, seed, episodes, out_file, acting == "sample")
+                jobs.append(job)
     bar = tqdm(total=len(jobs), desc=f"{teacher_name}: students", unit="run")
     if workers > 1 and len(jobs) > 1:
         with mp.get_context("spawn").Pool(workers) as pool:
@@ -186,7 +199,9 @@ def aggregate(rows: list[dict], discrete: bool) -> list[dict]:
         row = {"model": model, "return_mean": mean, "return_se": se, "seeds": len(mine)}
         if model != "teacher":
             row[fid] = mean_se([r["fidelity"][fid] for r in mine])[0]
-            row[f"dataset_{fid}"] = mean_se([r["fidelity"]["dataset_" + fid] for r in mine])[0]
+            for key in (f"dataset_{fid}", f"dataset_executed_{fid}"):
+                if all(key in r["fidelity"] for r in mine):
+                    row[key] = mean_se([r["fidelity"][key] for r in mine])[0]
             row["return_ratio"] = mean / out[0]["return_mean"] if out[0]["return_mean"] else None
         out.append(row)
     return out
@@ -202,16 +217,16 @@ def write_table(table: list[dict], out_dir: Path, stem: str, title: str, discret
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / f"{stem}.json").write_text(json.dumps(table, indent=2))
     fid = "accuracy" if discrete else "mse"
-    lines = [
-        f"| model | return (mean ± SE over seeds) | ratio | {fid} (own states) | {fid} (teacher dataset) | seeds |",
-        "|---|---|---|---|---|---|",
-    ]
+    columns = {fid: "own states", f"dataset_{fid}": "teacher dataset"}
+    if any(f"dataset_executed_{fid}" in row for row in table):
+        columns[f"dataset_executed_{fid}"] = "teacher's executed actions"
+    header = " | ".join(f"{fid} ({what})" for what in columns.values())
+    lines = [f"| model | return (mean ± SE over seeds) | ratio | {header} | seeds |", "|---" * (len(columns) + 4) + "|"]
     for row in table:
         se = f" ± {row['return_se']:.2f}" if row["return_se"] is not None else ""
         ratio = f"{row['return_ratio']:.3f}" if row.get("return_ratio") is not None else "–"
-        own = f"{row[fid]:.4f}" if fid in row else "–"
-        data = f"{row['dataset_' + fid]:.4f}" if fid in row else "–"
-        lines.append(f"| {row['model']} | {row['return_mean']:.2f}{se} | {ratio} | {own} | {data} | {row['seeds']} |")
+        cells = " | ".join(f"{row[key]:.4f}" if key in row else "–" for key in columns)
+        lines.append(f"| {row['model']} | {row['return_mean']:.2f}{se} | {ratio} | {cells} | {row['seeds']} |")
     (out_dir / f"{stem}.md").write_text(f"# {title}\n\n" + "\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(1.2 * len(table) + 2, 3.5))
     names = [r["model"] for r in table]
@@ -237,18 +252,32 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=15)
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default=None, help="default: benchmarks/results/<teacher>")
+    parser.add_argument(
+        "--acting",
+        choices=("deterministic", "sample"),
+        default="deterministic",
+        help="how teacher and students act (sample: KL distillation, sampled actions)",
+    )
+    parser.add_argument("--out", default=None, help="default: benchmarks/results/<teacher>[-sample]")
 
 
 def run_table(
     args: argparse.Namespace, models_for: Callable[[Teacher], list[ModelSpec]], stem: str, label: str
 ) -> list[dict]:
     """Run the protocol for ``models_for(teacher)``, write ``OUT/<stem>.{json,md,png}``, print it."""
-    out = Path(args.out or f"benchmarks/results/{args.teacher}")
+    suffix = "-sample" if args.acting == "sample" else ""
+    out = Path(args.out or f"benchmarks/results/{args.teacher}{suffix}")
     teacher, _ = load_named_teacher(args.teacher, args.weights)
     t0 = time.time()
     rows = run_protocol(
-        args.teacher, models_for(teacher), args.seeds, args.episodes, out, weights=args.weights, workers=args.workers
+        args.teacher,
+        models_for(teacher),
+        args.seeds,
+        args.episodes,
+        out,
+        weights=args.weights,
+        workers=args.workers,
+        acting=args.acting,
     )
     table = aggregate(rows, teacher.discrete)
     write_table(
