@@ -16,18 +16,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-from torchrl.envs import EnvBase, ExplorationType
+from torchrl.envs import ExplorationType
 from tqdm.auto import tqdm
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
-from torchrl_protopool.envs import make_env
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.modules.baselines import BCMLP, PWNet, PWNetStar, select_pwnet_prototypes
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
-from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
-from torchrl_protopool.teachers import load_demo_teacher
-from torchrl_protopool.teachers.third_party import TEACHER_LOADERS
+from torchrl_protopool.modules.teacher import Teacher
+from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 from torchrl_protopool.training.schedules import ProjectionSchedule
 
@@ -35,27 +33,10 @@ __all__ = [
     "ModelSpec",
     "add_protocol_arguments",
     "aggregate",
-    "load_named_teacher",
     "run_protocol",
     "run_table",
     "write_table",
 ]
-
-SHARED_TEACHERS = Path(__file__).resolve().parents[2] / "shared" / "teachers"
-DEFAULT_WEIGHTS = {
-    "lunarlander-ac": SHARED_TEACHERS / "lunarlander_ac" / "LunarLander_TWO.pth",
-    "lunarlander-td3": SHARED_TEACHERS / "lunarlandercont_td3" / "TD3_LunarLanderContinuous-v2_0_solved_actor.pth",
-}
-
-
-def load_named_teacher(name: str, weights: str | Path | None = None) -> tuple[Teacher, Callable[[], EnvBase]]:
-    """``"demo"`` (bundled) or a third-party loader name with its weights path."""
-    if name == "demo":
-        env = make_env("LunarLander-v3")
-        return wrap_teacher(load_demo_teacher(env), env=env), lambda: make_env("LunarLander-v3")
-    if name not in TEACHER_LOADERS:
-        raise ValueError(f"unknown teacher {name!r}: choose 'demo' or one of {sorted(TEACHER_LOADERS)}.")
-    return TEACHER_LOADERS[name](weights or DEFAULT_WEIGHTS[name])
 
 
 @dataclass

@@ -12,31 +12,34 @@ import torch
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.envs import make_env
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
+from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import wrap_teacher
-from torchrl_protopool.pipeline import DemoConfig, format_table, load_wrapped_teacher, run_demo, write_metrics
-from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_teacher
+from torchrl_protopool.pipeline import DemoConfig, format_table, run_demo, write_metrics
+from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
 from torchrl_protopool.teachers.ppo import PPOConfig, train_ppo_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 from torchrl_protopool.training.schedules import ProjectionSchedule
 
-TEACHER_HELP = "'demo' (the bundled LunarLander teacher) or the teacher.pt written by train-teacher"
+TEACHER_HELP = (
+    "'demo' (the bundled LunarLander teacher), a third-party teacher (lunarlander-ac, lunarlander-td3; "
+    "see --weights), or the teacher.pt written by train-teacher"
+)
 
 
 def _train_teacher(args: argparse.Namespace) -> dict:
     cfg = PPOConfig(env_name=args.env, total_frames=args.frames, num_envs=args.num_envs, seed=args.seed)
     actor, summary = train_ppo_teacher(cfg, args.out)
-    env = make_env(args.env)
     res = run_episodes(lambda: make_env(args.env), actor, args.eval_episodes, seed=args.seed + 10_000)
-    teacher = wrap_teacher(actor, env=env)
+    teacher = wrap_teacher(actor, env=make_env(args.env))
     metrics = {"teacher": res, "train": summary, "latent_dim": teacher.latent_dim, "config": asdict(cfg)}
     print(f"teacher return over {res['episodes']} episodes: {res['return_mean']:.2f} ± {res['return_se']:.2f}")
     return metrics
 
 
 def _collect(args: argparse.Namespace) -> dict:
-    env = make_env(args.env, from_pixels=args.frame_size is not None)
-    teacher = wrap_teacher(load_teacher(args.teacher, env), env=env)
+    teacher, env_factory = load_named_teacher(args.teacher, args.weights)
+    env = env_factory(from_pixels=args.frame_size is not None)
     exploration = args.exploration if args.exploration in ("deterministic", "sample") else float(args.exploration)
     size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
     data = collect_teacher_dataset(
@@ -55,7 +58,7 @@ def _collect(args: argparse.Namespace) -> dict:
 
 
 def _distill(args: argparse.Namespace) -> dict:
-    teacher = load_wrapped_teacher(args.teacher, args.env)
+    teacher, env_factory = load_named_teacher(args.teacher, args.weights)
     dataset = TeacherDataset.load(args.data, batch_size=args.batch_size)
     cfg = DistillConfig(
         epochs=args.epochs,
@@ -63,21 +66,22 @@ def _distill(args: argparse.Namespace) -> dict:
         lr=args.lr,
         freeze_last=args.freeze_last,
         init=args.init,
+        distill=args.distill,
         seed=args.seed,
         projection=ProjectionSchedule(start=args.projection_start, every=args.projection_every),
     )
     student = SharedPWNet(teacher, args.prototypes, args.slots)
-    student.check_env(make_env(args.env))
+    student.check_env(env_factory())
     history = Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger).fit(resume=not args.restart)
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
     if args.eval_episodes > 0:
-        metrics.update(_evaluate_pair(teacher, student, args, dataset))
+        metrics.update(_evaluate_pair(teacher, env_factory, student, args, dataset))
     return metrics
 
 
-def _evaluate_pair(teacher, student, args: argparse.Namespace, dataset: TeacherDataset | None) -> dict:
+def _evaluate_pair(teacher, env_factory, student, args: argparse.Namespace, dataset: TeacherDataset | None) -> dict:
     results = evaluate(
-        lambda: make_env(args.env),
+        env_factory,
         {"teacher": teacher.actor, "student": student},
         args.eval_episodes,
         seed=args.seed + 10_000,
@@ -89,10 +93,10 @@ def _evaluate_pair(teacher, student, args: argparse.Namespace, dataset: TeacherD
 
 
 def _evaluate(args: argparse.Namespace) -> dict:
-    teacher = load_wrapped_teacher(args.teacher, args.env)
-    student = SharedPWNet.load(args.student, teacher)
+    teacher, env_factory = load_named_teacher(args.teacher, args.weights)
+    student = StudentPolicy.load(args.student, teacher)
     dataset = TeacherDataset.load(args.data) if args.data else None
-    return _evaluate_pair(teacher, student, args, dataset)
+    return _evaluate_pair(teacher, env_factory, student, args, dataset)
 
 
 def _demo(args: argparse.Namespace) -> None:
@@ -131,7 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         p = command(name, fn, help_, out)
         p.add_argument("--teacher", default="demo", help=TEACHER_HELP)
-        p.add_argument("--env", default=DEMO_TEACHER_ENV)
+        p.add_argument(
+            "--weights", default=None, help="a third-party teacher's state dict (default: ../shared/teachers)"
+        )
         if name == "collect":
             p.add_argument("--episodes", type=int, default=30)
             p.add_argument("--exploration", default="deterministic", help="deterministic, sample, or an epsilon")
@@ -146,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--prototypes", type=int, default=8)
             p.add_argument("--slots", type=int, default=2)
             p.add_argument("--init", choices=("kmeans", "random"), default="kmeans")
+            p.add_argument("--distill", choices=("ce", "kl", "mse"), default=None, help="default: ce / mse")
             p.add_argument("--epochs", type=int, default=100)
             p.add_argument("--batch-size", type=int, default=32)
             p.add_argument("--lr", type=float, default=0.01)

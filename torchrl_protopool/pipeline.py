@@ -8,19 +8,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
-from torchrl_protopool.envs import make_env
 from torchrl_protopool.evaluation import evaluate
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
-from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
-from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_teacher
+from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 
-__all__ = ["DemoConfig", "format_table", "load_wrapped_teacher", "run_demo", "write_metrics"]
-
-
-def load_wrapped_teacher(spec: str, env_name: str) -> Teacher:
-    env = make_env(env_name)
-    return wrap_teacher(load_teacher(spec, env), env=env)
+__all__ = ["DemoConfig", "format_table", "run_demo", "write_metrics"]
 
 
 def write_metrics(out_dir: Path, metrics: dict) -> Path:
@@ -53,7 +46,6 @@ class DemoConfig:
     and the paper's training schedule (:class:`DistillConfig` defaults: 100 epochs, batch 32)."""
 
     teacher: str = "demo"
-    env: str = DEMO_TEACHER_ENV
     episodes: int = 30
     eval_episodes: int = 30
     num_prototypes: int = 8
@@ -67,19 +59,19 @@ def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool 
     cfg = cfg or DemoConfig()
     out_dir = Path(out_dir)
     t0 = time.time()
-    teacher = load_wrapped_teacher(cfg.teacher, cfg.env)
+    teacher, env_factory = load_named_teacher(cfg.teacher)
     data_dir = out_dir / "data"
     if (data_dir / "meta.json").exists():
         dataset = TeacherDataset.load(data_dir, batch_size=cfg.distill.batch_size)
     else:
         dataset = collect_teacher_dataset(
-            make_env(cfg.env), teacher, cfg.episodes, data_dir, seed=cfg.seed, progress=progress
+            env_factory(), teacher, cfg.episodes, data_dir, seed=cfg.seed, progress=progress
         )
     student = SharedPWNet(teacher, cfg.num_prototypes, cfg.num_slots)
     distiller = Distiller(student, dataset, cfg.distill, out_dir=out_dir / "student", progress=progress)
     history = distiller.fit()
     results = evaluate(
-        lambda: make_env(cfg.env),
+        env_factory,
         {"teacher": teacher.actor, "student": student},
         cfg.eval_episodes,
         seed=cfg.seed + 10_000,  # evaluation episodes differ from the collected ones

@@ -1,27 +1,41 @@
-"""Teachers: the bundled demo agent and loaders for trained checkpoints."""
+"""Teachers: the bundled demo agent, ``train-teacher`` checkpoints and third-party loaders,
+all resolved by :func:`load_named_teacher` to a wrapped teacher and its env factory."""
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
+from torchrl_protopool.checkpoint import load_checkpoint
+from torchrl_protopool.envs import make_env
+from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
 from torchrl_protopool.teachers.ppo import PPOConfig, build_ppo_actor, load_ppo_teacher, train_ppo_teacher
+from torchrl_protopool.teachers.third_party import TEACHER_LOADERS
 
 __all__ = [
+    "DEFAULT_WEIGHTS",
     "DEMO_TEACHER_ENV",
     "PPOConfig",
     "build_ppo_actor",
     "demo_teacher_path",
     "load_demo_teacher",
+    "load_named_teacher",
     "load_ppo_teacher",
-    "load_teacher",
     "train_ppo_teacher",
 ]
 
 DEMO_TEACHER_ENV = "LunarLander-v3"
+_SHARED = Path(__file__).resolve().parents[3] / "shared" / "teachers"
+#: where the third-party weights lie in this project's layout (``../shared/teachers``)
+DEFAULT_WEIGHTS = {
+    "lunarlander-ac": _SHARED / "lunarlander_ac" / "LunarLander_TWO.pth",
+    "lunarlander-td3": _SHARED / "lunarlandercont_td3" / "TD3_LunarLanderContinuous-v2_0_solved_actor.pth",
+}
 
 
 def demo_teacher_path() -> Path:
@@ -34,6 +48,18 @@ def load_demo_teacher(env: EnvBase | None = None) -> ProbabilisticActor:
     return load_ppo_teacher(demo_teacher_path(), env)
 
 
-def load_teacher(spec: str | Path, env: EnvBase | None = None) -> ProbabilisticActor:
-    """``"demo"`` for the bundled teacher, or the path of a ``train-teacher`` checkpoint."""
-    return load_demo_teacher(env) if str(spec) == "demo" else load_ppo_teacher(spec, env)
+def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> tuple[Teacher, Callable[..., EnvBase]]:
+    """Resolve a teacher by name: ``"demo"`` (bundled), a third-party loader name
+    (``lunarlander-ac``, ``lunarlander-td3``; ``weights`` defaults to
+    :data:`DEFAULT_WEIGHTS`), or the path of a ``train-teacher`` checkpoint.
+
+    Returns the wrapped teacher and a factory of its env (keyword arguments such as
+    ``from_pixels=True`` go to the env)."""
+    name = str(spec)
+    if name in TEACHER_LOADERS:
+        return TEACHER_LOADERS[name](weights or DEFAULT_WEIGHTS[name])
+    path = demo_teacher_path() if name == "demo" else Path(name)
+    env_name = load_checkpoint(path, required=("config", "actor"), what="PPO teacher")["config"]["env_name"]
+    env_factory = functools.partial(make_env, env_name)
+    env = env_factory()
+    return wrap_teacher(load_ppo_teacher(path, env), env=env), env_factory

@@ -8,6 +8,7 @@ latent the paper wraps, action spec) and the env factory the teacher was trained
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -73,7 +74,7 @@ class _TD3Actor(nn.Module):
         self.l3 = nn.Linear(300, 2)
 
 
-def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[[], EnvBase]]:
+def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Discrete LunarLander-v3 actor-critic: ``softmax(action_layer(relu(affine(obs))))``,
     sampled from a categorical; the latent is ``relu(affine(obs))`` (128-d)."""
     net = _ActorCritic()
@@ -91,20 +92,20 @@ def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[[], EnvBase
     return wrap_teacher(actor, encoder, env=env), make_lunarlander
 
 
-def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[[], EnvBase]]:
+def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Continuous LunarLander-v3 TD3 actor: ``tanh(l3(relu(l2(relu(l1(obs))))))``; the
     latent is ``relu(l2(relu(l1(obs))))`` (300-d)."""
     net = _TD3Actor()
     load_state_dict_checked(net, path, "lunarlander-td3")
     encoder = TensorDictModule(nn.Sequential(net.l1, nn.ReLU(), net.l2, nn.ReLU()), ["observation"], ["latent"])
     head = TensorDictModule(nn.Sequential(net.l3, nn.Tanh()), ["latent"], ["action"])
-    env_factory = lambda: make_lunarlander(continuous=True)  # noqa: E731
+    env_factory = functools.partial(make_lunarlander, continuous=True)
     env = env_factory()
     actor = TensorDictSequential(encoder, head)
     return wrap_teacher(actor, encoder, env=env), env_factory
 
 
-TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[[], EnvBase]]]] = {
+TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., EnvBase]]]] = {
     "lunarlander-ac": load_lunarlander_ac,
     "lunarlander-td3": load_lunarlander_td3,
 }
