@@ -69,3 +69,29 @@ def test_wrapped_teachers_reproduce_the_measured_returns():
     returns = run_seeded_episodes(env_factory, teacher.actor, list(range(20)))
     mean, se = mean_se(returns)
     assert abs(mean - 260.5) <= 53.7 / len(returns) ** 0.5, (mean, se)
+
+
+@needs_teachers
+def test_cli_collects_from_a_third_party_teacher(tmp_path):
+    import json
+
+    from torchrl_protopool.cli import main
+
+    assert (
+        main(
+            [
+                "collect",
+                "--teacher",
+                "lunarlander-td3",
+                "--weights",
+                str(TD3),
+                "--episodes",
+                "1",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
+    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
+    assert meta["latent_dim"] == 300 and not meta["discrete"] and meta["episodes"] == 1
