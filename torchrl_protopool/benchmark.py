@@ -261,9 +261,8 @@ def run_table(
         acting=args.acting,
     )
     table = aggregate(rows, teacher.discrete)
-    write_table(
-        table, out, stem, f"{label}, {args.teacher}: {args.seeds} seeds x {args.episodes} episodes", teacher.discrete
-    )
+    title = f"{label}, {args.teacher} ({args.acting}): {args.seeds} seeds x {args.episodes} episodes"
+    write_table(table, out, stem, title, teacher.discrete)
     print((out / f"{stem}.md").read_text())
     print(f"wall time of this invocation: {time.time() - t0:.0f} s")
     return table
