@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from torchrl_protopool.benchmark import ModelSpec, aggregate, run_protocol, write_table
 
 
@@ -30,6 +32,8 @@ def test_harness_tiny_run(tmp_path):
     # a second run finds every per-seed result on disk and trains nothing
     again = run_protocol("demo", models, seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1)
     assert sorted(json.dumps(r, sort_keys=True) for r in again) == sorted(json.dumps(r, sort_keys=True) for r in rows)
+    with pytest.raises(ValueError, match="evaluated over 2 episodes, not 3"):
+        run_protocol("demo", models, seeds=1, episodes=3, out_dir=tmp_path, dataset_episodes=2, workers=1)
 
 
 def test_harness_sampling_protocol(tmp_path):

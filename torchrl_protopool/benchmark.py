@@ -150,7 +150,13 @@ def run_protocol(
         for seed in range(seeds):
             out_file = out_dir / "runs" / name.replace("*", "star").replace(" ", "_") / f"seed{seed}.json"
             if out_file.exists():
-                rows.append(json.loads(out_file.read_text()))
+                row = json.loads(out_file.read_text())
+                if row["episodes"] != episodes:
+                    raise ValueError(
+                        f"{out_file} was evaluated over {row['episodes']} episodes, not {episodes}: "
+                        "use another --out for a different protocol, or the same --episodes to resume."
+                    )
+                rows.append(row)
             else:
                 spec_dict = None if spec is None else asdict(spec)
                 job = (teacher_name, weights, data_path, spec_dict, seed, episodes, out_file, acting == "sample")
