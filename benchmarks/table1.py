@@ -20,7 +20,11 @@ def main() -> None:
     parser.add_argument("--prototypes", type=int, default=None, help="Shared-PW-Net P (default: 2 per action)")
     parser.add_argument("--slots", type=int, default=2, help="Shared-PW-Net S")
     args = parser.parse_args()
-    run_table(args, lambda t: paper_models(args.prototypes or 2 * t.num_actions, args.slots), "table1", "Table 1")
+
+    def models(teacher):
+        return paper_models(args.prototypes or 2 * teacher.num_actions, args.slots, teacher.discrete)
+
+    run_table(args, models, "table1", "Table 1")
 
 
 if __name__ == "__main__":

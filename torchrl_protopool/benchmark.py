@@ -73,14 +73,20 @@ class ModelSpec:
         return student, DistillConfig(init=self.init, **cfg)
 
 
-def paper_models(prototypes: int, slots: int) -> list[ModelSpec]:
-    """Table 1's rows: Shared-PW-Net, PW-Net (10 epochs, as Kenny et al.), PW-Net*, PW-Net**, BC-MLP."""
+def paper_models(prototypes: int, slots: int, discrete: bool) -> list[ModelSpec]:
+    """Table 1's rows: Shared-PW-Net, PW-Net (10 epochs, as Kenny et al.), PW-Net*, PW-Net**, BC-MLP.
+
+    PW-Net* / PW-Net** get as many prototypes as PW-Net: one per discrete action, two per
+    continuous dimension (its two signs, e.g. left / right), since one non-negative
+    similarity per dimension cannot drive a tanh output both ways.
+    """
     pw_config = {"epochs": 10, "freeze_last": 0}
+    star_slots = 1 if discrete else 2
     return [
         ModelSpec(f"Shared-PW-Net P{prototypes}-S{slots} kmeans", "shared", prototypes, slots),
         ModelSpec("PW-Net", "pwnet", config=pw_config),
-        ModelSpec("PW-Net*", "pwnet_star", slots=1, final_projection=True),
-        ModelSpec("PW-Net**", "pwnet_star", slots=1),
+        ModelSpec("PW-Net*", "pwnet_star", slots=star_slots, final_projection=True),
+        ModelSpec("PW-Net**", "pwnet_star", slots=star_slots),
         ModelSpec("BC-MLP", "bc_mlp", config={"freeze_last": 0}),
     ]
 
@@ -172,7 +178,8 @@ def run_protocol(
             rows.append(_job(job))
             bar.update(1)
     bar.close()
-    return rows
+    order = {name: i for i, name in enumerate(["teacher", *(m.name for m in models)])}
+    return sorted(rows, key=lambda r: (order[r["model"]], r["seed"]))  # table rows in model order
 
 
 def aggregate(rows: list[dict], discrete: bool) -> list[dict]:
