@@ -174,7 +174,8 @@ class PrototypeDistillationLoss(LossModule):
         if not self.has_prototypes:
             return TensorDict({"loss_distill": self._distill(output, td)}, batch_size=[])
         sim = td.get(self.tensor_keys.similarity)
-        assignment = td.get(self.tensor_keys.assignment).reshape(-1, *td.get(self.tensor_keys.assignment).shape[-3:])[0]
+        assignment = td.get(self.tensor_keys.assignment)
+        assignment = assignment.reshape(-1, *assignment.shape[-3:])[0]  # the same for every state
         # prototypes present in any slot of each action: [N, M], soft while training
         present = assignment.sum(-1).clamp(max=1.0)[self._state_actions(td)]
         cluster = -(sim * present).max(-1).values.mean()

@@ -54,33 +54,19 @@ def load_state_dict_checked(module: nn.Module, path: str | Path, what: str) -> N
     module.load_state_dict(state)
 
 
-class _ActorCritic(nn.Module):
-    """nikhilbarhate99/Actor-Critic-PyTorch: affine 8→128, action_layer 128→4, value_layer 128→1."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.affine = nn.Linear(8, 128)
-        self.action_layer = nn.Linear(128, 4)
-        self.value_layer = nn.Linear(128, 1)
-
-
-class _TD3Actor(nn.Module):
-    """nikhilbarhate99/TD3-PyTorch-BipedalWalker-v2 actor: l1 8→400, l2 400→300, l3 300→2."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.l1 = nn.Linear(8, 400)
-        self.l2 = nn.Linear(400, 300)
-        self.l3 = nn.Linear(300, 2)
+def _named_linears(**shapes: tuple[int, int]) -> nn.ModuleDict:
+    """Linear layers under the names a state dict uses (``name.weight``, ``name.bias``)."""
+    return nn.ModuleDict({name: nn.Linear(i, o) for name, (i, o) in shapes.items()})
 
 
 def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Discrete LunarLander-v3 actor-critic: ``softmax(action_layer(relu(affine(obs))))``,
     sampled from a categorical; the latent is ``relu(affine(obs))`` (128-d)."""
-    net = _ActorCritic()
+    # nikhilbarhate99/Actor-Critic-PyTorch
+    net = _named_linears(affine=(8, 128), action_layer=(128, 4), value_layer=(128, 1))
     load_state_dict_checked(net, path, "lunarlander-ac")
-    encoder = TensorDictModule(nn.Sequential(net.affine, nn.ReLU()), ["observation"], ["latent"])
-    head = TensorDictModule(net.action_layer, ["latent"], ["logits"])
+    encoder = TensorDictModule(nn.Sequential(net["affine"], nn.ReLU()), ["observation"], ["latent"])
+    head = TensorDictModule(net["action_layer"], ["latent"], ["logits"])
     env = make_lunarlander()
     actor = ProbabilisticActor(
         TensorDictSequential(encoder, head),
@@ -95,10 +81,12 @@ def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[..., EnvBas
 def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Continuous LunarLander-v3 TD3 actor: ``tanh(l3(relu(l2(relu(l1(obs))))))``; the
     latent is ``relu(l2(relu(l1(obs))))`` (300-d)."""
-    net = _TD3Actor()
+    # nikhilbarhate99/TD3-PyTorch-BipedalWalker-v2 actor
+    net = _named_linears(l1=(8, 400), l2=(400, 300), l3=(300, 2))
     load_state_dict_checked(net, path, "lunarlander-td3")
-    encoder = TensorDictModule(nn.Sequential(net.l1, nn.ReLU(), net.l2, nn.ReLU()), ["observation"], ["latent"])
-    head = TensorDictModule(nn.Sequential(net.l3, nn.Tanh()), ["latent"], ["action"])
+    layers = [net["l1"], nn.ReLU(), net["l2"], nn.ReLU()]
+    encoder = TensorDictModule(nn.Sequential(*layers), ["observation"], ["latent"])
+    head = TensorDictModule(nn.Sequential(net["l3"], nn.Tanh()), ["latent"], ["action"])
     env_factory = functools.partial(make_lunarlander, continuous=True)
     env = env_factory()
     actor = TensorDictSequential(encoder, head)
