@@ -80,6 +80,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--collect-episodes", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--members", type=int, default=15, help="seeds trained together in one vmapped run")
     args = parser.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -103,6 +104,17 @@ def main() -> None:
         epoch_s.append(time.perf_counter() - t0)
     epoch_mean, epoch_se = mean_se(epoch_s)
 
+    # 1b. several seeds in one vmapped run (how the table harness trains its 15 seeds)
+    stacked = Distiller(
+        SharedPWNet(teacher, 8, 2), dataset, cfg, seeds=range(args.members), logger=None, progress=False
+    )
+    stacked_s = []
+    for e in range(1, args.epochs + 1):
+        t0 = time.perf_counter()
+        stacked.fit(until_epoch=e)
+        stacked_s.append(time.perf_counter() - t0)
+    stacked_mean, stacked_se = mean_se(stacked_s)
+
     # 2. forward passes
     student.eval()
     forward = [forward_ratio(student, teacher, dataset, b, args.repeats) for b in (1, 256)]
@@ -118,6 +130,12 @@ def main() -> None:
     results = {
         "dataset_states": len(dataset),
         "distill_epoch_s": {"mean": epoch_mean, "se": epoch_se, "epochs": args.epochs, "batch_size": 32},
+        "stacked_epoch_s": {
+            "members": args.members,
+            "mean": stacked_mean,
+            "se": stacked_se,
+            "speedup": args.members * epoch_mean / stacked_mean,
+        },
         "forward": forward,
         "collection": {
             "states": len(collected),
@@ -129,14 +147,16 @@ def main() -> None:
     }
     (out / "core_speed.json").write_text(json.dumps(results, indent=2))
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
+    fig, ax = plt.subplots(figsize=(7.5, 3.2))
     labels = [
         "student/teacher\nforward, batch 1",
         "student/teacher\nforward, batch 256",
         "collector/plain gym\nframes/s",
+        f"{args.members} seeds vmapped\nvs one by one",
     ]
-    values = [forward[0]["ratio"], forward[1]["ratio"], results["collection"]["ratio"]]
-    ax.bar(labels, values, color=["tab:blue", "tab:blue", "tab:orange"])
+    speedup = results["stacked_epoch_s"]["speedup"]
+    values = [forward[0]["ratio"], forward[1]["ratio"], results["collection"]["ratio"], speedup]
+    ax.bar(labels, values, color=["tab:blue", "tab:blue", "tab:orange", "tab:green"])
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     for i, v in enumerate(values):
         ax.text(i, v, f"{v:.2f}", ha="center", va="bottom")

@@ -76,6 +76,9 @@ def test_pwnet_only_projections_train(dataset, teacher, tmp_path):
     assert torch.equal(student.head.weight, slots_from_weight(torch.tensor(w))[1])
     reloaded = StudentPolicy.load(tmp_path / "student.pt", teacher)
     assert isinstance(reloaded, PWNet) and torch.equal(reloaded.head.prototypes, student.head.prototypes)
+    frozen = DistillConfig(epochs=2, freeze_last=1, batch_size=64)  # PW-Net has nothing but φ to train
+    with pytest.raises(ValueError, match=r"nothing left to train.*freeze_last=0"):
+        Distiller(student, dataset, frozen, logger=None, progress=False).fit()
 
 
 @pytest.mark.parametrize("final_only", [True, False])

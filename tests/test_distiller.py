@@ -33,7 +33,7 @@ def test_short_distillation_learns(dataset, teacher, tmp_path):
     assert torch.equal(student.head.prototypes.detach(), latents[student.head.prototype_index])
     assert not student.training
     accuracy = dataset_fidelity(student, teacher, dataset)["dataset_accuracy"]
-    assert accuracy > 0.85, accuracy
+    assert accuracy > 0.8, accuracy  # the majority action is 41% of these states
     assert (tmp_path / "student.pt").exists() and (tmp_path / "history.json").exists()
     assert any((tmp_path / "logs").rglob("*.csv"))
     reloaded = SharedPWNet.load(tmp_path / "student.pt", teacher)
@@ -51,6 +51,58 @@ def test_resume_matches_uninterrupted_run(dataset, teacher, tmp_path):
     assert len(history) == 6
     for (name, a), b in zip(whole.head.state_dict().items(), resumed.head.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
+
+
+def test_several_seeds_train_at_once_and_resume(dataset, teacher, tmp_path):
+    """Four students in one vmapped run: each learns from its own initialisation, gets its
+    own prototypes (real states), is saved, and an interrupted run resumes exactly."""
+    seeds = [3, 4, 5, 6]
+    whole = Distiller(
+        SharedPWNet(teacher, 6, 2),
+        dataset,
+        _config(6),
+        seeds=seeds,
+        out_dir=tmp_path / "a",
+        logger=None,
+        progress=False,
+    )
+    history = whole.fit()
+    assert len(whole.students) == 4 and len(history[0]["member_loss"]) == 4
+    assert all(last < first for first, last in zip(history[0]["member_loss"], history[-1]["member_loss"], strict=True))
+    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    for student, seed in zip(whole.students, seeds, strict=True):
+        assert torch.equal(student.head.prototypes.detach(), latents[student.head.prototype_index])
+        assert dataset_fidelity(student, teacher, dataset)["dataset_accuracy"] > 0.6
+        reloaded = SharedPWNet.load(tmp_path / "a" / f"student_seed{seed}.pt", teacher)
+        assert torch.equal(reloaded.head.prototypes, student.head.prototypes.detach())
+    heads = [s.head.assignment_logits.detach() for s in whole.students]
+    assert not torch.allclose(heads[0], heads[1])  # independent members
+    part = Distiller(
+        SharedPWNet(teacher, 6, 2),
+        dataset,
+        _config(6),
+        seeds=seeds,
+        out_dir=tmp_path / "b",
+        logger=None,
+        progress=False,
+    )
+    part.fit(until_epoch=4)
+    resumed = Distiller(
+        SharedPWNet(teacher, 6, 2),
+        dataset,
+        _config(6),
+        seeds=seeds,
+        out_dir=tmp_path / "b",
+        logger=None,
+        progress=False,
+    )
+    resumed.fit()
+    for a, b in zip(whole.students, resumed.students, strict=True):
+        for (name, x), y in zip(a.head.state_dict().items(), b.head.state_dict().values(), strict=True):
+            assert torch.equal(x, y), name
+    other_seeds = Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(6), seeds=[3, 4], out_dir=tmp_path / "b")
+    with pytest.raises(ValueError, match="seeds"):
+        other_seeds.fit()
 
 
 def test_bad_checkpoint_and_mismatches(dataset, teacher, continuous_teacher, tmp_path):

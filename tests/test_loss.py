@@ -109,3 +109,26 @@ def test_kl_and_mse_and_set_keys(teacher, continuous_teacher):
     td = TensorDict({"latent": z, ("teacher", "action"): target}, [6])
     out = cont.prototype_module(td.clone())["protopool", "output"]
     assert c_loss(td)["loss_distill"].item() == pytest.approx(((out - target) ** 2).mean().item(), rel=1e-5)
+
+
+def test_stacked_members_match_their_single_losses_and_gradients(teacher):
+    """Several students in one loss (vmapped): each member's terms and gradients are those
+    of its own single-student loss on its own batch (eval mode: no Gumbel noise)."""
+    torch.manual_seed(1)
+    members = [SharedPWNet(teacher, 6, 2).eval() for _ in range(3)]
+    stacked = PrototypeDistillationLoss(members)
+    singles = [PrototypeDistillationLoss(m) for m in members]
+    batch = torch.stack([_batch(teacher, 8), _batch(teacher, 8).apply(lambda x: x.flip(0)), _batch(teacher, 8)])
+    batch["latent"] = torch.randn(3, 8, teacher.latent_dim)
+    out = stacked(batch)
+    sum(out.values()).sum().backward()
+    grads = stacked.student_network_params.get(("module", "prototypes")).grad
+    for i, loss_fn in enumerate(singles):
+        ref = loss_fn(batch[i])
+        for key in loss_fn.out_keys:
+            torch.testing.assert_close(out[key][i], ref[key])
+        sum(ref.values()).backward()
+        torch.testing.assert_close(grads[i], members[i].head.prototypes.grad)
+    assert not torch.allclose(grads[0], grads[1])
+    with pytest.raises(ValueError, match=r"\[3, batch\] tensordict"):
+        stacked(batch[0])

@@ -91,37 +91,41 @@ def paper_models(prototypes: int, slots: int, discrete: bool) -> list[ModelSpec]
     ]
 
 
-def _job(args: tuple) -> dict:
-    """Train and evaluate one (model, seed), or evaluate the teacher on that seed's
-    episodes (``spec_dict`` None); runs in a worker process."""
-    teacher_name, weights, data_path, spec_dict, seed, episodes, out_file, sample = args
+def _job(args: tuple) -> list[dict]:
+    """Train the students of one model, one per seed, in one vmapped run, then evaluate
+    each on its seed's episodes (``spec_dict`` None: evaluate the teacher on them); runs
+    in a worker process and writes each seed's row as soon as it is evaluated."""
+    teacher_name, weights, data_path, spec_dict, seeds, episodes, out_files, sample = args
     torch.set_num_threads(1)
     teacher, env_factory = load_named_teacher(teacher_name, weights)
     dataset = TeacherDataset.load(data_path)
     if spec_dict is None:
-        name, policy = "teacher", teacher.actor
+        name, policies = "teacher", [teacher.actor] * len(seeds)
     else:
         spec = ModelSpec(**spec_dict)
-        policy, cfg = spec.build(teacher, dataset)
-        cfg.seed = seed
+        template, cfg = spec.build(teacher, dataset)
         if sample and teacher.discrete and spec.kind != "pwnet":
             cfg.distill = "kl"  # match the sampling teacher's distribution, then sample from it
-        Distiller(policy, dataset, cfg, logger=None, progress=False).fit(resume=False)
-        name = spec.name
-    res = evaluate(
-        env_factory,
-        {name: policy},
-        episodes,
-        seed=10_000 + 1_000 * seed,
-        teacher=teacher,
-        dataset=dataset,
-        exploration_type=ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC,
-        progress=False,
-    )
-    row = {"model": name, "seed": seed, **res[name]}
-    Path(out_file).parent.mkdir(parents=True, exist_ok=True)
-    Path(out_file).write_text(json.dumps(row))
-    return row
+        distiller = Distiller(template, dataset, cfg, seeds=seeds, logger=None, progress=False)
+        distiller.fit(resume=False)
+        name, policies = spec.name, distiller.students
+    rows = []
+    for seed, policy, out_file in zip(seeds, policies, out_files, strict=True):
+        res = evaluate(
+            env_factory,
+            {name: policy},
+            episodes,
+            seed=10_000 + 1_000 * seed,
+            teacher=teacher,
+            dataset=dataset,
+            exploration_type=ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC,
+            progress=False,
+        )
+        row = {"model": name, "seed": seed, **res[name]}
+        Path(out_file).parent.mkdir(parents=True, exist_ok=True)
+        Path(out_file).write_text(json.dumps(row))
+        rows.append(row)
+    return rows
 
 
 def run_protocol(
@@ -139,6 +143,9 @@ def run_protocol(
     """Collect the dataset once (``out_dir/data``), then train/evaluate every (model, seed)
     not already in ``out_dir/runs``; returns all per-seed rows.
 
+    The seeds of one model train together (:class:`Distiller` with ``seeds``); the models
+    and the teacher's evaluation are spread over ``workers`` processes.
+
     ``acting="sample"``: the teacher collects and is evaluated sampling its actions, the
     discrete prototype students are distilled with KL to its logits and sample too
     (PW-Net's fixed W' keeps cross-entropy). Accuracy stays agreement with the teacher's
@@ -153,6 +160,7 @@ def run_protocol(
     jobs, rows = [], []
     for spec in [None, *models]:
         name = "teacher" if spec is None else spec.name
+        missing, out_files = [], []
         for seed in range(seeds):
             out_file = out_dir / "runs" / name.replace("*", "star").replace(" ", "_") / f"seed{seed}.json"
             if out_file.exists():
@@ -164,19 +172,22 @@ def run_protocol(
                     )
                 rows.append(row)
             else:
-                spec_dict = None if spec is None else asdict(spec)
-                job = (teacher_name, weights, data_path, spec_dict, seed, episodes, out_file, acting == "sample")
-                jobs.append(job)
-    bar = tqdm(total=len(jobs), desc=f"{teacher_name}: students", unit="run")
+                missing.append(seed)
+                out_files.append(out_file)
+        if missing:
+            spec_dict = None if spec is None else asdict(spec)
+            jobs.append((teacher_name, weights, data_path, spec_dict, missing, episodes, out_files, acting == "sample"))
+    bar = tqdm(total=sum(len(job[4]) for job in jobs), desc=f"{teacher_name}: students", unit="run")
     if workers > 1 and len(jobs) > 1:
         with mp.get_context("spawn").Pool(workers) as pool:
-            for row in pool.imap_unordered(_job, jobs):
-                rows.append(row)
-                bar.update(1)
+            for done in pool.imap_unordered(_job, jobs):
+                rows += done
+                bar.update(len(done))
     else:
         for job in jobs:
-            rows.append(_job(job))
-            bar.update(1)
+            done = _job(job)
+            rows += done
+            bar.update(len(done))
     bar.close()
     order = {name: i for i, name in enumerate(["teacher", *(m.name for m in models)])}
     return sorted(rows, key=lambda r: (order[r["model"]], r["seed"]))  # table rows in model order

@@ -215,7 +215,9 @@ class PrototypeHead(nn.Module):
         if self.assignment_logits is None:
             return self.fixed_assignment
         if self.training:
-            return F.gumbel_softmax(self.assignment_logits * self.gumbel_scale, tau=float(self.gumbel_tau), dim=1)
+            # F.gumbel_softmax's arithmetic, with a tensor temperature so that it runs under vmap
+            gumbels = -torch.empty_like(self.assignment_logits).exponential_().log()
+            return ((self.assignment_logits * self.gumbel_scale + gumbels) / self.gumbel_tau).softmax(1)
         return F.one_hot(self.assignment_logits.argmax(1), self.num_prototypes).transpose(1, 2).float()
 
     def assigned_prototypes(self) -> torch.Tensor:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -9,6 +11,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
+from torch import vmap
 from torchrl.objectives.common import LossModule
 
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY, action_index
@@ -63,7 +66,10 @@ class PrototypeDistillationLoss(LossModule):
     Args:
         student: a :class:`~torchrl_protopool.SharedPWNet`, a baseline (``PWNet``,
             ``PWNetStar``, ``BCMLP``: the latter gets ``loss_distill`` only), or the
-            ``prototype_module`` of one.
+            ``prototype_module`` of one. A list of students of the same architecture
+            trains them all at once (independent seeds): their parameters are stacked,
+            the forward takes a ``[num_members, batch]`` tensordict and is vmapped, and
+            every term has shape ``[num_members]`` (sum them to backpropagate).
 
     Keyword Args:
         distill: ``"ce"`` or ``"kl"`` (discrete), ``"mse"`` (continuous). Defaults to
@@ -106,7 +112,7 @@ class PrototypeDistillationLoss(LossModule):
 
     def __init__(
         self,
-        student: StudentPolicy | TensorDictModule,
+        student: StudentPolicy | TensorDictModule | Sequence[StudentPolicy],
         *,
         distill: str | None = None,
         orthogonality_coeff: float = 1.0,
@@ -115,6 +121,11 @@ class PrototypeDistillationLoss(LossModule):
         l1_coeff: float = 1e-5,
     ) -> None:
         super().__init__()
+        members = list(student) if isinstance(student, (list, tuple)) else None
+        if members is not None:
+            if not members:
+                raise ValueError("give at least one student.")
+            student = members[0]
         network = student.prototype_module if isinstance(student, StudentPolicy) else student
         self.discrete = student.discrete if isinstance(student, StudentPolicy) else distill != "mse"
         distill = distill or ("ce" if self.discrete else "mse")
@@ -130,7 +141,15 @@ class PrototypeDistillationLoss(LossModule):
         }
         # heads without prototypes (BC-MLP) get the distillation term only
         self.has_prototypes = isinstance(network.module, PrototypeHead)
-        self.convert_to_functional(network, "student_network")
+        self.num_members = None if members is None else len(members)
+        if members is None:
+            self.convert_to_functional(network, "student_network")
+        else:  # the members' parameters stacked along a leading dim, as TorchRL's ensembles
+            modules = [m.prototype_module for m in members]
+            self.convert_to_functional(modules, "student_network", expand_dim=len(members))
+            # vmapped calls swap the stacked parameters in and out of the template module:
+            # a copy, so that the members' own parameters are left as they are
+            self.__dict__["student_network"] = copy.deepcopy(modules[0])
         self.set_keys(output=network.out_keys[0])
         if self.has_prototypes:
             self.register_buffer("off_action", 1.0 - network.module.own_slots)
@@ -161,12 +180,23 @@ class PrototypeDistillationLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.num_members is None:
+            return self._member_losses(tensordict, self.student_network_params)
+        if tensordict.batch_dims < 2 or tensordict.shape[0] != self.num_members:
+            raise ValueError(
+                f"this loss trains {self.num_members} students at once: give it a [{self.num_members}, batch] "
+                f"tensordict (one batch per student), got batch size {tuple(tensordict.shape)}."
+            )
+        # one vmapped call for all members: each its own parameters, batch and Gumbel noise
+        return vmap(self._member_losses, (0, 0), randomness="different")(tensordict, self.student_network_params)
+
+    def _member_losses(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
         td = tensordict.copy()
         net = self.student_network
         # Call the head's nn.Module and set its outputs ourselves: TensorDictModule's writer
         # passes each output through TensorDict.from_any, which runs importlib's
         # find_spec("pandas") every time (0.3 ms per output when pandas is absent).
-        with self.student_network_params.to_module(net):
+        with params.to_module(net):
             outputs = net.module(*(td.get(key) for key in net.in_keys))
         for key, value in zip(net.out_keys, outputs if isinstance(outputs, tuple) else (outputs,), strict=True):
             td.set(key, value)
@@ -180,7 +210,7 @@ class PrototypeDistillationLoss(LossModule):
         present = assignment.sum(-1).clamp(max=1.0)[self._state_actions(td)]
         cluster = -(sim * present).max(-1).values.mean()
         separation = (sim * (1 - present)).max(-1).values.mean()
-        weight = self.student_network_params["module", "weight"]
+        weight = params["module", "weight"]
         c = self.coeffs
         return TensorDict(
             {

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import copy
 import json
+import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
+from torchrl.data import SamplerWithoutReplacement
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from tqdm.auto import tqdm
 
@@ -70,24 +75,32 @@ def _make_logger(logger: str | Logger | None, out_dir: Path | None) -> Logger | 
 
 
 class Distiller:
-    """Distil a teacher dataset into a prototype student.
+    """Distil a teacher dataset into a prototype student, or into several at once.
 
-    Epochs over the replay buffer (``SamplerWithoutReplacement``) with Adam and an
-    exponential LR decay; the Gumbel schedule sharpens the slot assignment; prototypes are
-    projected onto real states on the projection schedule; the last ``freeze_last`` epochs
-    train only the assignment and W. After each epoch a checkpoint is written atomically
-    to ``out_dir/checkpoint.pt``, so :meth:`fit` resumes where an interrupted run stopped
-    and ends with the same weights as an uninterrupted one (each epoch is seeded from
-    ``seed`` and its number).
+    Epochs of shuffled batches (``SamplerWithoutReplacement`` over the dataset's replay
+    buffer storage) with Adam and an exponential LR decay; the Gumbel schedule sharpens
+    the slot assignment; prototypes are projected onto real states on the projection
+    schedule; the last ``freeze_last`` epochs train only the assignment and W. After each
+    epoch a checkpoint is written atomically to ``out_dir/checkpoint.pt``, so :meth:`fit`
+    resumes where an interrupted run stopped and ends with the same weights as an
+    uninterrupted one (each epoch is seeded from the seed and its number).
+
+    With ``seeds``, one student per seed trains in the same process: independent
+    initialisation, batches and Gumbel noise, but one vmapped forward/backward for all
+    (TorchRL's ensemble idiom, ``convert_to_functional(..., expand_dim=n)``), which on a
+    CPU costs little more than one student: the per-step overhead is shared.
 
     Args:
-        student: the student to train (its head is re-initialised from ``config.seed``).
+        student: the student to train (its head is re-initialised from the seed); with
+            several seeds, the first member (the others are copies of it).
         dataset: the teacher dataset.
         config: hyperparameters, see :class:`DistillConfig`.
 
     Keyword Args:
-        loss_module: defaults to ``PrototypeDistillationLoss(student)``.
-        out_dir: where checkpoints, logs, ``history.json`` and ``student.pt`` go.
+        seeds: train one student per seed (default: ``[config.seed]``); see :attr:`students`.
+        loss_module: defaults to ``PrototypeDistillationLoss`` of the student(s).
+        out_dir: where checkpoints, logs, ``history.json`` and ``student.pt`` (several
+            seeds: ``student_seed<s>.pt``) go.
         logger: ``"csv"`` (default), ``"tensorboard"``, a torchrl ``Logger``, or ``None``.
         progress: show a tqdm bar.
 
@@ -96,6 +109,7 @@ class Distiller:
         >>> history = distiller.fit()
         >>> history[-1]["loss"] < history[0]["loss"]
         True
+        >>> five = Distiller(SharedPWNet(teacher, 8, 2), dataset, seeds=range(5)).fit()
     """
 
     def __init__(
@@ -104,13 +118,17 @@ class Distiller:
         dataset: TeacherDataset,
         config: DistillConfig | None = None,
         *,
+        seeds: Sequence[int] | None = None,
         loss_module: PrototypeDistillationLoss | None = None,
         out_dir: str | Path | None = None,
         logger: str | Logger | None = "csv",
         progress: bool = True,
     ) -> None:
-        self.student, self.dataset = student, dataset
+        self.dataset = dataset
         self.config = config or DistillConfig()
+        self.seeds = [self.config.seed] if seeds is None else [int(s) for s in seeds]
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}.")
         if dataset.meta["latent_dim"] != student.head.latent_dim:
             raise ValueError(
                 f"the dataset's latents have size {dataset.meta['latent_dim']} but the student expects "
@@ -121,41 +139,83 @@ class Distiller:
                 f"the dataset holds {dataset.meta['num_actions']} {'discrete' if dataset.discrete else 'continuous'} "
                 f"actions, the student {student.head.num_actions} {'discrete' if student.discrete else 'continuous'}."
             )
-        self.loss_module = loss_module or PrototypeDistillationLoss(student, distill=self.config.distill)
+        self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
+        self.stacked = len(self.seeds) > 1
+        self.loss_module = loss_module or PrototypeDistillationLoss(
+            self.students if self.stacked else student, distill=self.config.distill
+        )
+        if self.loss_module.num_members != (len(self.seeds) if self.stacked else None):
+            raise ValueError(
+                f"the loss module trains {self.loss_module.num_members or 1} students, the distiller "
+                f"{len(self.seeds)} seeds: build it from the list of students."
+            )
+        # only the stored keys the loss reads are gathered per batch (not frames, not obs)
+        self._data = dataset.storage.select(*self.loss_module.in_keys[1:], self.loss_module.in_keys[0])
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.logger = _make_logger(logger, self.out_dir)
         self.progress = progress
         cfg = self.config
         head = student.head
         # prototype machinery only where there are prototypes that move (not PW-Net, not BC-MLP)
-        self.prototype_head = head if isinstance(head, PrototypeHead) else None
-        self.movable_prototypes = self.prototype_head is not None and head.train_prototypes
+        self.has_prototypes = isinstance(head, PrototypeHead)
+        self.movable_prototypes = self.has_prototypes and head.train_prototypes
         schedule = cfg.projection.epochs(cfg.epochs, cfg.freeze_last)
         self.projection_epochs = set(schedule) if self.movable_prototypes else set()
         last_projection = max(self.projection_epochs, default=-1)
         self.best_from = max(last_projection + 1, cfg.epochs - cfg.freeze_last)
         self._reset_state()
 
+    @property
+    def student(self) -> StudentPolicy:
+        """The (first) student."""
+        return self.students[0]
+
     def _reset_state(self) -> None:
         cfg = self.config
-        self.optimizer = torch.optim.Adam(self.student.head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.optimizer = torch.optim.Adam(self.loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=cfg.lr_gamma)
         self.history: list[dict] = []
-        self.best: tuple[float, dict] | None = None
+        self.best: list[tuple[float, dict] | None] = [None] * len(self.seeds)
         self.epoch = 0
         self._started = False
 
+    @torch.no_grad()
+    def _push(self) -> None:
+        """Copy the students' parameters, buffers and trainable flags into the stacked
+        parameters the loss trains (after per-student work: init, projection, schedules)."""
+        if not self.stacked:  # the loss holds the student's own parameters
+            return
+        stacked = self.loss_module.student_network_params
+        for i, student in enumerate(self.students):
+            for key, value in TensorDict.from_module(student.prototype_module).items(True, True):
+                stacked.get(key)[i].copy_(value)
+        for key, value in TensorDict.from_module(self.student.prototype_module).items(True, True):
+            if isinstance(value, torch.nn.Parameter):
+                stacked.get(key).requires_grad_(value.requires_grad)
+
+    @torch.no_grad()
+    def _pull(self) -> None:
+        """Copy the trained stacked parameters back into each student."""
+        if not self.stacked:
+            return
+        stacked = self.loss_module.student_network_params
+        for i, student in enumerate(self.students):
+            for key, value in TensorDict.from_module(student.prototype_module).items(True, True):
+                value.copy_(stacked.get(key)[i])
+
     def _start(self, resume: bool) -> None:
-        """Restore the checkpoint, or initialise the student from the seed."""
+        """Restore the checkpoint, or initialise every student from its seed."""
         ckpt = self.checkpoint_path
         if resume and ckpt is not None and ckpt.exists():
             self._restore(ckpt)
         else:
             self._reset_state()
-            torch.manual_seed(self.config.seed)
-            self.student.head.reset_parameters()
-            if self.movable_prototypes:
-                init_prototypes(self.student.head, self.dataset, self.config.init, self.config.seed)
+            for student, seed in zip(self.students, self.seeds, strict=True):
+                torch.manual_seed(seed)
+                student.head.reset_parameters()
+                if self.movable_prototypes:
+                    init_prototypes(student.head, self.dataset, self.config.init, seed)
+        self._push()
         self._started = True
 
     @property
@@ -165,52 +225,74 @@ class Distiller:
     def _state(self) -> dict:
         return {
             "config": self.config.to_dict(),
+            "seeds": self.seeds,
             "student": self.student.student_config(),
-            "head": self.student.head.state_dict(),
+            "heads": [s.head.state_dict() for s in self.students],
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "epoch": self.epoch,
             "history": self.history,
-            "best_loss": self.best[0] if self.best else None,
-            "best_head": self.best[1] if self.best else None,
+            "best": self.best,
         }
 
     def _restore(self, path: Path) -> None:
         ckpt = load_checkpoint(
-            path, required=("head", "optimizer", "scheduler", "epoch"), what="distillation checkpoint"
+            path, required=("heads", "optimizer", "scheduler", "epoch", "seeds"), what="distillation checkpoint"
         )
-        if ckpt.get("student") != self.student.student_config():
+        if ckpt.get("student") != self.student.student_config() or ckpt["seeds"] != self.seeds:
             raise ValueError(
-                f"checkpoint {path} is of a student {ckpt.get('student')}, not {self.student.student_config()}: "
-                "use another out_dir or the same student settings."
+                f"checkpoint {path} is of a student {ckpt.get('student')} with seeds {ckpt['seeds']}, not "
+                f"{self.student.student_config()} with seeds {self.seeds}: use another out_dir or the same settings."
             )
-        self.student.head.load_state_dict(ckpt["head"])
+        for student, head in zip(self.students, ckpt["heads"], strict=True):
+            student.head.load_state_dict(head)
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
-        self.epoch, self.history = ckpt["epoch"], ckpt["history"]
-        self.best = (ckpt["best_loss"], ckpt["best_head"]) if ckpt.get("best_head") is not None else None
+        self.epoch, self.history, self.best = ckpt["epoch"], ckpt["history"], ckpt["best"]
 
-    def _train_epoch(self) -> dict:
-        sums: dict[str, float] = {}
+    def _epoch_indices(self, epoch: int) -> list[torch.Tensor]:
+        """Per step, the [members, batch] dataset indices: each member's own shuffle,
+        drawn by a fresh ``SamplerWithoutReplacement`` seeded from its seed and the epoch."""
+        storage = self.dataset.buffer.storage
+        steps = math.ceil(len(self.dataset) / self.config.batch_size)
+        per_member = []
+        for seed in self.seeds:
+            torch.manual_seed(seed * 1_000_003 + epoch)
+            sampler = SamplerWithoutReplacement(drop_last=False)
+            per_member.append([sampler.sample(storage, self.config.batch_size)[0] for _ in range(steps)])
+        return [torch.stack([torch.as_tensor(m[step]) for m in per_member]) for step in range(steps)]
+
+    def _train_epoch(self, epoch: int) -> list[dict]:
+        """One epoch; per member, its mean loss terms and ``loss`` (their sum)."""
+        if not any(p.requires_grad for p in self.loss_module.parameters()):
+            raise ValueError(
+                f"epoch {epoch}: this student has nothing left to train (its representation is frozen in the last "
+                f"freeze_last={self.config.freeze_last} epochs, and its assignment and W are fixed): set freeze_last=0."
+            )
+        sums: dict[str, torch.Tensor] = {}
         n = 0
-        # a fresh sampler per epoch: its permutation then comes from this epoch's seed only
-        for batch in self.dataset.batches(self.config.batch_size):
+        batches = self._epoch_indices(epoch)
+        torch.manual_seed(self.seeds[0] * 1_000_003 + epoch + 1)  # the Gumbel noise
+        for index in batches:
+            batch = self._data[index] if self.stacked else self._data[index[0]]
             losses = self.loss_module(batch)
-            total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-            if not torch.isfinite(total):
-                bad = [k for k, v in losses.items() if not torch.isfinite(v)]
+            terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
+            member_total = sum(terms.values())
+            if not torch.isfinite(member_total).all():
+                bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
                 raise NonFiniteLossError(
                     f"epoch {self.epoch}: {bad} became non-finite; lower the learning rate "
                     f"(lr={self.config.lr}) or check the dataset with TeacherDataset.check_finite()."
                 )
             self.optimizer.zero_grad()
-            total.backward()
+            member_total.sum().backward()  # members share no parameter: each gets its own gradient
             self.optimizer.step()
-            for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + v.item() * len(batch)
-            sums["loss"] = sums.get("loss", 0.0) + total.item() * len(batch)
-            n += len(batch)
-        return {k: v / n for k, v in sums.items()}
+            size = index.shape[-1]
+            for k, v in (*terms.items(), ("loss", member_total)):
+                sums[k] = sums.get(k, 0.0) + v.detach() * size
+            n += size
+        means = {k: (v / n).reshape(-1).tolist() for k, v in sums.items()}
+        return [{k: v[i] for k, v in means.items()} for i in range(len(self.seeds))]
 
     def fit(self, resume: bool = True, until_epoch: int | None = None) -> list[dict]:
         """Train, resuming from ``out_dir/checkpoint.pt`` if it exists and ``resume``.
@@ -222,8 +304,9 @@ class Distiller:
                 call ``fit`` again to continue.
 
         Returns:
-            One dict of mean loss terms (plus ``epoch``, ``lr``, ``gumbel_scale``,
-            ``gumbel_tau``, ``projected``) per epoch trained so far.
+            One dict per epoch trained so far: the loss terms and ``loss`` (averaged over
+            the members when several seeds train), ``member_loss`` (each member's total),
+            ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``projected``.
         """
         cfg = self.config
         ckpt = self.checkpoint_path
@@ -231,24 +314,39 @@ class Distiller:
             self._start(resume)
         end = cfg.epochs if until_epoch is None else min(until_epoch, cfg.epochs)
         bar = tqdm(total=cfg.epochs, initial=self.epoch, desc="distill", unit="ep", disable=not self.progress)
-        self.student.train()
+        for student in self.students:
+            student.train()
         while self.epoch < end:
             e = self.epoch
-            torch.manual_seed(cfg.seed * 1_000_003 + e)
             scale, tau = cfg.gumbel(e)
-            if self.prototype_head is not None:
-                self.prototype_head.set_gumbel(scale, tau)
-                self.prototype_head.freeze_representation(e >= cfg.epochs - cfg.freeze_last)
+            if self.has_prototypes:
+                for student in self.students:
+                    student.head.set_gumbel(scale, tau)
+                    student.head.freeze_representation(e >= cfg.epochs - cfg.freeze_last)
+                self._push()
             lr = self.optimizer.param_groups[0]["lr"]
-            stats = self._train_epoch()
+            members = self._train_epoch(e)
             self.scheduler.step()
+            self._pull()
             projected = e in self.projection_epochs
             if projected:
-                project_prototypes(self.prototype_head, self.dataset)
-            stats.update(epoch=e, lr=lr, gumbel_scale=scale, gumbel_tau=tau, projected=projected)
+                for student in self.students:
+                    project_prototypes(student.head, self.dataset)
+                self._push()
+            for i, (student, stats) in enumerate(zip(self.students, members, strict=True)):
+                best = self.best[i]
+                if e >= self.best_from and not projected and (best is None or stats["loss"] < best[0]):
+                    self.best[i] = (stats["loss"], {k: v.clone() for k, v in student.head.state_dict().items()})
+            stats = {k: sum(m[k] for m in members) / len(members) for k in members[0]}
+            stats.update(
+                member_loss=[m["loss"] for m in members],
+                epoch=e,
+                lr=lr,
+                gumbel_scale=scale,
+                gumbel_tau=tau,
+                projected=projected,
+            )
             self.history.append(stats)
-            if e >= self.best_from and not projected and (self.best is None or stats["loss"] < self.best[0]):
-                self.best = (stats["loss"], {k: v.clone() for k, v in self.student.head.state_dict().items()})
             self.epoch += 1
             if self.logger is not None:
                 for k, v in stats.items():
@@ -264,9 +362,12 @@ class Distiller:
         return self.history
 
     def _finish(self) -> None:
-        if self.best is not None:
-            self.student.head.load_state_dict(self.best[1])
-        self.student.eval()
+        for student, seed, best in zip(self.students, self.seeds, self.best, strict=True):
+            if best is not None:
+                student.head.load_state_dict(best[1])
+            student.eval()
+            if self.out_dir is not None:
+                student.save(self.out_dir / ("student.pt" if not self.stacked else f"student_seed{seed}.pt"))
+        self._push()
         if self.out_dir is not None:
-            self.student.save(self.out_dir / "student.pt")
             (self.out_dir / "history.json").write_text(json.dumps(self.history, indent=2))
