@@ -11,18 +11,23 @@ from __future__ import annotations
 
 import argparse
 
-from torchrl_protopool.benchmark import add_protocol_arguments, paper_models, run_table
+from torchrl_protopool.benchmark import PROTOCOLS, Protocol, add_protocol_arguments, paper_models, run_table
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_protocol_arguments(parser)
-    parser.add_argument("--prototypes", type=int, default=None, help="Shared-PW-Net P (default: 2 per action)")
-    parser.add_argument("--slots", type=int, default=2, help="Shared-PW-Net S")
+    parser.add_argument(
+        "--prototypes", type=int, default=None, help="Shared-PW-Net P (default: the teacher's protocol, or 2N)"
+    )
+    parser.add_argument(
+        "--slots", type=int, default=None, help="Shared-PW-Net S (default: the teacher's protocol, or 2)"
+    )
     args = parser.parse_args()
 
     def models(teacher):
-        return paper_models(args.prototypes or 2 * teacher.num_actions, args.slots, teacher.discrete)
+        p, s = PROTOCOLS.get(args.teacher, Protocol()).shared or (2 * teacher.num_actions, 2)
+        return paper_models(args.prototypes or p, args.slots or s, teacher.discrete)
 
     run_table(args, models, "table1", "Table 1")
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from torchrl_protopool.benchmark import ModelSpec, add_protocol_arguments, run_table
+from torchrl_protopool.benchmark import PROTOCOLS, ModelSpec, Protocol, add_protocol_arguments, run_table
 
 
 def grid_models(grid: str) -> list[ModelSpec]:
@@ -26,12 +26,15 @@ def grid_models(grid: str) -> list[ModelSpec]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_protocol_arguments(parser)
-    parser.add_argument("--grid", default=None, help="PxS pairs, comma separated (default: N·1, 2N·2, 2N·3, 3N·3)")
+    parser.add_argument(
+        "--grid", default=None, help="PxS pairs, comma separated (default: the paper's, or N·1, 2N·2, 2N·3, 3N·3)"
+    )
     args = parser.parse_args()
 
     def models(teacher):
         n = teacher.num_actions
-        return grid_models(args.grid or f"{n}x1,{2 * n}x2,{2 * n}x3,{3 * n}x3")
+        grid = args.grid or PROTOCOLS.get(args.teacher, Protocol()).grid
+        return grid_models(grid or f"{n}x1,{2 * n}x2,{2 * n}x3,{3 * n}x3")
 
     run_table(args, models, "table2", "Table 2")
 

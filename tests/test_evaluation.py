@@ -3,8 +3,18 @@
 from __future__ import annotations
 
 import pytest
+import torch
+from tensordict import TensorDict
 
-from torchrl_protopool import SharedPWNet, SpecMismatchError, evaluate, make_env, mean_se, run_episodes
+from torchrl_protopool import (
+    EpsilonRandomAction,
+    SharedPWNet,
+    SpecMismatchError,
+    evaluate,
+    make_env,
+    mean_se,
+    run_episodes,
+)
 
 
 def test_mean_se():
@@ -56,3 +66,19 @@ def test_dataset_fidelity_against_executed_actions(teacher, tmp_path):
     fid = dataset_fidelity(teacher.actor, teacher, data)  # the teacher against itself
     assert fid["dataset_accuracy"] == 1.0  # its greedy labels
     assert 0.4 < fid["dataset_executed_accuracy"] < 0.9  # epsilon 0.5: ~5/8 of executed actions are greedy
+
+
+def test_epsilon_random_actions_keep_the_policy_choice(teacher):
+    spec = teacher.action_spec
+    greedy = torch.nn.functional.one_hot(torch.zeros(2000, dtype=torch.long), 4)
+    noisy = EpsilonRandomAction(spec, 0.5)(TensorDict({"action": greedy.clone()}, [2000]))
+    assert torch.equal(noisy["greedy_action"], greedy)
+    changed = (noisy["action"].argmax(-1) != 0).float().mean().item()
+    assert 0.3 < changed < 0.45  # half are random, of which 3/4 differ from action 0
+    assert noisy["action"].sum(-1).eq(1).all()  # still one-hot
+    assert torch.equal(EpsilonRandomAction(spec, 0.0)(TensorDict({"action": greedy.clone()}, [2000]))["action"], greedy)
+    # the teacher as its own student: noise changes what is executed, not its agreement
+    res = run_episodes(lambda: make_env("LunarLander-v3"), teacher.actor, 2, seed=3, teacher=teacher, epsilon=0.3)
+    assert res["fidelity"]["accuracy"] == 1.0
+    with pytest.raises(ValueError, match="epsilon"):
+        EpsilonRandomAction(spec, 1.5)

@@ -7,11 +7,17 @@ import pytest
 from torchrl_protopool import GumbelSchedule, ProjectionSchedule
 
 
-def test_gumbel_schedule_matches_reference():
-    s = GumbelSchedule()
-    assert s(0) == (1.0, 1.0)  # epoch 0: plain softmax of the logits
-    assert s(15)[0] == pytest.approx(1000 * math.sqrt(0.5))
-    assert s(30)[0] == 1000.0 and s(99)[0] == 1000.0
+def test_gumbel_schedule_shapes():
+    ref, geo = GumbelSchedule(), GumbelSchedule(shape="geometric")
+    assert ref(0) == geo(0) == (1.0, 1.0)  # epoch 0: plain softmax of the logits
+    assert ref(15)[0] == pytest.approx(1000 * math.sqrt(0.5))  # the reference's shape
+    assert ref(1)[0] > 180  # ... hard after one epoch
+    assert geo(10)[0] == pytest.approx(10.0) and geo(15)[0] == pytest.approx(1000**0.5)
+    for s in (ref, geo):
+        assert s(30)[0] == 1000.0 and s(99)[0] == 1000.0
+    with pytest.raises(ValueError, match="geometric"):
+        GumbelSchedule(shape="linear")
+    s = ref
     taus = [s(e)[1] for e in (0, 7, 8, 16, 40, 48, 56, 99)]
     assert taus[:3] == [1.0, 1.0, 0.8]
     assert taus[3] == pytest.approx(0.64)

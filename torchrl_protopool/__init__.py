@@ -9,7 +9,7 @@ objective), :class:`Distiller` (the training loop), :func:`evaluate` (student vs
 from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.envs import make_env
-from torchrl_protopool.evaluation import dataset_fidelity, evaluate, mean_se, run_episodes
+from torchrl_protopool.evaluation import EpsilonRandomAction, dataset_fidelity, evaluate, mean_se, run_episodes
 from torchrl_protopool.modules import (
     BCMLP,
     PROTOPOOL_KEY,
@@ -45,6 +45,7 @@ __all__ = [
     "DatasetError",
     "DistillConfig",
     "Distiller",
+    "EpsilonRandomAction",
     "GumbelSchedule",
     "NonFiniteLossError",
     "PWNet",

@@ -30,7 +30,9 @@ from torchrl_protopool.training.distiller import DistillConfig, Distiller
 from torchrl_protopool.training.schedules import ProjectionSchedule
 
 __all__ = [
+    "PROTOCOLS",
     "ModelSpec",
+    "Protocol",
     "add_protocol_arguments",
     "aggregate",
     "run_protocol",
@@ -91,11 +93,40 @@ def paper_models(prototypes: int, slots: int, discrete: bool) -> list[ModelSpec]
     ]
 
 
+@dataclass(frozen=True)
+class Protocol:
+    """How a teacher's dataset is collected and its students evaluated (the paper's rules).
+
+    ``collect``: the teacher's acting while collecting (``"deterministic"``, ``"sample"`` or
+    an epsilon); ``eval_epsilon``: random actions during evaluation (every policy alike);
+    ``frame_size``: small frames kept for visualisation; ``shared``: Table 1's Shared-PW-Net
+    (P, S); ``grid``: Table 2's P×S pairs (``None``: N·1, 2N·2, 2N·3, 3N·3 for N actions).
+    """
+
+    collect: str | float = "deterministic"
+    eval_epsilon: float = 0.0
+    frame_size: tuple[int, int] | None = None
+    shared: tuple[int, int] | None = None
+    grid: str | None = None
+
+
+#: per teacher; the others use ``Protocol()`` (deterministic, P = 2N, S = 2)
+PROTOCOLS: dict[str, Protocol] = {
+    # the paper's Pong: epsilon-greedy teacher data, students greedy with 2.5% random actions
+    "pong-dqn": Protocol(
+        collect=0.0495, eval_epsilon=0.025, frame_size=(42, 32), shared=(8, 2), grid="6x2,8x2,8x3,10x3"
+    ),
+    # two action dimensions: with S=2 one seed in eight shared all prototypes between them
+    # (docs/design.md); S=3 gives each dimension three distinct prototypes
+    "lunarlander-td3": Protocol(shared=(6, 3)),
+}
+
+
 def _job(args: tuple) -> list[dict]:
     """Train the students of one model, one per seed, in one vmapped run, then evaluate
     each on its seed's episodes (``spec_dict`` None: evaluate the teacher on them); runs
     in a worker process and writes each seed's row as soon as it is evaluated."""
-    teacher_name, weights, data_path, spec_dict, seeds, episodes, out_files, sample = args
+    teacher_name, weights, data_path, spec_dict, seeds, episodes, out_files, sample, eval_epsilon = args
     torch.set_num_threads(1)
     teacher, env_factory = load_named_teacher(teacher_name, weights)
     dataset = TeacherDataset.load(data_path)
@@ -119,6 +150,7 @@ def _job(args: tuple) -> list[dict]:
             teacher=teacher,
             dataset=dataset,
             exploration_type=ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC,
+            epsilon=eval_epsilon,
             progress=False,
         )
         row = {"model": name, "seed": seed, **res[name]}
@@ -139,6 +171,7 @@ def run_protocol(
     dataset_episodes: int = 30,
     workers: int = 2,
     acting: str = "deterministic",
+    protocol: Protocol | None = None,
 ) -> list[dict]:
     """Collect the dataset once (``out_dir/data``), then train/evaluate every (model, seed)
     not already in ``out_dir/runs``; returns all per-seed rows.
@@ -150,13 +183,20 @@ def run_protocol(
     discrete prototype students are distilled with KL to its logits and sample too
     (PW-Net's fixed W' keeps cross-entropy). Accuracy stays agreement with the teacher's
     greedy action; ``dataset_executed_accuracy`` is agreement with the sampled one.
+
+    ``protocol`` defaults to :data:`PROTOCOLS` of the teacher (e.g. Pong's epsilons).
     """
     if acting not in ("deterministic", "sample"):
         raise ValueError(f"acting must be 'deterministic' or 'sample', got {acting!r}.")
+    protocol = protocol or PROTOCOLS.get(teacher_name, Protocol())
     teacher, env_factory = load_named_teacher(teacher_name, weights)
     data_path = out_dir / "data"
     if not (data_path / "meta.json").exists():
-        collect_teacher_dataset(env_factory(), teacher, dataset_episodes, data_path, exploration=acting)
+        exploration = acting if acting == "sample" else protocol.collect
+        env = env_factory()
+        collect_teacher_dataset(
+            env, teacher, dataset_episodes, data_path, exploration=exploration, frame_size=protocol.frame_size
+        )
     jobs, rows = [], []
     for spec in [None, *models]:
         name = "teacher" if spec is None else spec.name
@@ -176,7 +216,20 @@ def run_protocol(
                 out_files.append(out_file)
         if missing:
             spec_dict = None if spec is None else asdict(spec)
-            jobs.append((teacher_name, weights, data_path, spec_dict, missing, episodes, out_files, acting == "sample"))
+            sample = acting == "sample"
+            jobs.append(
+                (
+                    teacher_name,
+                    weights,
+                    data_path,
+                    spec_dict,
+                    missing,
+                    episodes,
+                    out_files,
+                    sample,
+                    protocol.eval_epsilon,
+                )
+            )
     bar = tqdm(total=sum(len(job[4]) for job in jobs), desc=f"{teacher_name}: students", unit="run")
     if workers > 1 and len(jobs) > 1:
         with mp.get_context("spawn").Pool(workers) as pool:
@@ -252,7 +305,7 @@ def write_table(table: list[dict], out_dir: Path, stem: str, title: str, discret
 
 def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every table script shares."""
-    parser.add_argument("--teacher", default="lunarlander-ac", help="demo, lunarlander-ac or lunarlander-td3")
+    parser.add_argument("--teacher", default="lunarlander-ac", help="demo, lunarlander-ac, lunarlander-td3, pong-dqn")
     parser.add_argument("--weights", default=None, help="state-dict path (default: ../shared/teachers/...)")
     parser.add_argument("--seeds", type=int, default=15)
     parser.add_argument("--episodes", type=int, default=30)

@@ -11,10 +11,11 @@ from collections.abc import Callable
 
 from torchrl.envs import EnvBase, GymEnv, RewardSum, StepCounter, TransformedEnv
 
-__all__ = ["ENV_FACTORIES", "make_env", "make_lunarlander"]
+__all__ = ["ENV_FACTORIES", "make_env", "make_lunarlander", "with_counters"]
 
 
-def _with_counters(env: EnvBase) -> TransformedEnv:
+def with_counters(env: EnvBase) -> TransformedEnv:
+    """Append the ``StepCounter`` and ``RewardSum`` every env of the project carries."""
     env = TransformedEnv(env, StepCounter())
     env.append_transform(RewardSum())
     return env
@@ -35,7 +36,7 @@ def make_lunarlander(continuous: bool = False, from_pixels: bool = False, **kwar
         pixels_only=False,
         **kwargs,
     )
-    return _with_counters(env)
+    return with_counters(env)
 
 
 ENV_FACTORIES: dict[str, Callable[..., EnvBase]] = {
@@ -48,4 +49,4 @@ def make_env(name: str, **kwargs) -> EnvBase:
     """Build a registered env by name, or any gymnasium id wrapped the same way."""
     if name in ENV_FACTORIES:
         return ENV_FACTORIES[name](**kwargs)
-    return _with_counters(GymEnv(name, **kwargs))
+    return with_counters(GymEnv(name, **kwargs))

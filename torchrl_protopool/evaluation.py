@@ -6,16 +6,19 @@ import math
 from collections.abc import Callable, Mapping
 
 import torch
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
 from torchrl.collectors import Collector
+from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase, ExplorationType, SerialEnv, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, TeacherDataset, action_index
-from torchrl_protopool.modules.policy import check_action_spec
+from torchrl_protopool.modules.policy import StudentPolicy, check_action_spec
 from torchrl_protopool.modules.teacher import Teacher
 
-__all__ = ["dataset_fidelity", "evaluate", "mean_se", "run_episodes", "run_seeded_episodes"]
+__all__ = ["EpsilonRandomAction", "dataset_fidelity", "evaluate", "mean_se", "run_episodes", "run_seeded_episodes"]
 
 
 def mean_se(values: list[float]) -> tuple[float, float | None]:
@@ -41,6 +44,41 @@ def _fidelity(teacher: Teacher, total: float, count: int, prefix: str = "") -> d
     return {f"{prefix}{name}": total / max(count, 1), f"{prefix}states": count}
 
 
+class EpsilonRandomAction(TensorDictModuleBase):
+    """With probability ``epsilon`` per step, replace the policy's action by a uniformly
+    random one, whatever the exploration type: an evaluation protocol's noise (the paper's
+    Pong students act greedily with 2.5% random actions), not the policy's exploration.
+    The policy's own action is kept under ``greedy_key``, so fidelity measures its decisions.
+
+    Args:
+        spec: the (unbatched) action spec to draw random actions from.
+        epsilon: the probability of a random action.
+    """
+
+    def __init__(
+        self,
+        spec: TensorSpec,
+        epsilon: float,
+        action_key: NestedKey = "action",
+        greedy_key: NestedKey = "greedy_action",
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}.")
+        self.spec, self.epsilon = spec, epsilon
+        self.action_key, self.greedy_key = action_key, greedy_key
+        self.in_keys, self.out_keys = [action_key], [action_key, greedy_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key)
+        batch = action.shape[: action.ndim - len(self.spec.shape)]
+        random = self.spec.rand(batch).to(action.dtype)
+        pick = (torch.rand(batch) < self.epsilon).reshape(*batch, *([1] * len(self.spec.shape)))
+        tensordict.set(self.greedy_key, action)
+        tensordict.set(self.action_key, torch.where(pick, random, action))
+        return tensordict
+
+
 @torch.no_grad()
 def run_episodes(
     env_factory: Callable[[], EnvBase],
@@ -51,6 +89,7 @@ def run_episodes(
     teacher: Teacher | None = None,
     num_envs: int = 8,
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+    epsilon: float = 0.0,
     progress: bool = False,
     desc: str = "eval",
 ) -> dict:
@@ -60,6 +99,8 @@ def run_episodes(
     (not the first to end, which would favour short ones), so two policies evaluated with
     the same seed start from the same states. With ``teacher``, the teacher labels every
     state the policy visits in the kept episodes (fidelity on the policy's own states).
+    ``epsilon`` > 0 replaces that fraction of the actions by random ones
+    (:class:`EpsilonRandomAction`); fidelity is then measured on the policy's own choices.
 
     Returns:
         ``{"returns": [...], "return_mean", "return_se", "episodes", "steps"}`` plus
@@ -75,9 +116,13 @@ def run_episodes(
             check_action_spec(spec, env.action_spec)
     was_training = getattr(policy, "training", False)
     policy.eval()
+    acting = policy
+    if epsilon > 0:
+        spec = teacher.action_spec if teacher is not None else env.action_spec[0]
+        acting = TensorDictSequential(policy, EpsilonRandomAction(spec, epsilon))
     collector = Collector(
         env,
-        policy,
+        acting,
         frames_per_batch=n * 250,
         total_frames=-1,
         exploration_type=exploration_type,
@@ -95,7 +140,8 @@ def run_episodes(
         steps += int(kept.sum())
         if teacher is not None and kept.any():
             rows = batch[kept]
-            a, c = _agreement(teacher, teacher.label(rows.copy()).get(LABEL_KEY), rows.get("action"))
+            chosen = rows.get("greedy_action") if epsilon > 0 else rows.get("action")
+            a, c = _agreement(teacher, teacher.label(rows.copy()).get(LABEL_KEY), chosen)
             agree, count = agree + a, count + c
         ends = batch["next", "episode_reward"][..., 0]
         for i in range(n):
@@ -148,9 +194,15 @@ def dataset_fidelity(policy: TensorDictModuleBase, teacher: Teacher, dataset: Te
     policy.eval()
     explored = dataset.meta.get("exploration", "deterministic") != "deterministic"
     agree, executed, count = 0.0, 0.0, 0
+    # students act from the stored latents (their encoder is the teacher's, frozen); any
+    # other policy from the stored observations
+    from_latent = isinstance(policy, StudentPolicy)
+    inputs = [dataset.latent_key] if from_latent else list(teacher.in_keys)
+    keys = [*inputs, LABEL_KEY] + (["action"] if explored else [])
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _, chunk in dataset.iter_chunks(4096):
-            actions = policy(chunk.select(*teacher.in_keys).copy()).get("action")
+        for _, chunk in dataset.iter_chunks(4096, keys=keys):
+            state = chunk.select(*inputs).copy()
+            actions = (policy.act_from_latent(state) if from_latent else policy(state)).get("action")
             a, c = _agreement(teacher, chunk.get(LABEL_KEY), actions)
             agree, count = agree + a, count + c
             if explored:
@@ -172,6 +224,7 @@ def evaluate(
     dataset: TeacherDataset | None = None,
     num_envs: int = 8,
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+    epsilon: float = 0.0,
     progress: bool = True,
 ) -> dict[str, dict]:
     """Evaluate several policies on the same episodes (same seed, same start states).
@@ -188,6 +241,8 @@ def evaluate(
         num_envs: envs stepping together (one batched policy call per step).
         exploration_type: how every policy acts: ``DETERMINISTIC`` (mode / argmax, the
             default) or ``RANDOM`` (sampling, for teachers that act best that way).
+        epsilon: every policy's actions are replaced by random ones with this probability
+            (:class:`EpsilonRandomAction`; the paper's Pong protocol: 0.025).
 
     Returns:
         name → :func:`run_episodes` result; students also get ``return_ratio`` (their mean
@@ -211,6 +266,7 @@ def evaluate(
             teacher=None if is_teacher else teacher,
             num_envs=num_envs,
             exploration_type=exploration_type,
+            epsilon=epsilon,
             progress=progress,
             desc=f"eval {name}",
         )

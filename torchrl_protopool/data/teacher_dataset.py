@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
@@ -87,14 +88,19 @@ class TeacherDataset:
             batch_size=batch_size,
         )
 
-    def iter_chunks(self, chunk_size: int = 16384) -> Iterator[tuple[int, TensorDictBase]]:
-        """Yield ``(start, rows[start:start + chunk_size])`` in dataset order."""
+    def iter_chunks(
+        self, chunk_size: int = 16384, keys: Sequence[NestedKey] | None = None
+    ) -> Iterator[tuple[int, TensorDictBase]]:
+        """Yield ``(start, rows[start:start + chunk_size])`` in dataset order; with ``keys``
+        only those entries are read from disk (e.g. the latents, not Pong's frame stacks)."""
+        storage = self.storage if keys is None else self.storage.select(*keys)
         for start in range(0, len(self), chunk_size):
-            yield start, self.buffer.storage[start : min(start + chunk_size, len(self))]
+            yield start, storage[start : min(start + chunk_size, len(self))]
 
     def labels(self) -> torch.Tensor:
         """The teacher's actions: class indices [n] (discrete) or actions [n, N]."""
-        out = [action_index(c.get(LABEL_KEY)) if self.discrete else c.get(LABEL_KEY) for _, c in self.iter_chunks()]
+        chunks = self.iter_chunks(keys=[LABEL_KEY])
+        out = [action_index(c.get(LABEL_KEY)) if self.discrete else c.get(LABEL_KEY) for _, c in chunks]
         return torch.cat(out)
 
     def save(self, path: str | Path) -> None:
@@ -148,7 +154,7 @@ class TeacherDataset:
     def check_finite(self) -> None:
         """Raise :class:`DatasetError` naming the first row and key holding NaN or inf."""
         keys = [self.latent_key, LABEL_KEY] + ([LOGITS_KEY] if self.meta.get("has_logits") else [])
-        for start, chunk in self.iter_chunks():
+        for start, chunk in self.iter_chunks(keys=keys):
             for key in keys:
                 value = chunk.get(key)
                 if value.is_floating_point() and not torch.isfinite(value).all():

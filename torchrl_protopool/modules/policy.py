@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
@@ -105,6 +106,13 @@ class StudentPolicy(TensorDictSequential):
     @property
     def head(self) -> nn.Module:
         return self.module[1].module
+
+    def act_from_latent(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Run everything after the frozen encoder on a tensordict that holds the latent
+        (e.g. a dataset chunk): the same action as on the observation, without re-encoding."""
+        for module in self.module[1:]:
+            tensordict = module(tensordict)
+        return tensordict
 
     def student_config(self) -> dict:
         """The constructor arguments (besides the teacher) that rebuild this student."""

@@ -109,6 +109,7 @@ class PrototypeDistillationLoss(LossModule):
     out_keys = ("loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1")  # BC-MLP: the first
     student_network: TensorDictModule
     student_network_params: TensorDictParams
+    target_student_network_params: TensorDictParams
 
     def __init__(
         self,

@@ -14,12 +14,14 @@ from torchrl.modules import ProbabilisticActor
 from torchrl_protopool.checkpoint import load_checkpoint
 from torchrl_protopool.envs import make_env
 from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
+from torchrl_protopool.teachers.pong import load_pong_dqn
 from torchrl_protopool.teachers.ppo import PPOConfig, build_ppo_actor, load_ppo_teacher, train_ppo_teacher
-from torchrl_protopool.teachers.third_party import TEACHER_LOADERS
+from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
 
 __all__ = [
     "DEFAULT_WEIGHTS",
     "DEMO_TEACHER_ENV",
+    "TEACHER_LOADERS",
     "PPOConfig",
     "build_ppo_actor",
     "demo_teacher_path",
@@ -35,6 +37,13 @@ _SHARED = Path(__file__).resolve().parents[3] / "shared" / "teachers"
 DEFAULT_WEIGHTS = {
     "lunarlander-ac": _SHARED / "lunarlander_ac" / "LunarLander_TWO.pth",
     "lunarlander-td3": _SHARED / "lunarlandercont_td3" / "TD3_LunarLanderContinuous-v2_0_solved_actor.pth",
+    "pong-dqn": _SHARED / "pong_dqn" / "pong-cnn-900.pkl",
+}
+#: third-party teachers by name: ``loader(weights_path) -> (Teacher, env_factory)``
+TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., EnvBase]]]] = {
+    "lunarlander-ac": load_lunarlander_ac,
+    "lunarlander-td3": load_lunarlander_td3,
+    "pong-dqn": load_pong_dqn,
 }
 
 
@@ -50,7 +59,7 @@ def load_demo_teacher(env: EnvBase | None = None) -> ProbabilisticActor:
 
 def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Resolve a teacher by name: ``"demo"`` (bundled), a third-party loader name
-    (``lunarlander-ac``, ``lunarlander-td3``; ``weights`` defaults to
+    (``lunarlander-ac``, ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to
     :data:`DEFAULT_WEIGHTS`), or the path of a ``train-teacher`` checkpoint.
 
     Returns the wrapped teacher and a factory of its env (keyword arguments such as

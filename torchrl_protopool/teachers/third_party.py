@@ -23,7 +23,7 @@ from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.envs import make_lunarlander
 from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
 
-__all__ = ["TEACHER_LOADERS", "load_lunarlander_ac", "load_lunarlander_td3", "load_state_dict_checked"]
+__all__ = ["load_lunarlander_ac", "load_lunarlander_td3", "load_state_dict_checked"]
 
 
 def load_state_dict_checked(module: nn.Module, path: str | Path, what: str) -> None:
@@ -91,9 +91,3 @@ def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[..., EnvBa
     env = env_factory()
     actor = TensorDictSequential(encoder, head)
     return wrap_teacher(actor, encoder, env=env), env_factory
-
-
-TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., EnvBase]]]] = {
-    "lunarlander-ac": load_lunarlander_ac,
-    "lunarlander-td3": load_lunarlander_td3,
-}

@@ -20,7 +20,7 @@ def nearest_states(
     """
     best = torch.full((head.num_prototypes,), float("inf"))
     index = torch.full((head.num_prototypes,), -1, dtype=torch.long)
-    for start, chunk in dataset.iter_chunks(chunk_size):
+    for start, chunk in dataset.iter_chunks(chunk_size, keys=[dataset.latent_key]):
         dist = head.sq_distance(chunk.get(dataset.latent_key).float())
         value, arg = dist.min(0)
         better = value < best

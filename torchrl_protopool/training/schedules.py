@@ -12,10 +12,15 @@ __all__ = ["GumbelSchedule", "ProjectionSchedule"]
 class GumbelSchedule:
     """Logit scale and temperature of the slot assignment's Gumbel-softmax per epoch.
 
-    As the reference runs it: ``scale(e) = max_scale · sqrt(e / warmup)`` for ``e < warmup``
-    then ``max_scale`` (floored at 1, so epoch 0 is a plain softmax of the logits), i.e.
-    the paper's temperature 1 → 1/1000 over 30 epochs; ``tau`` starts at ``tau_start`` and is
-    multiplied by ``tau_decay`` every ``tau_every`` epochs while it is above ``tau_min``.
+    The paper anneals the temperature 1 → 1/1000 over 30 epochs; the reference runs it as
+    ``scale(e) = max_scale · sqrt(e / warmup)`` (``shape="sqrt"``, the default), floored at 1
+    so that epoch 0 is a plain softmax of the logits. That is already a scale of 183 at
+    epoch 1: the assignment is nearly hard after one epoch, and the initial logits mostly
+    decide it. ``shape="geometric"`` anneals at a constant rate,
+    ``scale(e) = max_scale ** (e / warmup)`` (3.0 at epoch 5, 10 at epoch 10), which leaves
+    the assignment some epochs to learn. Both reach ``max_scale`` at ``warmup``. ``tau``
+    starts at ``tau_start`` and is multiplied by ``tau_decay`` every ``tau_every`` epochs
+    while it is above ``tau_min``.
 
     Examples:
         >>> s = GumbelSchedule()
@@ -29,9 +34,18 @@ class GumbelSchedule:
     tau_decay: float = 0.8
     tau_every: int = 8
     tau_min: float = 0.3
+    shape: str = "sqrt"
+
+    def __post_init__(self) -> None:
+        if self.shape not in ("geometric", "sqrt"):
+            raise ValueError(f"GumbelSchedule shape must be 'geometric' or 'sqrt', got {self.shape!r}.")
 
     def __call__(self, epoch: int) -> tuple[float, float]:
-        scale = self.max_scale * math.sqrt(min(epoch, self.warmup) / self.warmup) if self.warmup else self.max_scale
+        progress = min(epoch, self.warmup) / self.warmup if self.warmup else 1.0
+        if self.shape == "sqrt":
+            scale = self.max_scale * math.sqrt(progress)
+        else:
+            scale = self.max_scale**progress
         tau = self.tau_start
         for _ in range(epoch // self.tau_every):
             if tau <= self.tau_min:
