@@ -10,14 +10,13 @@ from pathlib import Path
 import torch
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
-from torchrl_protopool.envs import make_env
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import wrap_teacher
 from torchrl_protopool.pipeline import DemoConfig, format_table, run_demo, write_metrics
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
-from torchrl_protopool.teachers.ppo import PPOConfig, train_ppo_teacher
+from torchrl_protopool.teachers.ppo import PPOConfig, carracing_config, ppo_teacher_encoder, train_ppo_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 from torchrl_protopool.training.schedules import ProjectionSchedule
 
@@ -28,10 +27,15 @@ TEACHER_HELP = (
 
 
 def _train_teacher(args: argparse.Namespace) -> dict:
-    cfg = PPOConfig(env_name=args.env, total_frames=args.frames, num_envs=args.num_envs, seed=args.seed)
+    overrides = {"total_frames": args.frames, "seed": args.seed}
+    overrides.update({"num_envs": args.num_envs} if args.num_envs else {})
+    if args.env == "CarRacing-v3":
+        cfg = carracing_config(**overrides)
+    else:
+        cfg = PPOConfig(env_name=args.env, **overrides)
     actor, summary = train_ppo_teacher(cfg, args.out)
-    res = run_episodes(lambda: make_env(args.env), actor, args.eval_episodes, seed=args.seed + 10_000)
-    teacher = wrap_teacher(actor, env=make_env(args.env))
+    res = run_episodes(cfg.make_env, actor, args.eval_episodes, seed=args.seed + 10_000)
+    teacher = wrap_teacher(actor, ppo_teacher_encoder(actor, cfg), env=cfg.make_env())
     metrics = {"teacher": res, "train": summary, "latent_dim": teacher.latent_dim, "config": asdict(cfg)}
     print(f"teacher return over {res['episodes']} episodes: {res['return_mean']:.2f} ± {res['return_se']:.2f}")
     return metrics
@@ -125,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--env", default=DEMO_TEACHER_ENV)
     p.add_argument("--frames", type=int, default=1_500_000)
-    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--num-envs", type=int, default=None, help="default: 8 (CarRacing-v3: 4, in worker processes)")
     p.add_argument("--eval-episodes", type=int, default=20)
 
     for name, fn, help_, out in (

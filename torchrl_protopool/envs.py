@@ -39,7 +39,14 @@ def make_lunarlander(continuous: bool = False, from_pixels: bool = False, **kwar
     return with_counters(env)
 
 
+def _carracing(**kwargs) -> EnvBase:
+    from torchrl_protopool.teachers.carracing import make_carracing  # it builds on this module
+
+    return make_carracing(**kwargs)
+
+
 ENV_FACTORIES: dict[str, Callable[..., EnvBase]] = {
+    "CarRacing-v3": _carracing,
     "LunarLander-v3": make_lunarlander,
     "LunarLanderContinuous-v3": lambda **kw: make_lunarlander(continuous=True, **kw),
 }

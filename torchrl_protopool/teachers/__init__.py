@@ -15,7 +15,14 @@ from torchrl_protopool.checkpoint import load_checkpoint
 from torchrl_protopool.envs import make_env
 from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
 from torchrl_protopool.teachers.pong import load_pong_dqn
-from torchrl_protopool.teachers.ppo import PPOConfig, build_ppo_actor, load_ppo_teacher, train_ppo_teacher
+from torchrl_protopool.teachers.ppo import (
+    PPOConfig,
+    build_ppo_actor,
+    carracing_config,
+    load_ppo_teacher,
+    ppo_teacher_encoder,
+    train_ppo_teacher,
+)
 from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
 
 __all__ = [
@@ -24,6 +31,7 @@ __all__ = [
     "TEACHER_LOADERS",
     "PPOConfig",
     "build_ppo_actor",
+    "carracing_config",
     "demo_teacher_path",
     "load_demo_teacher",
     "load_named_teacher",
@@ -68,7 +76,8 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
     if name in TEACHER_LOADERS:
         return TEACHER_LOADERS[name](weights or DEFAULT_WEIGHTS[name])
     path = demo_teacher_path() if name == "demo" else Path(name)
-    env_name = load_checkpoint(path, required=("config", "actor"), what="PPO teacher")["config"]["env_name"]
-    env_factory = functools.partial(make_env, env_name)
+    cfg = PPOConfig(**load_checkpoint(path, required=("config", "actor"), what="PPO teacher")["config"])
+    env_factory = functools.partial(make_env, cfg.env_name, **cfg.env_kwargs())
     env = env_factory()
-    return wrap_teacher(load_ppo_teacher(path, env), env=env), env_factory
+    actor = load_ppo_teacher(path, env)
+    return wrap_teacher(actor, ppo_teacher_encoder(actor, cfg), env=env), env_factory

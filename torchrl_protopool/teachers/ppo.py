@@ -1,8 +1,10 @@
 """Train a teacher with TorchRL's PPO (``ClipPPOLoss`` + GAE + ``Collector``).
 
-The teacher's actor is a TensorDictModule around an ``nn.Sequential`` MLP, so
-:func:`~torchrl_protopool.wrap_teacher` splits it automatically: the encoder is every
-layer before the last, the latent is the last hidden layer.
+Two architectures: ``arch="mlp"`` (vector observations), whose actor is a TensorDictModule
+around an ``nn.Sequential`` MLP that :func:`~torchrl_protopool.wrap_teacher` splits
+automatically (the latent is the last hidden layer); ``arch="carracing_cnn"``, the paper's
+CarRacing black box (:mod:`~torchrl_protopool.teachers.carracing`), whose encoder is
+:func:`~torchrl_protopool.teachers.carracing.carracing_encoder`.
 
 Checkpoints are written every few batches to ``out_dir/checkpoint.pt`` (atomic rename);
 running again with the same ``out_dir`` resumes from there.
@@ -17,12 +19,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torch.distributions import Categorical as CategoricalDist
 from torchrl.collectors import Collector
 from torchrl.data import Categorical, OneHot
-from torchrl.envs import EnvBase, SerialEnv
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import NormalParamExtractor, OneHotCategorical
 from torchrl.objectives import ClipPPOLoss
@@ -33,7 +35,15 @@ from tqdm.auto import tqdm
 from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_protopool.envs import make_env
 
-__all__ = ["PPOConfig", "build_ppo_actor", "load_ppo_teacher", "train_ppo_teacher"]
+__all__ = [
+    "PPOConfig",
+    "build_actor_critic",
+    "build_ppo_actor",
+    "carracing_config",
+    "load_ppo_teacher",
+    "ppo_teacher_encoder",
+    "train_ppo_teacher",
+]
 
 
 @dataclass
@@ -55,6 +65,59 @@ class PPOConfig:
     hidden: int = 64
     seed: int = 0
     checkpoint_every: int = 5
+    arch: str = "mlp"
+    frame_skip: int = 1  # action repeat, passed to the env factory when > 1
+    parallel: bool = False  # envs in worker processes (ParallelEnv): for slow envs such as CarRacing
+
+    def env_kwargs(self) -> dict:
+        """Keyword arguments of this teacher's env factory."""
+        return {"frame_skip": self.frame_skip} if self.frame_skip > 1 else {}
+
+    def make_env(self) -> EnvBase:
+        """One env of this teacher."""
+        return make_env(self.env_name, **self.env_kwargs())
+
+
+def carracing_config(**overrides) -> PPOConfig:
+    """PPO settings for the CarRacing CNN on 2 CPU cores: action repeat 4, 4 envs, short
+    rollouts, a few epochs of large minibatches (see docs/benchmarks.md)."""
+    defaults = dict(
+        env_name="CarRacing-v3",
+        arch="carracing_cnn",
+        frame_skip=4,
+        total_frames=1_000_000,
+        num_envs=4,
+        frames_per_batch=1024,
+        ppo_epochs=4,
+        minibatch_size=128,
+        lr=2.5e-4,
+        gamma=0.99,
+        lmbda=0.95,
+        entropy_coeff=0.0,
+        checkpoint_every=2,
+        parallel=True,
+    )
+    return PPOConfig(**{**defaults, **overrides})
+
+
+def build_actor_critic(env: EnvBase, cfg: PPOConfig) -> tuple[TensorDictModuleBase, TensorDictModuleBase]:
+    """The actor and critic of ``cfg.arch`` for ``env``."""
+    if cfg.arch == "carracing_cnn":
+        from torchrl_protopool.teachers.carracing import build_carracing_actor_critic
+
+        return build_carracing_actor_critic(env)
+    if cfg.arch != "mlp":
+        raise ValueError(f"unknown PPO architecture {cfg.arch!r}: 'mlp' or 'carracing_cnn'.")
+    return build_ppo_actor(env, cfg.hidden), _build_critic(env, cfg.hidden)
+
+
+def ppo_teacher_encoder(actor: TensorDictModuleBase, cfg: PPOConfig) -> TensorDictModuleBase | None:
+    """The encoder :func:`~torchrl_protopool.wrap_teacher` needs (``None``: split automatically)."""
+    if cfg.arch == "carracing_cnn":
+        from torchrl_protopool.teachers.carracing import carracing_encoder
+
+        return carracing_encoder(actor)
+    return None
 
 
 def build_ppo_actor(env: EnvBase, hidden: int = 64) -> ProbabilisticActor:
@@ -98,7 +161,7 @@ def _build_critic(env: EnvBase, hidden: int) -> ValueOperator:
     return ValueOperator(mlp, in_keys=["observation"])
 
 
-def load_ppo_teacher(path: str | Path, env: EnvBase | None = None) -> ProbabilisticActor:
+def load_ppo_teacher(path: str | Path, env: EnvBase | None = None) -> TensorDictModuleBase:
     """Load a PPO teacher written by :func:`train_ppo_teacher` (or the bundled one).
 
     Args:
@@ -107,13 +170,13 @@ def load_ppo_teacher(path: str | Path, env: EnvBase | None = None) -> Probabilis
     """
     ckpt = load_checkpoint(path, required=("config", "actor"), what="PPO teacher")
     cfg = PPOConfig(**ckpt["config"])
-    env = env if env is not None else make_env(cfg.env_name)
-    actor = build_ppo_actor(env, cfg.hidden)
+    env = env if env is not None else cfg.make_env()
+    actor, _ = build_actor_critic(env, cfg)
     actor.load_state_dict(ckpt["actor"])
     return actor.eval()
 
 
-def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True) -> tuple[ProbabilisticActor, dict]:
+def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True) -> tuple[TensorDictModuleBase, dict]:
     """Train (or resume training) a PPO teacher; returns the actor and a summary dict.
 
     Writes ``out_dir/checkpoint.pt`` (everything needed to resume), ``out_dir/teacher.pt``
@@ -122,21 +185,24 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    env = SerialEnv(cfg.num_envs, lambda: make_env(cfg.env_name))
+    env = (ParallelEnv if cfg.parallel else SerialEnv)(cfg.num_envs, cfg.make_env)
     env.set_seed(cfg.seed)
-    actor = build_ppo_actor(env, cfg.hidden)
-    critic = _build_critic(env, cfg.hidden)
+    actor, critic = build_actor_critic(env, cfg)
     with torch.no_grad():
         td = env.fake_tensordict()
         actor(td)
         critic(td)
+    # the CarRacing actor ends with a deterministic map of the Beta sample to the env's action:
+    # the loss gets the probabilistic part, the collector the whole actor
     loss_module = ClipPPOLoss(
-        actor,
+        actor.module[0] if cfg.arch == "carracing_cnn" else actor,
         critic,
         clip_epsilon=cfg.clip_epsilon,
         entropy_coeff=cfg.entropy_coeff,
         normalize_advantage=True,
     )
+    if cfg.arch == "carracing_cnn":  # the Beta samples in [0, 1]², mapped to the env's action after
+        loss_module.set_keys(action="beta_action", sample_log_prob="beta_action_log_prob")
     advantage = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=critic, average_gae=False)
     optim = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     n_batches = math.ceil(cfg.total_frames / cfg.frames_per_batch)

@@ -1,0 +1,63 @@
+"""Car Racing: the env pipeline, the action mapping, the paper's protocol, a tiny PPO run."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchrl_protopool import make_env
+from torchrl_protopool.checkpoint import load_checkpoint
+from torchrl_protopool.teachers import carracing_config, load_named_teacher, train_ppo_teacher
+from torchrl_protopool.teachers.carracing import BetaToCarRacing, CarRacingGray, make_carracing
+
+
+def test_pipeline_shapes_gray_and_stack():
+    pixels = torch.randint(0, 256, (96, 96, 3), dtype=torch.uint8)
+    gray = CarRacingGray()._apply_transform(pixels)
+    expected = (pixels.float() * torch.tensor([0.299, 0.587, 0.114])).sum(-1) / 255
+    assert gray.shape == (1, 96, 96)
+    torch.testing.assert_close(gray[0], expected)
+    env = make_env("CarRacing-v3")
+    td = env.reset(seed=0)
+    obs = td["observation"]
+    assert obs.shape == (4, 96, 96) and obs.dtype == torch.float32 and 0 <= obs.min() and obs.max() <= 1
+    assert all(torch.equal(obs[0], obs[k]) for k in range(4))  # reset: the first frame repeated
+    nxt = env.step(td.set("action", torch.tensor([0.0, 1.0, 0.0])))["next"]
+    torch.testing.assert_close(nxt["observation"][-1], CarRacingGray()._apply_transform(nxt["pixels"])[0])
+    assert torch.equal(nxt["observation"][:3], obs[1:])  # oldest first
+    env.close()
+
+
+def test_action_mapping():
+    a = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.5, 0.5], [0.75, 0.25]])
+    expected = torch.tensor([[-1.0, 0.0, 1.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.5, 0.0, 0.5]])
+    torch.testing.assert_close(BetaToCarRacing()(a), expected)
+
+
+def test_paper_protocol_clips_rewards_and_stops_without_progress():
+    env = make_carracing(protocol="paper")
+    rollout = env.rollout(200, lambda td: td.set("action", torch.tensor([0.0, 0.0, 1.0])), break_when_any_done=True)
+    rewards = rollout["next", "reward"]
+    assert rewards.abs().max() <= 1.0
+    assert rollout["next", "done"][-1].item() and len(rollout) < 80  # braking in place: no tile, no reward
+    with pytest.raises(ValueError, match="standard"):
+        make_carracing(protocol="clipped")
+
+
+def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
+    tiny = dict(num_envs=2, frames_per_batch=64, ppo_epochs=1, minibatch_size=32, checkpoint_every=1, parallel=False)
+    actor, summary = train_ppo_teacher(carracing_config(total_frames=128, **tiny), tmp_path, progress=False)
+    assert summary["frames"] == 128 and math.isfinite(summary["wall_s"])
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 2
+    before = {k: v.clone() for k, v in actor.state_dict().items()}
+    train_ppo_teacher(carracing_config(total_frames=192, **tiny), tmp_path, progress=False)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 3
+    teacher, env_factory = load_named_teacher(tmp_path / "teacher.pt")
+    assert any(not torch.equal(before[k], v) for k, v in teacher.actor.state_dict().items())
+    assert all(torch.isfinite(v).all() for v in teacher.actor.state_dict().values())
+    assert teacher.latent_dim == 256 and not teacher.discrete and teacher.num_actions == 3
+    env = env_factory()
+    td = teacher.label(env.reset(seed=1))
+    assert env.action_spec.is_in(td["teacher", "action"]) and td["latent"].shape == (256,)

@@ -1,0 +1,177 @@
+"""Car Racing: the env pipeline and the PPO CNN of the paper's black box, in TorchRL.
+
+Architecture of the reference agent (a public PPO CarRacing driver whose weights cannot be
+had here, so the project trains its own with :func:`~torchrl_protopool.teachers.train_ppo_teacher`):
+4 stacked gray 96×96 frames → Conv(4→32, k8, s4) → ReLU → Conv(32→64, k4, s2) → ReLU →
+Conv(64→64, k3, s1) → ReLU → flatten (4096) → actor FC 256 + ReLU (the latent the paper
+wraps) → Beta(softplus + 1, softplus + 1) over 2 dims, mapped to the env's 3 actions by
+:class:`BetaToCarRacing`; the critic is a separate FC 256 → 1 on the shared conv trunk.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
+from torch import distributions as D
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs import CatFrames, EnvBase, GymEnv, RewardClipping, Transform, TransformedEnv
+from torchrl.modules import ProbabilisticActor
+
+from torchrl_protopool.envs import with_counters
+
+__all__ = [
+    "BetaToCarRacing",
+    "CarRacingGray",
+    "IndependentBeta",
+    "NoProgressTermination",
+    "build_carracing_actor_critic",
+    "carracing_encoder",
+    "make_carracing",
+]
+
+GRAY = (0.299, 0.587, 0.114)
+
+
+class CarRacingGray(Transform):
+    """RGB ``pixels`` [.., 96, 96, 3] uint8 → ``frame`` [.., 1, 96, 96] = RGB · (0.299,
+    0.587, 0.114) / 255 (the reference agent's preprocessing)."""
+
+    def __init__(self, in_key: str = "pixels", out_key: str = "frame") -> None:
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.register_buffer("weights", torch.tensor(GRAY) / 255.0)
+
+    def _apply_transform(self, pixels: torch.Tensor) -> torch.Tensor:
+        return (pixels.float() @ self.weights).unsqueeze(-3)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        pixels = observation_spec[self.in_keys[0]]
+        shape = (*pixels.shape[:-3], 1, *pixels.shape[-3:-1])
+        observation_spec[self.out_keys[0]] = Bounded(0.0, 1.0, shape=shape, dtype=torch.float32, device=pixels.device)
+        return observation_spec
+
+
+class NoProgressTermination(Transform):
+    """End the episode (``truncated``) after ``patience`` agent steps in a row without a
+    positive reward: the reference agent's evaluation wrapper, the paper's protocol."""
+
+    def __init__(self, patience: int = 30) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.patience = patience
+        self._idle: torch.Tensor | None = None
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        shape = tensordict_reset.batch_size
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if self._idle is None or reset is None or self._idle.shape != shape:
+            self._idle = torch.zeros(shape, dtype=torch.long)
+        else:
+            self._idle = torch.where(reset.reshape(shape), 0, self._idle)
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        reward = next_tensordict.get("reward").reshape(next_tensordict.batch_size)
+        self._idle = torch.where(reward > 0, 0, self._idle + 1)
+        stop = (self._idle >= self.patience).unsqueeze(-1)
+        for key in ("truncated", "done"):
+            next_tensordict.set(key, next_tensordict.get(key) | stop)
+        return next_tensordict
+
+
+def make_carracing(protocol: str = "standard", frame_skip: int = 4, **kwargs) -> TransformedEnv:
+    """``CarRacing-v3`` (continuous) as the teacher and its students see it: action repeat
+    ``frame_skip`` (gymnasium's frames, each rendered), gray frames, 4 stacked as
+    ``observation`` [4, 96, 96] (oldest first, the first repeated on reset).
+
+    Args:
+        protocol: ``"standard"`` (gymnasium's reward, full episode) or ``"paper"`` (per-step
+            reward clipped to [−1, 1], episode ended after 30 agent steps without a positive
+            reward, as the paper's evaluation; the reward is clipped after the action repeat).
+        frame_skip: env frames per agent step (rewards summed).
+        **kwargs: forwarded to :class:`~torchrl.envs.GymEnv`.
+    """
+    if protocol not in ("standard", "paper"):
+        raise ValueError(f"protocol must be 'standard' or 'paper', got {protocol!r}.")
+    env = GymEnv("CarRacing-v3", continuous=True, frame_skip=frame_skip, **kwargs)
+    env = TransformedEnv(env, CarRacingGray())
+    env.append_transform(CatFrames(N=4, dim=-3, in_keys=["frame"], out_keys=["observation"]))
+    if protocol == "paper":
+        env.append_transform(RewardClipping(-1.0, 1.0))
+        env.append_transform(NoProgressTermination(30))
+    return with_counters(env)
+
+
+class IndependentBeta(D.Independent):
+    """Independent Beta distributions over the last dim, whose deterministic action is
+    the mean (the reference agent's evaluation), with log-probabilities safe at 0 and 1."""
+
+    def __init__(self, concentration1: torch.Tensor, concentration0: torch.Tensor) -> None:
+        super().__init__(D.Beta(concentration1, concentration0), 1)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        return self.mean
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        return super().log_prob(value.clamp(1e-6, 1 - 1e-6))
+
+
+class BetaToCarRacing(nn.Module):
+    """[.., 2] in [0, 1] → [.., 3]: steer = 2a₀ − 1, gas = max(0, 2a₁ − 1), brake = max(0, 1 − 2a₁)."""
+
+    def forward(self, a: torch.Tensor) -> torch.Tensor:
+        return torch.stack([2 * a[..., 0] - 1, (2 * a[..., 1] - 1).clamp_min(0), (1 - 2 * a[..., 1]).clamp_min(0)], -1)
+
+
+class _ConvTrunk(nn.Sequential):
+    def __init__(self) -> None:
+        super().__init__(
+            nn.Conv2d(4, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(), nn.Conv2d(64, 64, 3, 1), nn.ReLU()
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        batch = obs.shape[:-3]
+        return super().forward(obs.reshape(-1, *obs.shape[-3:])).flatten(1).reshape(*batch, -1)
+
+
+class _BetaParams(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.alpha, self.beta = nn.Linear(256, 2), nn.Linear(256, 2)
+
+    def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return F.softplus(self.alpha(latent)) + 1, F.softplus(self.beta(latent)) + 1
+
+
+def build_carracing_actor_critic(env: EnvBase) -> tuple[TensorDictSequential, TensorDictSequential]:
+    """The actor (conv trunk → ``features`` → FC 256 + ReLU → ``latent`` → Beta over
+    ``beta_action`` → env ``action``) and the critic (the same trunk → FC 256 → 1)."""
+    trunk = TensorDictModule(_ConvTrunk(), ["observation"], ["features"])
+    latent = TensorDictModule(nn.Sequential(nn.Linear(4096, 256), nn.ReLU()), ["features"], ["latent"])
+    params = TensorDictModule(_BetaParams(), ["latent"], ["concentration1", "concentration0"])
+    beta_spec = Bounded(0.0, 1.0, shape=(*env.action_spec.shape[:-1], 2))
+    dist = ProbabilisticActor(
+        TensorDictSequential(trunk, latent, params),
+        in_keys=["concentration1", "concentration0"],
+        out_keys=["beta_action"],
+        spec=beta_spec,
+        distribution_class=IndependentBeta,
+        default_interaction_type=InteractionType.DETERMINISTIC,
+        return_log_prob=True,
+    )
+    to_env = TensorDictModule(BetaToCarRacing(), ["beta_action"], ["action"])
+    actor = TensorDictSequential(dist, to_env)
+    value_head = nn.Sequential(nn.Linear(4096, 256), nn.ReLU(), nn.Linear(256, 1))
+    critic = TensorDictSequential(trunk, TensorDictModule(value_head, ["features"], ["state_value"]))
+    return actor, critic
+
+
+def carracing_encoder(actor: TensorDictSequential) -> TensorDictSequential:
+    """The latent the paper wraps: the conv trunk and the actor's FC 256 + ReLU."""
+    network = actor.module[0].module[0]  # ProbabilisticActor → its TensorDictSequential
+    return TensorDictSequential(network.module[0], network.module[1])
