@@ -10,6 +10,7 @@ from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.envs import make_env
 from torchrl_protopool.evaluation import EpsilonRandomAction, dataset_fidelity, evaluate, mean_se, run_episodes
+from torchrl_protopool.explain import explain, interpretability_metrics, write_report
 from torchrl_protopool.modules import (
     BCMLP,
     PROTOPOOL_KEY,
@@ -63,7 +64,9 @@ __all__ = [
     "dataset_fidelity",
     "default_projection",
     "evaluate",
+    "explain",
     "init_prototypes",
+    "interpretability_metrics",
     "make_env",
     "mean_se",
     "project_prototypes",
@@ -71,4 +74,5 @@ __all__ = [
     "select_pwnet_prototypes",
     "slot_orthogonality",
     "wrap_teacher",
+    "write_report",
 ]

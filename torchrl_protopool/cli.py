@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -11,6 +12,7 @@ import torch
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
+from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import wrap_teacher
@@ -110,6 +112,29 @@ def _demo(args: argparse.Namespace) -> None:
     metrics = run_demo(args.out, cfg)
     print(format_table({k: metrics[k] for k in ("teacher", "student")}))
     print(f"wall time {metrics['wall_s']:.0f} s; results in {Path(args.out).resolve()}")
+    print(f"explanations: {Path(metrics['report']).resolve()}")
+
+
+def _explain(args: argparse.Namespace) -> None:
+    run_dir = Path(args.run_dir)
+    run = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
+    teacher_name = args.teacher or run.get("teacher", "demo")
+    teacher, env_factory = load_named_teacher(teacher_name, args.weights)
+    student_path = Path(args.student) if args.student else run_dir / run.get("student", "student/student.pt")
+    student = StudentPolicy.load(student_path, teacher)
+    dataset = TeacherDataset.load(Path(args.data) if args.data else run_dir / run.get("data", "data"))
+    metrics_file = run_dir / "metrics.json"
+    run_metrics = json.loads(metrics_file.read_text()) if metrics_file.exists() else None
+    page = write_report(
+        Path(args.out) if args.out else run_dir / "report",
+        student,
+        dataset,
+        env_factory,
+        run_metrics=run_metrics,
+        action_names=ACTION_NAMES.get(teacher_name),
+        steps=args.steps,
+    )
+    print(f"report: {page.resolve()}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -165,6 +190,16 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--projection-every", type=int, default=2)
             p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
             p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+
+    p = sub.add_parser("explain", help="write the HTML explanation report of a run folder")
+    p.set_defaults(fn=_explain)
+    p.add_argument("run_dir", help="a run folder, e.g. runs/demo (reads its run.json)")
+    p.add_argument("--teacher", default=None, help=TEACHER_HELP + " (default: run.json's)")
+    p.add_argument("--weights", default=None)
+    p.add_argument("--student", default=None, help="default: RUN_DIR/student/student.pt")
+    p.add_argument("--data", default=None, help="default: RUN_DIR/data")
+    p.add_argument("--out", default=None, help="default: RUN_DIR/report")
+    p.add_argument("--steps", type=int, default=400, help="steps of the explained evaluation episode")
 
     p = command("demo", _demo, "bundled teacher → 30 episodes → Shared-PW-Net → evaluation", "runs/demo")
     p.add_argument("--epochs", type=int, default=None, help="distillation epochs (default 100)")

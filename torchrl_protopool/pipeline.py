@@ -9,6 +9,7 @@ from pathlib import Path
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate
+from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
@@ -51,11 +52,14 @@ class DemoConfig:
     num_prototypes: int = 8
     num_slots: int = 2
     seed: int = 0
+    frame_size: tuple[int, int] = (80, 120)  # rendered frames kept for the prototype gallery
+    report: bool = True
     distill: DistillConfig = field(default_factory=DistillConfig)
 
 
 def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool = True) -> dict:
-    """Run the whole job and write ``out_dir/{data,student,metrics.json}``; returns metrics."""
+    """Run the whole job and write ``out_dir/{data,student,metrics.json,run.json}`` and the
+    HTML report ``out_dir/report/index.html`` (``metrics["report"]``); returns metrics."""
     cfg = cfg or DemoConfig()
     out_dir = Path(out_dir)
     t0 = time.time()
@@ -65,7 +69,13 @@ def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool 
         dataset = TeacherDataset.load(data_dir, batch_size=cfg.distill.batch_size)
     else:
         dataset = collect_teacher_dataset(
-            env_factory(), teacher, cfg.episodes, data_dir, seed=cfg.seed, progress=progress
+            env_factory(from_pixels=True),
+            teacher,
+            cfg.episodes,
+            data_dir,
+            seed=cfg.seed,
+            frame_size=cfg.frame_size,
+            progress=progress,
         )
     student = SharedPWNet(teacher, cfg.num_prototypes, cfg.num_slots)
     distiller = Distiller(student, dataset, cfg.distill, out_dir=out_dir / "student", progress=progress)
@@ -82,6 +92,18 @@ def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool 
     metrics: dict = dict(results)
     metrics["dataset"] = {"states": len(dataset), "episodes": dataset.meta["episodes"]}
     metrics["distill"] = {"epochs": len(history), "final_loss": history[-1]["loss"]}
+    run = {"teacher": cfg.teacher, "student": "student/student.pt", "data": "data"}
+    (out_dir / "run.json").write_text(json.dumps(run, indent=2))
+    if cfg.report:
+        page = write_report(
+            out_dir / "report",
+            student,
+            dataset,
+            env_factory,
+            run_metrics=results,
+            action_names=ACTION_NAMES.get(cfg.teacher),
+        )
+        metrics["report"] = str(page)
     metrics["wall_s"] = time.time() - t0
     write_metrics(out_dir, metrics)
     return metrics

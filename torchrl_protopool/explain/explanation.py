@@ -1,0 +1,131 @@
+"""Per-decision explanations of a prototype student."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.prototype_head import PrototypeHead
+
+__all__ = ["explain", "explanation_to_dict", "prototype_head"]
+
+
+def prototype_head(student: StudentPolicy) -> PrototypeHead:
+    """The student's :class:`PrototypeHead`, or a clear error for a head without prototypes."""
+    head = student.head
+    if not isinstance(head, PrototypeHead):
+        raise TypeError(
+            f"{type(student).__name__} has no prototypes to explain with (head {type(head).__name__}): "
+            "explain a SharedPWNet, PWNet or PWNetStar."
+        )
+    return head
+
+
+def _prototype_table(head: PrototypeHead, dataset: TeacherDataset | None) -> TensorDict:
+    """[M] per prototype: the actions it serves, the dataset state it was projected onto."""
+    slots = head.assigned_prototypes()  # [N, K], -1 for an empty slot
+    serves = torch.stack([(slots == m).any(-1) for m in range(head.num_prototypes)])  # [M, N]
+    index = head.prototype_index.clone()
+    table = TensorDict({"dataset_index": index, "actions": serves}, [head.num_prototypes])
+    if dataset is not None and bool((index >= 0).all()):
+        rows = dataset.storage[index]
+        table["episode"], table["step"] = rows.get("episode").reshape(-1), rows.get("step").reshape(-1)
+        if "frame" in rows.keys():
+            table["frame"] = rows.get("frame")
+    return table
+
+
+@torch.no_grad()
+def explain(
+    student: StudentPolicy, tensordict: TensorDictBase, dataset: TeacherDataset | None = None, top: int = 3
+) -> TensorDict:
+    """Explain the student's decisions on one state or a batch (e.g. a rollout).
+
+    For each state and each action (output dimension): its slots, the prototype each holds,
+    the state's similarity to every prototype, each slot's contribution to the output
+    (W · slot similarity), the prototypes' summed contributions and the ``top`` ones. For
+    each prototype: the actions it serves and the real training state it was projected onto
+    (dataset index, episode, step and stored frame, with ``dataset``).
+
+    Args:
+        student: a prototype student (SharedPWNet, PWNet, PWNetStar).
+        tensordict: states with the observation or the latent, batch size ``[]`` or ``[B]``.
+        dataset: the teacher dataset the student was trained on.
+        top: how many prototypes to rank per decision.
+
+    Returns:
+        A TensorDict with batch size ``[]`` holding ``states`` [B] (``action``, ``output``,
+        ``similarity`` [B, M], ``slot_similarity`` [B, N, K], ``contribution`` [B, N, N·K]
+        (slot j's part of output n), ``prototype_contribution`` [B, N, M],
+        ``top_prototypes`` / ``top_contributions`` [B, N, top] ranked by |contribution|,
+        ``decision`` [B] (the chosen action, discrete; the output with the largest |value|,
+        continuous), ``decision_prototypes`` [B, top]), ``slots`` [N, K] (``prototype``,
+        the index each slot holds) and ``prototypes`` [M] (see above).
+
+    Examples:
+        >>> rollout = env.rollout(200, student)
+        >>> expl = explain(student, rollout, dataset)
+        >>> expl["states", "decision_prototypes"][:5]  # the prototypes behind 5 decisions
+    """
+    head = prototype_head(student)
+    single = tensordict.batch_dims == 0
+    td = tensordict.unsqueeze(0) if single else tensordict.reshape(-1)
+    td = td.copy()
+    was_training = student.training
+    student.eval()
+    if student.latent_key not in td.keys(include_nested=True):
+        td = student.encoder(td)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = student.act_from_latent(td)
+    student.train(was_training)
+    output, sim, _, slot_sim, _ = head.eval()(td.get(student.latent_key))
+    head.train(was_training)
+    batch, n, k, m = output.shape[0], head.num_actions, head.num_slots, head.num_prototypes
+    contribution = slot_sim.flatten(1).unsqueeze(1) * head.weight.unsqueeze(0)  # [B, N, N·K]
+    holder = head.assigned_prototypes().reshape(-1)  # prototype held by each of the N·K slots
+    per_proto = torch.zeros(batch, n, m)
+    filled = holder >= 0
+    per_proto.index_add_(2, holder[filled], contribution[..., filled])
+    top = min(top, m)
+    order = per_proto.abs().topk(top, dim=-1).indices
+    decision = output.argmax(-1) if student.discrete else output.abs().argmax(-1)
+    states = TensorDict(
+        {
+            "action": td.get("action"),
+            "output": output,
+            "similarity": sim,
+            "slot_similarity": slot_sim,
+            "contribution": contribution,
+            "prototype_contribution": per_proto,
+            "top_prototypes": order,
+            "top_contributions": per_proto.gather(-1, order),
+            "decision": decision,
+            "decision_prototypes": order[torch.arange(batch), decision],
+        },
+        [batch],
+    )
+    slots = TensorDict({"prototype": head.assigned_prototypes()}, [n, k])
+    out = TensorDict({"states": states, "slots": slots, "prototypes": _prototype_table(head, dataset)}, [])
+    if single:
+        out["states"] = states[0]
+    return out
+
+
+def explanation_to_dict(explanation: TensorDictBase) -> dict[str, Any]:
+    """A JSON-able nested dict of lists (frames left out: they belong in images)."""
+
+    def convert(td: TensorDictBase) -> dict[str, Any]:
+        res: dict[str, Any] = {}
+        for key, value in td.items():
+            if isinstance(value, TensorDictBase):
+                res[key] = convert(value)
+            elif key != "frame":
+                res[key] = value.tolist()
+        return res
+
+    return convert(explanation)
