@@ -6,12 +6,13 @@ import json
 
 import pytest
 
+from torchrl_protopool import TeacherDataset
 from torchrl_protopool.cli import main
 from torchrl_protopool.pipeline import DemoConfig, run_demo
 from torchrl_protopool.training import DistillConfig
 
 
-@pytest.mark.parametrize("command", ["train-teacher", "collect", "distill", "evaluate", "demo"])
+@pytest.mark.parametrize("command", ["train-teacher", "collect", "distill", "evaluate", "demo", "explain"])
 def test_help(command, capsys):
     with pytest.raises(SystemExit) as exit_:
         main([command, "--help"])
@@ -42,3 +43,9 @@ def test_demo_pipeline_tiny(tmp_path):
     assert saved["student"]["episodes"] == 2 and saved["dataset"]["episodes"] == 2
     assert metrics["distill"]["epochs"] == 3
     assert (tmp_path / "student" / "student.pt").exists()
+    # the demo ends with its explanation report, the gallery showing the frames stored at collection
+    assert (
+        metrics["report"] == str(tmp_path / "report" / "index.html") and (tmp_path / "report" / "gallery.png").exists()
+    )
+    assert json.loads((tmp_path / "run.json").read_text())["teacher"] == "demo"
+    assert TeacherDataset.load(tmp_path / "data").storage["frame"].shape[1:] == (80, 120, 3)
