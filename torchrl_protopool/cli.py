@@ -20,6 +20,7 @@ from torchrl_protopool.pipeline import DemoConfig, format_table, run_demo, write
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
 from torchrl_protopool.teachers.ppo import PPOConfig, carracing_config, ppo_teacher_encoder, train_ppo_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
+from torchrl_protopool.training.online import OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.schedules import ProjectionSchedule
 
 TEACHER_HELP = (
@@ -78,8 +79,24 @@ def _distill(args: argparse.Namespace) -> dict:
     )
     student = SharedPWNet(teacher, args.prototypes, args.slots)
     student.check_env(env_factory())
-    history = Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger).fit(resume=not args.restart)
+    if args.online:
+        online = OnlineConfig(rounds=args.online, frames_per_round=args.online_frames, beta=args.beta)
+        distiller: Distiller = OnlineDistiller(
+            student,
+            dataset,
+            cfg,
+            teacher=teacher,
+            env_factory=env_factory,
+            online=online,
+            out_dir=args.out,
+            logger=args.logger,
+        )
+    else:
+        distiller = Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger)
+    history = distiller.fit(resume=not args.restart)
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
+    if args.online:
+        metrics["online"] = distiller.rounds
     if args.eval_episodes > 0:
         metrics.update(_evaluate_pair(teacher, env_factory, student, args, dataset))
     return metrics
@@ -190,6 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--projection-every", type=int, default=2)
             p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
             p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+            p.add_argument("--online", type=int, default=0, help="DAgger rounds after the offline epochs (0: none)")
+            p.add_argument("--online-frames", type=int, default=2000, help="states collected per round")
+            p.add_argument(
+                "--beta", type=float, default=0.5, help="round 0's chance of the teacher's action (×0.5 per round)"
+            )
 
     p = sub.add_parser("explain", help="write the HTML explanation report of a run folder")
     p.set_defaults(fn=_explain)

@@ -103,12 +103,45 @@ class TeacherDataset:
         out = [action_index(c.get(LABEL_KEY)) if self.discrete else c.get(LABEL_KEY) for _, c in chunks]
         return torch.cat(out)
 
+    def grown(self, capacity: int, scratch_dir: str | Path | None = None) -> TeacherDataset:
+        """A copy of this dataset in a buffer with room for ``capacity`` rows, for
+        :meth:`append` (online distillation). Rows without a ``source`` get 0 (the teacher's
+        own episodes)."""
+        if capacity < len(self):
+            raise ValueError(f"capacity {capacity} is smaller than the dataset ({len(self)} rows).")
+        buffer = _new_buffer(capacity, Path(scratch_dir) if scratch_dir is not None else None, 32)
+        for _, chunk in self.iter_chunks():
+            chunk = chunk.to_tensordict()
+            if "source" not in chunk.keys():
+                chunk["source"] = torch.zeros(len(chunk), dtype=torch.long)
+            buffer.extend(chunk)
+        return TeacherDataset(buffer, {**self.meta, "capacity": capacity})
+
+    def append(self, rows: TensorDictBase) -> None:
+        """Append labelled rows (the same keys as the stored ones) to a :meth:`grown` dataset."""
+        capacity = self.meta.get("capacity", self.meta["size"])
+        if len(self) + len(rows) > capacity:
+            raise DatasetError(
+                f"appending {len(rows)} rows to a dataset of {len(self)} would exceed its capacity {capacity}: "
+                "grow it first with TeacherDataset.grown(capacity)."
+            )
+        keys = [k for k in self.storage.keys(include_nested=True, leaves_only=True) if k != "index"]  # the buffer's own
+        self.buffer.extend(rows.select(*keys))
+        self.meta["size"] = len(self)
+
     def save(self, path: str | Path) -> None:
-        """Write the buffer (``dumps``) and ``meta.json`` under ``path``."""
+        """Write the buffer (``dumps``) and ``meta.json`` under ``path`` (a :meth:`grown`
+        dataset writes its rows only, so that :meth:`load` reads it back)."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        self.buffer.dumps(path / "buffer")
-        (path / "meta.json").write_text(json.dumps(self.meta, indent=2))
+        buffer = self.buffer
+        if buffer.storage.max_size != len(self):
+            buffer = _new_buffer(len(self), None, 32)
+            for _, chunk in self.iter_chunks():
+                buffer.extend(chunk)
+        buffer.dumps(path / "buffer")
+        meta = {k: v for k, v in self.meta.items() if k != "capacity"}
+        (path / "meta.json").write_text(json.dumps({**meta, "size": len(self)}, indent=2))
         self.path = path
 
     @classmethod

@@ -1,5 +1,6 @@
 from torchrl_protopool.training.distiller import DistillConfig, Distiller, NonFiniteLossError
 from torchrl_protopool.training.init import action_groups, init_prototypes, kmeans_centroids
+from torchrl_protopool.training.online import MixturePolicy, OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.projection import nearest_states, project_prototypes
 from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSchedule
 
@@ -7,7 +8,10 @@ __all__ = [
     "DistillConfig",
     "Distiller",
     "GumbelSchedule",
+    "MixturePolicy",
     "NonFiniteLossError",
+    "OnlineConfig",
+    "OnlineDistiller",
     "ProjectionSchedule",
     "action_groups",
     "init_prototypes",

@@ -235,7 +235,7 @@ class Distiller:
             "best": self.best,
         }
 
-    def _restore(self, path: Path) -> None:
+    def _restore(self, path: Path) -> dict:
         ckpt = load_checkpoint(
             path, required=("heads", "optimizer", "scheduler", "epoch", "seeds"), what="distillation checkpoint"
         )
@@ -249,6 +249,7 @@ class Distiller:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.epoch, self.history, self.best = ckpt["epoch"], ckpt["history"], ckpt["best"]
+        return ckpt
 
     def _epoch_indices(self, epoch: int) -> list[torch.Tensor]:
         """Per step, the [members, batch] dataset indices: each member's own shuffle,

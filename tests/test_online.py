@@ -1,0 +1,83 @@
+"""Online distillation (DAgger): labels, β = 1, resume in the middle of the rounds."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from torchrl_protopool import DistillConfig, ProjectionSchedule, SharedPWNet, make_env
+from torchrl_protopool.cli import main as cli
+from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY
+from torchrl_protopool.training import OnlineConfig, OnlineDistiller
+
+
+def _config():
+    return DistillConfig(epochs=3, freeze_last=1, batch_size=64, projection=ProjectionSchedule(start=1))
+
+
+def _distiller(teacher, dataset, out_dir, **online):
+    cfg = OnlineConfig(**{"rounds": 2, "frames_per_round": 200, "epochs_per_round": 1, "eval_episodes": 0, **online})
+    return OnlineDistiller(
+        SharedPWNet(teacher, 6, 2),
+        dataset,
+        _config(),
+        teacher=teacher,
+        env_factory=lambda: make_env("LunarLander-v3"),
+        online=cfg,
+        out_dir=out_dir,
+        logger=None,
+        progress=False,
+    )
+
+
+def test_rounds_append_states_labelled_by_the_teacher(teacher, dataset, tmp_path):
+    d = _distiller(teacher, dataset, tmp_path, eval_episodes=1)
+    d.fit()
+    rows = d.dataset.storage
+    assert len(rows) == len(dataset) + 400
+    assert torch.bincount(rows["source"]).tolist() == [len(dataset), 200, 200]
+    new = rows[rows["source"] > 0].to_tensordict()
+    relabelled = teacher.label(new.select("observation").clone())
+    assert torch.equal(relabelled[LABEL_KEY], new[LABEL_KEY])  # the label is the teacher's output on that state
+    torch.testing.assert_close(relabelled[LOGITS_KEY], new[LOGITS_KEY])
+    torch.testing.assert_close(relabelled["latent"], new["latent"])
+    assert not torch.equal(new["action"], new[LABEL_KEY])  # the student drove some of them
+    latents = rows["latent"].as_subclass(torch.Tensor)
+    head = d.student.head
+    assert torch.equal(head.prototypes.detach(), latents[head.prototype_index])  # still real stored states
+    assert [r["dataset_size"] for r in d.rounds] == [len(dataset) + 200, len(dataset) + 400]
+    assert "accuracy" in d.rounds[0]["fidelity"] and (tmp_path / "online_returns.png").exists()
+    assert json.loads((tmp_path / "online.json").read_text())[1]["beta"] == pytest.approx(0.25)
+
+
+def test_beta_one_is_the_teacher_driving(teacher, dataset, tmp_path):
+    d = _distiller(teacher, dataset, None, beta=1.0, beta_decay=1.0, rounds=1)
+    d.fit()
+    new = d.dataset.storage[len(dataset) :]
+    assert torch.equal(new["action"], new[LABEL_KEY])  # every executed action is the teacher's
+
+
+def test_resume_in_the_middle_of_the_rounds(teacher, dataset, tmp_path):
+    whole = _distiller(teacher, dataset, tmp_path / "a")
+    whole.fit()
+    _distiller(teacher, dataset, tmp_path / "b").fit(until_round=1)
+    resumed = _distiller(teacher, dataset, tmp_path / "b")  # a new process
+    resumed.fit()
+    assert [r["dataset_size"] for r in resumed.rounds] == [r["dataset_size"] for r in whole.rounds]
+    ours, theirs = whole.student.head.state_dict(), resumed.student.head.state_dict()
+    for name, value in ours.items():
+        assert torch.equal(value, theirs[name]), name
+    assert torch.equal(resumed.dataset.storage["latent"], whole.dataset.storage["latent"])
+    with pytest.raises(ValueError, match="one seed"):
+        OnlineDistiller(
+            SharedPWNet(teacher, 6, 2), dataset, _config(), teacher=teacher, env_factory=make_env, seeds=[0, 1]
+        )
+
+
+def test_cli_online(teacher, dataset, tmp_path):
+    args = ["distill", "--data", str(dataset.path), "--out", str(tmp_path), "--epochs", "2", "--freeze-last", "1"]
+    assert cli([*args, "--online", "1", "--online-frames", "100", "--eval-episodes", "1"]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["online"][0]["dataset_size"] == len(dataset) + 100

@@ -1,0 +1,229 @@
+"""Online distillation (DAgger): the student drives a Collector, the teacher labels.
+
+Behaviour cloning only sees the states the teacher visits; once the student drifts it meets
+states it never saw. After the offline epochs, each round collects frames with a
+``Collector`` whose policy executes the student's action, or the teacher's with probability
+β (decaying per round), labels every visited state with the teacher, appends the states to
+the same replay buffer (``source`` = round + 1; the teacher's episodes are 0) and trains a
+few more epochs; prototypes are still projected onto stored (real) states only.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+
+from torchrl_protopool.checkpoint import save_checkpoint
+from torchrl_protopool.data.teacher_dataset import LABEL_KEY, TeacherDataset
+from torchrl_protopool.evaluation import run_episodes
+from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.teacher import Teacher
+from torchrl_protopool.training.distiller import DistillConfig, Distiller
+from torchrl_protopool.training.projection import project_prototypes
+
+__all__ = ["MixturePolicy", "OnlineConfig", "OnlineDistiller"]
+
+
+@dataclass
+class OnlineConfig:
+    """DAgger rounds after the offline epochs.
+
+    Round r executes the teacher's action with probability ``beta · beta_decay**r``
+    (``beta=1``: the teacher drives, i.e. more offline data), collects ``frames_per_round``
+    states, then trains ``epochs_per_round`` epochs with everything free, projects the
+    prototypes, and trains one more epoch with them frozen (assignment and W only); then
+    ``eval_episodes`` episodes (0: none) measure the student's return and its agreement with
+    the teacher on its own states.
+    """
+
+    rounds: int = 5
+    frames_per_round: int = 2000
+    beta: float = 0.5
+    beta_decay: float = 0.5
+    epochs_per_round: int = 4
+    eval_episodes: int = 10
+
+    def beta_at(self, r: int) -> float:
+        return self.beta * self.beta_decay**r
+
+
+class MixturePolicy(TensorDictModuleBase):
+    """Label each state with the teacher (action, logits, latent), act with the student
+    from that latent, and execute the teacher's action instead with probability ``beta``.
+    The student's own choice is kept under ``"student_action"``."""
+
+    def __init__(self, teacher: Teacher, student: StudentPolicy, beta: float) -> None:
+        super().__init__()
+        self.teacher, self.student, self.beta = teacher, student, beta
+        self.in_keys = list(teacher.in_keys)
+        self.out_keys = ["action", "student_action", LABEL_KEY, teacher.latent_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self.teacher.label(tensordict)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            self.student.act_from_latent(tensordict)
+        student_action = tensordict.get("action")
+        batch = tensordict.batch_size
+        take = (torch.rand(batch) < self.beta).reshape(*batch, *([1] * (student_action.ndim - len(batch))))
+        teacher_action = tensordict.get(LABEL_KEY).to(student_action.dtype)
+        tensordict.set("student_action", student_action)
+        tensordict.set("action", torch.where(take, teacher_action, student_action))
+        return tensordict
+
+
+class OnlineDistiller(Distiller):
+    """:class:`Distiller` followed by DAgger rounds (:class:`OnlineConfig`).
+
+    Args:
+        student, dataset, config: as :class:`Distiller` (one seed).
+        teacher: the teacher that labels the student's states.
+        env_factory: builds one env of the teacher.
+        online: the rounds.
+
+    Keyword Args:
+        out_dir: as :class:`Distiller`; the grown dataset is snapshotted to
+            ``out_dir/online`` after each round, with the checkpoint, so an interrupted run
+            resumes at the last finished round; ``online.json`` and ``online_returns.png``
+            report each round (student return and fidelity on its own states, dataset size).
+        **kwargs: the other :class:`Distiller` keywords.
+
+    Examples:
+        >>> d = OnlineDistiller(student, dataset, DistillConfig(), teacher=teacher,
+        ...                     env_factory=lambda: make_env("LunarLander-v3"), online=OnlineConfig(rounds=3))
+        >>> d.fit()
+        >>> d.rounds[-1]["return_mean"]  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        student: StudentPolicy,
+        dataset: TeacherDataset,
+        config: DistillConfig | None = None,
+        *,
+        teacher: Teacher,
+        env_factory: Callable[[], EnvBase],
+        online: OnlineConfig | None = None,
+        **kwargs,
+    ) -> None:
+        if kwargs.get("seeds") is not None and len(list(kwargs["seeds"])) > 1:
+            raise ValueError("online distillation trains one student: give one seed (each would drive its own env).")
+        super().__init__(student, dataset, config, **kwargs)
+        self.teacher, self.env_factory = teacher, env_factory
+        self.online = online or OnlineConfig()
+        self.rounds: list[dict] = []
+        self.offline_size = len(dataset)
+
+    @property
+    def capacity(self) -> int:
+        return self.offline_size + self.online.rounds * self.online.frames_per_round
+
+    def _state(self) -> dict:
+        return {**super()._state(), "rounds": self.rounds, "online": asdict(self.online)}
+
+    def _restore(self, path: Path) -> dict:
+        ckpt = super()._restore(path)
+        self.rounds = ckpt.get("rounds", [])
+        if self.rounds:  # the dataset as it was after the last finished round
+            snapshot = TeacherDataset.load(self.out_dir / "online")
+            self._use_dataset(snapshot.grown(self.capacity))
+        return ckpt
+
+    def _use_dataset(self, dataset: TeacherDataset) -> None:
+        self.dataset = dataset
+        self._data = dataset.storage.select(*self.loss_module.in_keys[1:], self.loss_module.in_keys[0])
+
+    def fit(self, resume: bool = True, until_epoch: int | None = None, until_round: int | None = None) -> list[dict]:
+        """Offline epochs (as :meth:`Distiller.fit`), then the rounds not done yet (up to
+        ``until_round`` in total, as an interruption would). Returns the epoch history;
+        the rounds are in :attr:`rounds`."""
+        history = super().fit(resume, until_epoch)
+        if self.epoch < self.config.epochs:
+            return history
+        if not self.rounds and len(self.dataset) == self.offline_size:
+            self._use_dataset(self.dataset.grown(self.capacity))
+        end = self.online.rounds if until_round is None else min(until_round, self.online.rounds)
+        while len(self.rounds) < end:
+            self._round(len(self.rounds))
+        return self.history
+
+    def collect_round(self, r: int) -> TensorDictBase:
+        """Collect round ``r``'s states with the β-mixture, labelled by the teacher."""
+        torch.manual_seed(self.config.seed * 1_000_003 + 500_000 + r)
+        env = self.env_factory()
+        env.set_seed(self.config.seed * 1_000 + 100_000 + r)
+        self.student.eval()
+        collector = Collector(
+            env,
+            MixturePolicy(self.teacher, self.student, self.online.beta_at(r)),
+            frames_per_batch=self.online.frames_per_round,
+            total_frames=self.online.frames_per_round,
+            exploration_type=ExplorationType.DETERMINISTIC,
+            auto_register_policy_transforms=False,
+        )
+        batch = next(iter(collector))
+        collector.shutdown()
+        done = batch["next", "done"].reshape(-1)
+        first = int(self.dataset.storage["episode"].max()) + 1
+        batch["episode"] = first + torch.cumsum(done.long(), 0) - done.long()
+        batch["step"] = batch["step_count"].reshape(-1)
+        batch["source"] = torch.full((len(batch),), r + 1, dtype=torch.long)
+        return batch
+
+    def _round(self, r: int) -> None:
+        cfg, on = self.config, self.online
+        self.dataset.append(self.collect_round(r))
+        self._use_dataset(self.dataset)
+        head = self.student.head
+        self.student.train()
+        base = cfg.epochs + r * (on.epochs_per_round + 1)  # epoch numbers continue: distinct seeds
+        losses = []
+        for i in range(on.epochs_per_round + 1):
+            frozen = i == on.epochs_per_round
+            if self.has_prototypes:
+                head.freeze_representation(frozen)
+            losses.append(self._train_epoch(base + i)[0]["loss"])
+            if self.movable_prototypes and i == on.epochs_per_round - 1:
+                project_prototypes(head, self.dataset)
+        self.student.eval()
+        report = {"round": r, "beta": on.beta_at(r), "dataset_size": len(self.dataset), "loss": losses[-1]}
+        if on.eval_episodes > 0:
+            seed = cfg.seed + 30_000 + 1_000 * r
+            res = run_episodes(self.env_factory, self.student, on.eval_episodes, seed=seed, teacher=self.teacher)
+            report.update(return_mean=res["return_mean"], return_se=res["return_se"], fidelity=res["fidelity"])
+        self.rounds.append(report)
+        # the kept model is now the latest: the offline best epoch must not come back on resume
+        self.best = [None] * len(self.seeds)
+        if self.out_dir is not None:
+            self.dataset.save(self.out_dir / "online")
+            save_checkpoint(self._state(), self.checkpoint_path)
+            self.student.save(self.out_dir / "student.pt")
+            (self.out_dir / "online.json").write_text(json.dumps(self.rounds, indent=2))
+            if on.eval_episodes > 0:
+                _plot_rounds(self.rounds, self.out_dir / "online_returns.png")
+
+
+def _plot_rounds(rounds: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3))
+    x = [r["round"] for r in rounds]
+    y = [r["return_mean"] for r in rounds]
+    err = [r["return_se"] if r["return_se"] is not None and math.isfinite(r["return_se"]) else 0 for r in rounds]
+    ax.errorbar(x, y, yerr=err, marker="o", capsize=3)
+    ax.set_xlabel("DAgger round")
+    ax.set_ylabel("student return (± SE)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
