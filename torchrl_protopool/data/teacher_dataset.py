@@ -117,6 +117,17 @@ class TeacherDataset:
             buffer.extend(chunk)
         return TeacherDataset(buffer, {**self.meta, "capacity": capacity})
 
+    def first_episodes(self, episodes: int) -> TeacherDataset:
+        """A copy holding only episodes ``0 .. episodes - 1`` (in memory)."""
+        if not 1 <= episodes <= self.meta["episodes"]:
+            raise ValueError(f"episodes must be in [1, {self.meta['episodes']}], got {episodes}.")
+        rows = self.storage[self.storage["episode"] < episodes].to_tensordict()
+        buffer = _new_buffer(len(rows), None, 32)
+        buffer.extend(rows)
+        returns = self.meta["teacher_returns"][:episodes]
+        meta = {**self.meta, "size": len(rows), "episodes": episodes, "teacher_returns": returns}
+        return TeacherDataset(buffer, meta)
+
     def append(self, rows: TensorDictBase) -> None:
         """Append labelled rows (the same keys as the stored ones) to a :meth:`grown` dataset."""
         capacity = self.meta.get("capacity", self.meta["size"])
