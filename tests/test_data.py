@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 
@@ -95,3 +96,23 @@ def test_nan_in_dataset_is_found(dataset, tmp_path):
     copy.save(tmp_path / "nan")
     with pytest.raises(DatasetError, match=r"NaN/inf in 'latent' at row 5"):
         TeacherDataset.load(tmp_path / "nan")
+
+
+def test_worker_processes_collect_whole_episodes(teacher, tmp_path):
+    """Two env workers (MultiSyncCollector): complete episodes numbered in the order they
+    end, steps running from 0 in each, returns matching the stored rewards, teacher labels."""
+    data = collect_teacher_dataset(
+        functools.partial(make_env, "LunarLander-v3"), teacher, 4, tmp_path / "w", workers=2, progress=False
+    )
+    rows = data.storage
+    assert rows["episode"].unique().tolist() == [0, 1, 2, 3] and data.meta["episodes"] == 4
+    for e in range(4):
+        mine = rows[rows["episode"] == e]
+        assert torch.equal(mine["step"], torch.arange(len(mine)))
+        assert mine["next", "reward"].sum().item() == pytest.approx(data.meta["teacher_returns"][e], rel=1e-4)
+    obs = rows.select("observation").to_tensordict()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        assert torch.equal(teacher.actor(obs.clone())["action"], rows["teacher", "action"].as_subclass(torch.Tensor))
+    assert TeacherDataset.load(tmp_path / "w").meta["size"] == len(data)
+    with pytest.raises(ValueError, match="factory"):
+        collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 1, workers=2)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.envs import EnvBase, ExplorationType
@@ -222,8 +222,43 @@ def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=size, mode="area").round().clamp(0, 255).byte().permute(0, 2, 3, 1)
 
 
+class _EpisodeAssembler:
+    """Cut the env streams of collector batches ([streams, T]) into complete episodes,
+    numbered globally in the order they end, until ``target`` of them are complete; the
+    unfinished tail of every stream waits for its next batch, and is dropped at the end."""
+
+    def __init__(self, streams: int, target: int, sink: Callable[[TensorDictBase], None]) -> None:
+        self.pending: list[TensorDictBase | None] = [None] * streams
+        self.target, self.sink = target, sink
+        self.returns: list[float] = []
+
+    @property
+    def complete(self) -> bool:
+        return len(self.returns) >= self.target
+
+    def add(self, batch: TensorDictBase) -> int:
+        """Take one batch; returns how many episodes it completed."""
+        before = len(self.returns)
+        for i, rows in enumerate(batch.unbind(0)):
+            start = 0
+            for end in rows["next", "done"].reshape(-1).nonzero().reshape(-1).tolist():
+                if self.complete:
+                    return len(self.returns) - before
+                part = rows[start : end + 1]
+                episode = part if self.pending[i] is None else torch.cat([self.pending[i], part])
+                self.pending[i], start = None, end + 1
+                episode["episode"] = torch.full((len(episode),), len(self.returns), dtype=torch.long)
+                episode["step"] = episode["step_count"].reshape(-1)
+                self.returns.append(float(episode["next", "episode_reward"][-1]))
+                self.sink(episode)
+            if start < rows.shape[0]:
+                tail = rows[start:]
+                self.pending[i] = tail if self.pending[i] is None else torch.cat([self.pending[i], tail])
+        return len(self.returns) - before
+
+
 def collect_teacher_dataset(
-    env: EnvBase,
+    env: EnvBase | Callable[[], EnvBase],
     teacher: Teacher,
     episodes: int = 30,
     path: str | Path | None = None,
@@ -233,14 +268,16 @@ def collect_teacher_dataset(
     max_frames: int = 1_000_000,
     frames_per_batch: int = 250,
     seed: int = 0,
+    workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
 ) -> TeacherDataset:
     """Run the teacher with a :class:`~torchrl.collectors.Collector` and store its states.
 
     Args:
-        env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``;
-            with ``frame_size`` it must render ``"pixels"`` (``from_pixels=True``).
+        env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``,
+            or a picklable factory of one (needed with ``workers`` > 1); with ``frame_size``
+            it must render ``"pixels"`` (``from_pixels=True``).
         teacher: the wrapped teacher.
         episodes: complete episodes to keep (the paper: 30).
         path: dataset folder; the dataset is saved there when given.
@@ -254,6 +291,9 @@ def collect_teacher_dataset(
         max_frames: safety bound on collected states.
         frames_per_batch: collector batch size.
         seed: env and exploration seed.
+        workers: env worker processes (TorchRL's ``MultiSyncCollector``, one env each). The
+            kept episodes are the first ``episodes`` to end, whichever worker played them;
+            ``episode`` numbers them in that order and ``step`` counts within each.
         overwrite: replace a dataset already at ``path`` (otherwise a :class:`DatasetError`).
         progress: show a tqdm bar over episodes.
 
@@ -266,8 +306,11 @@ def collect_teacher_dataset(
     """
     if episodes < 1:
         raise ValueError(f"episodes must be ≥ 1, got {episodes}.")
-    if env.batch_size != torch.Size([]):
-        raise ValueError(f"collect_teacher_dataset needs an unbatched env, got batch_size {tuple(env.batch_size)}.")
+    if workers > 1 and isinstance(env, EnvBase):
+        raise ValueError("with workers > 1, pass a picklable env factory (e.g. functools.partial(make_env, name)).")
+    probe = env if isinstance(env, EnvBase) else env()
+    if probe.batch_size != torch.Size([]):
+        raise ValueError(f"collect_teacher_dataset needs an unbatched env, got batch_size {tuple(probe.batch_size)}.")
     policy: TensorDictModuleBase = teacher.actor
     exploration_type = ExplorationType.DETERMINISTIC
     if exploration == "sample":
@@ -285,42 +328,51 @@ def collect_teacher_dataset(
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
     torch.manual_seed(seed)
-    env.set_seed(seed)
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=max_frames,
-        exploration_type=exploration_type,
-        auto_register_policy_transforms=False,
-    )
+    if workers > 1:
+        probe.close()
+        collector = MultiSyncCollector(
+            [env] * workers,
+            policy,
+            frames_per_batch=frames_per_batch * workers,
+            total_frames=max_frames,
+            exploration_type=exploration_type,
+            cat_results="stack",
+            auto_register_policy_transforms=False,
+        )
+        collector.set_seed(seed)
+    else:
+        probe.set_seed(seed)
+        collector = Collector(
+            probe,
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=max_frames,
+            exploration_type=exploration_type,
+            auto_register_policy_transforms=False,
+        )
     buffer = _new_buffer(max_frames, scratch, 32)
     keys = [*teacher.in_keys, teacher.latent_key, LABEL_KEY, "action", "episode", "step", ("next", "reward")]
     keys += [LOGITS_KEY] if teacher.logits_key is not None else []
     keys += ["frame"] if frame_size is not None else []
-    done_eps, returns = 0, []
+
+    def store(episode: TensorDictBase) -> None:
+        teacher.label(episode)
+        if frame_size is not None:
+            episode["frame"] = _shrink_frame(episode["pixels"], frame_size)
+        buffer.extend(episode.select(*keys))
+
+    assembler = _EpisodeAssembler(max(workers, 1), episodes, store)
     bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
     for batch in collector:
-        done = batch["next", "done"].reshape(-1)
-        batch["episode"] = done_eps + torch.cumsum(done.long(), 0) - done.long()
-        batch["step"] = batch["step_count"].reshape(-1)
-        keep = batch["episode"] < episodes
-        ended = (done & keep).nonzero().reshape(-1)
-        returns += batch["next", "episode_reward"].reshape(-1)[ended].tolist()
-        batch = batch[keep]
-        teacher.label(batch)
-        if frame_size is not None:
-            batch["frame"] = _shrink_frame(batch["pixels"], frame_size)
-        buffer.extend(batch.select(*keys))
-        done_eps += len(ended)
-        bar.update(len(ended))
-        if done_eps >= episodes:
+        bar.update(assembler.add(batch if workers > 1 else batch.unsqueeze(0)))
+        if assembler.complete:
             break
     collector.shutdown()
     bar.close()
-    if done_eps < episodes:
+    returns = assembler.returns
+    if len(returns) < episodes:
         raise RuntimeError(
-            f"only {done_eps} of {episodes} teacher episodes ended within max_frames={max_frames}: "
+            f"only {len(returns)} of {episodes} teacher episodes ended within max_frames={max_frames}: "
             "raise max_frames or check that the env terminates."
         )
     dataset = _compact(buffer, teacher, returns, exploration, seed)
