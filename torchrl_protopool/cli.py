@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.modules.policy import StudentPolicy
@@ -67,7 +68,9 @@ def _collect(args: argparse.Namespace) -> dict:
     return {"teacher": {"return_mean": mean, "return_se": se, "episodes": data.meta["episodes"]}, "states": len(data)}
 
 
-def _distill(args: argparse.Namespace) -> dict:
+def _distill(args: argparse.Namespace) -> dict | None:
+    # under torchrun (WORLD_SIZE > 1) every rank trains on its slice of each batch
+    distributed = init_from_env()
     teacher, env_factory = load_named_teacher(args.teacher, args.weights)
     dataset = TeacherDataset.load(args.data, batch_size=args.batch_size)
     cfg = DistillConfig(
@@ -97,6 +100,8 @@ def _distill(args: argparse.Namespace) -> dict:
     else:
         distiller = Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger)
     history = distiller.fit(resume=not args.restart)
+    if distributed and world()[0] != 0:
+        return None  # rank 0 evaluates and writes
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
     if args.online:
         metrics["online"] = distiller.rounds
@@ -236,9 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     metrics = args.fn(args)
-    if metrics is not None:  # the demo writes its own
+    if metrics is not None:  # the demo writes its own; other torchrun ranks write nothing
         write_metrics(Path(args.out), metrics)
-    print(f"metrics: {Path(args.out) / 'metrics.json'}")
+        print(f"metrics: {Path(args.out) / 'metrics.json'}")
     return 0
 
 

@@ -89,13 +89,18 @@ class TeacherDataset:
         )
 
     def iter_chunks(
-        self, chunk_size: int = 16384, keys: Sequence[NestedKey] | None = None
+        self,
+        chunk_size: int = 16384,
+        keys: Sequence[NestedKey] | None = None,
+        rows: tuple[int, int] | None = None,
     ) -> Iterator[tuple[int, TensorDictBase]]:
         """Yield ``(start, rows[start:start + chunk_size])`` in dataset order; with ``keys``
-        only those entries are read from disk (e.g. the latents, not Pong's frame stacks)."""
+        only those entries are read from disk (e.g. the latents, not Pong's frame stacks);
+        ``rows=(lo, hi)`` restricts to that range (a distributed rank's shard)."""
         storage = self.storage if keys is None else self.storage.select(*keys)
-        for start in range(0, len(self), chunk_size):
-            yield start, storage[start : min(start + chunk_size, len(self))]
+        lo, hi = rows if rows is not None else (0, len(self))
+        for start in range(lo, hi, chunk_size):
+            yield start, storage[start : min(start + chunk_size, hi)]
 
     def labels(self) -> torch.Tensor:
         """The teacher's actions: class indices [n] (discrete) or actions [n, N]."""

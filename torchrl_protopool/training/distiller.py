@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDict
 from torchrl.data import SamplerWithoutReplacement
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
@@ -17,6 +18,7 @@ from tqdm.auto import tqdm
 
 from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.distributed import average_gradients, world
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.objectives.distillation import PrototypeDistillationLoss
@@ -152,8 +154,10 @@ class Distiller:
         # only the stored keys the loss reads are gathered per batch (not frames, not obs)
         self._data = dataset.storage.select(*self.loss_module.in_keys[1:], self.loss_module.in_keys[0])
         self.out_dir = Path(out_dir) if out_dir is not None else None
-        self.logger = _make_logger(logger, self.out_dir)
-        self.progress = progress
+        # under torch.distributed every rank trains the same model; rank 0 alone writes
+        self.writer = world()[0] == 0
+        self.logger = _make_logger(logger, self.out_dir) if self.writer else None
+        self.progress = progress and self.writer
         cfg = self.config
         head = student.head
         # prototype machinery only where there are prototypes that move (not PW-Net, not BC-MLP)
@@ -264,7 +268,14 @@ class Distiller:
         return [torch.stack([torch.as_tensor(m[step]) for m in per_member]) for step in range(steps)]
 
     def _train_epoch(self, epoch: int) -> list[dict]:
-        """One epoch; per member, its mean loss terms and ``loss`` (their sum)."""
+        """One epoch; per member, its mean loss terms and ``loss`` (their sum).
+
+        Under ``torch.distributed`` every rank draws the same global batches (same seed)
+        and computes its own slice of each; each rank's loss is weighted by its share of
+        the batch and the gradients are averaged across ranks after ``backward`` (what DDP
+        does; by hand, since the frozen phase toggles ``requires_grad``, which a built DDP
+        wrapper does not allow), so the update is the one-process update of the whole batch.
+        """
         if not any(p.requires_grad for p in self.loss_module.parameters()):
             raise ValueError(
                 f"epoch {epoch}: this student has nothing left to train (its representation is frozen in the last "
@@ -274,7 +285,10 @@ class Distiller:
         n = 0
         batches = self._epoch_indices(epoch)
         torch.manual_seed(self.seeds[0] * 1_000_003 + epoch + 1)  # the Gumbel noise
+        rank, size_world = world()
         for index in batches:
+            global_size = index.shape[-1]
+            index = torch.tensor_split(index, size_world, dim=-1)[rank]  # this rank's slice
             batch = self._data[index] if self.stacked else self._data[index[0]]
             losses = self.loss_module(batch)
             terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
@@ -286,12 +300,20 @@ class Distiller:
                     f"(lr={self.config.lr}) or check the dataset with TeacherDataset.check_finite()."
                 )
             self.optimizer.zero_grad()
-            member_total.sum().backward()  # members share no parameter: each gets its own gradient
-            self.optimizer.step()
             size = index.shape[-1]
+            # members share no parameter: each gets its own gradient
+            (size * size_world / global_size * member_total.sum()).backward()
+            if size_world > 1:
+                average_gradients(self.loss_module.parameters())
+            self.optimizer.step()
             for k, v in (*terms.items(), ("loss", member_total)):
                 sums[k] = sums.get(k, 0.0) + v.detach() * size
             n += size
+        if size_world > 1:  # epoch means over the whole dataset, identical on every rank
+            keys = sorted(sums)
+            flat = torch.stack([sums[k].reshape(-1) for k in keys] + [torch.full_like(sums[keys[0]].reshape(-1), n)])
+            dist.all_reduce(flat)
+            sums, n = {k: flat[i] for i, k in enumerate(keys)}, flat[-1]
         means = {k: (v / n).reshape(-1).tolist() for k, v in sums.items()}
         return [{k: v[i] for k, v in means.items()} for i in range(len(self.seeds))]
 
@@ -353,7 +375,7 @@ class Distiller:
                 for k, v in stats.items():
                     if k.startswith("loss") or k in ("lr", "gumbel_scale", "gumbel_tau"):
                         self.logger.log_scalar(f"distill/{k}", float(v), step=e)
-            if ckpt is not None:
+            if ckpt is not None and self.writer:
                 save_checkpoint(self._state(), ckpt)
             bar.update(1)
             bar.set_postfix(loss=f"{stats['loss']:.4f}")
@@ -367,8 +389,8 @@ class Distiller:
             if best is not None:
                 student.head.load_state_dict(best[1])
             student.eval()
-            if self.out_dir is not None:
+            if self.out_dir is not None and self.writer:
                 student.save(self.out_dir / ("student.pt" if not self.stacked else f"student_seed{seed}.pt"))
         self._push()
-        if self.out_dir is not None:
+        if self.out_dir is not None and self.writer:
             (self.out_dir / "history.json").write_text(json.dumps(self.history, indent=2))

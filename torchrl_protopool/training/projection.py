@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.distributed import world
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
 __all__ = ["nearest_states", "project_prototypes"]
@@ -17,14 +19,29 @@ def nearest_states(
     """Dataset index and squared φ distance of the state nearest each prototype.
 
     Streams the dataset in chunks: memory is one chunk × M distances, whatever its size.
+    Under ``torch.distributed``, each rank searches its contiguous shard of the rows and
+    the per-rank candidates are all-gathered, so every rank gets the global nearest state
+    (ties go to the lowest index, as in one process).
     """
+    rank, world_size = world()
+    lo, hi = len(dataset) * rank // world_size, len(dataset) * (rank + 1) // world_size
     best = torch.full((head.num_prototypes,), float("inf"))
     index = torch.full((head.num_prototypes,), -1, dtype=torch.long)
-    for start, chunk in dataset.iter_chunks(chunk_size, keys=[dataset.latent_key]):
-        dist = head.sq_distance(chunk.get(dataset.latent_key).float())
-        value, arg = dist.min(0)
+    for start, chunk in dataset.iter_chunks(chunk_size, keys=[dataset.latent_key], rows=(lo, hi)):
+        d = head.sq_distance(chunk.get(dataset.latent_key).float())
+        value, arg = d.min(0)
         better = value < best
         best[better], index[better] = value[better], arg[better] + start
+    if world_size > 1:
+        values, indices = (
+            [torch.empty_like(best) for _ in range(world_size)],
+            [torch.empty_like(index) for _ in range(world_size)],
+        )
+        dist.all_gather(values, best)
+        dist.all_gather(indices, index)
+        winner = torch.stack(values).argmin(0)  # first minimum: the lowest rank, i.e. the lowest index
+        best = torch.stack(values).gather(0, winner.unsqueeze(0))[0]
+        index = torch.stack(indices).gather(0, winner.unsqueeze(0))[0]
     return index, best
 
 

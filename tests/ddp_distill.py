@@ -1,0 +1,34 @@
+"""Worker of tests/test_distributed.py, run by torchrun: distil a dataset on every rank and
+save each rank's head (python -m torch.distributed.run --standalone --nproc_per_node 2 ...)."""
+
+from __future__ import annotations
+
+import sys
+
+import torch
+
+from torchrl_protopool import DistillConfig, Distiller, ProjectionSchedule, SharedPWNet, TeacherDataset, make_env
+from torchrl_protopool.distributed import init_from_env, world
+from torchrl_protopool.modules.teacher import wrap_teacher
+from torchrl_protopool.teachers import load_demo_teacher
+
+
+def config() -> DistillConfig:
+    return DistillConfig(epochs=4, freeze_last=1, batch_size=64, projection=ProjectionSchedule(start=1, every=1))
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    data, out = sys.argv[1], sys.argv[2]
+    assert init_from_env(), "run me with torchrun"
+    env = make_env("LunarLander-v3")
+    teacher = wrap_teacher(load_demo_teacher(env), env=env)
+    student = SharedPWNet(teacher, 6, 2)
+    Distiller(student, TeacherDataset.load(data), config(), out_dir=out, logger=None, progress=False).fit(resume=False)
+    rank, _ = world()
+    torch.save(student.head.state_dict(), f"{out}/rank{rank}.pt")
+    torch.distributed.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
