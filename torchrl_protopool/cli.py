@@ -49,7 +49,8 @@ def _train_teacher(args: argparse.Namespace) -> dict:
 def _collect(args: argparse.Namespace) -> dict:
     teacher, env_factory = load_named_teacher(args.teacher, args.weights)
     env_kwargs = {"from_pixels": True} if args.frame_size is not None else {}
-    env = functools.partial(env_factory, **env_kwargs) if args.workers > 1 else env_factory(**env_kwargs)
+    remote = args.workers > 1 or args.ray_address is not None
+    env = functools.partial(env_factory, **env_kwargs) if remote else env_factory(**env_kwargs)
     exploration = args.exploration if args.exploration in ("deterministic", "sample") else float(args.exploration)
     size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
     data = collect_teacher_dataset(
@@ -61,6 +62,7 @@ def _collect(args: argparse.Namespace) -> dict:
         frame_size=size,
         seed=args.seed,
         workers=args.workers,
+        ray_address=args.ray_address,
         overwrite=args.overwrite,
     )
     mean, se = mean_se(data.meta["teacher_returns"])
@@ -198,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
             p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
             p.add_argument("--workers", type=int, default=1, help="env worker processes (MultiSyncCollector)")
+            p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
         if name in ("distill", "evaluate"):
             p.add_argument("--data", default=None if name == "evaluate" else "runs/collect/data")
             p.add_argument("--eval-episodes", type=int, default=30)

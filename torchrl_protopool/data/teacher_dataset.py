@@ -274,6 +274,7 @@ def collect_teacher_dataset(
     frames_per_batch: int = 250,
     seed: int = 0,
     workers: int = 1,
+    ray_address: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> TeacherDataset:
@@ -299,6 +300,9 @@ def collect_teacher_dataset(
         workers: env worker processes (TorchRL's ``MultiSyncCollector``, one env each). The
             kept episodes are the first ``episodes`` to end, whichever worker played them;
             ``episode`` numbers them in that order and ``step`` counts within each.
+        ray_address: run the ``workers`` on a Ray cluster instead (TorchRL's
+            ``RayCollector``, one remote collector per worker, 1 CPU each), e.g.
+            ``"127.0.0.1:6379"`` or ``"auto"``; same dataset format.
         overwrite: replace a dataset already at ``path`` (otherwise a :class:`DatasetError`).
         progress: show a tqdm bar over episodes.
 
@@ -311,8 +315,11 @@ def collect_teacher_dataset(
     """
     if episodes < 1:
         raise ValueError(f"episodes must be ≥ 1, got {episodes}.")
-    if workers > 1 and isinstance(env, EnvBase):
-        raise ValueError("with workers > 1, pass a picklable env factory (e.g. functools.partial(make_env, name)).")
+    streams = max(workers, 1)
+    if (workers > 1 or ray_address is not None) and isinstance(env, EnvBase):
+        raise ValueError(
+            "with workers > 1 or ray_address, pass a picklable env factory (e.g. functools.partial(make_env, name))."
+        )
     probe = env if isinstance(env, EnvBase) else env()
     if probe.batch_size != torch.Size([]):
         raise ValueError(f"collect_teacher_dataset needs an unbatched env, got batch_size {tuple(probe.batch_size)}.")
@@ -333,7 +340,22 @@ def collect_teacher_dataset(
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
     torch.manual_seed(seed)
-    if workers > 1:
+    if ray_address is not None:
+        from torchrl.collectors.distributed import RayCollector  # needs ray
+
+        probe.close()
+        collector = RayCollector(
+            [env] * streams,
+            policy,
+            frames_per_batch=frames_per_batch * streams,
+            total_frames=max_frames,
+            exploration_type=exploration_type,
+            sync=True,  # one batch per worker, stacked: [workers, T]
+            ray_init_config={"address": ray_address},
+            remote_configs={"num_cpus": 1, "num_gpus": 0},
+        )
+        collector.set_seed(seed)
+    elif workers > 1:
         probe.close()
         collector = MultiSyncCollector(
             [env] * workers,
@@ -366,10 +388,10 @@ def collect_teacher_dataset(
             episode["frame"] = _shrink_frame(episode["pixels"], frame_size)
         buffer.extend(episode.select(*keys))
 
-    assembler = _EpisodeAssembler(max(workers, 1), episodes, store)
+    assembler = _EpisodeAssembler(streams, episodes, store)
     bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
     for batch in collector:
-        bar.update(assembler.add(batch if workers > 1 else batch.unsqueeze(0)))
+        bar.update(assembler.add(batch if batch.batch_dims == 2 else batch.unsqueeze(0)))
         if assembler.complete:
             break
     collector.shutdown()
