@@ -1,5 +1,14 @@
 from __future__ import annotations
 
+import os
+
+# tests/test_ray.py runs a loopback-only Ray cluster. Ray reads these when it is imported
+# (torchrl may import it), so they are set before anything else: no token authentication
+# (Ray ≥ 2.52 requires one otherwise), and every node address on the loopback interface
+# (Ray's local-only mode; otherwise it rewrites 127.0.0.1 to the machine's IP)
+os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+
 import pytest
 import torch
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import importlib.util
 import os
 import shutil
 import socket
@@ -15,7 +16,8 @@ import torch
 
 from torchrl_protopool import TeacherDataset, collect_teacher_dataset, make_env
 
-pytest.importorskip("ray")
+if importlib.util.find_spec("ray") is None:
+    pytest.skip("ray is not installed", allow_module_level=True)
 RAY = str(Path(sys.executable).with_name("ray"))
 
 
@@ -29,12 +31,11 @@ def _free_port() -> int:
 def ray_cluster():
     if shutil.which(RAY) is None:
         pytest.skip("the ray command is not installed beside this python")
-    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}  # a loopback-only test cluster
+    env = dict(os.environ)  # with conftest's RAY_* settings: loopback only, no token
     port = _free_port()
     start = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--num-cpus", "2"]
     start += ["--include-dashboard", "false", "--disable-usage-stats"]
     subprocess.run(start, env=env, check=True, capture_output=True, timeout=180)
-    os.environ["RAY_AUTH_MODE"] = "disabled"
     try:
         yield f"127.0.0.1:{port}"
     finally:
