@@ -22,7 +22,7 @@ from torchrl_protopool.distributed import average_gradients, world
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.objectives.distillation import PrototypeDistillationLoss
-from torchrl_protopool.training.init import init_prototypes
+from torchrl_protopool.training.init import align_assignment, init_prototypes
 from torchrl_protopool.training.projection import project_prototypes
 from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSchedule
 
@@ -49,6 +49,8 @@ class DistillConfig:
     lr_gamma: float = 0.97
     freeze_last: int = 20
     init: str = "kmeans"
+    # with k-means init, start each slot on the prototype made for it (see align_assignment)
+    align_assignment: bool = False
     distill: str | None = None  # "ce" / "kl" (discrete), "mse" (continuous); None: ce / mse
     seed: int = 0
     gumbel: GumbelSchedule = field(default_factory=GumbelSchedule)
@@ -219,6 +221,8 @@ class Distiller:
                 student.head.reset_parameters()
                 if self.movable_prototypes:
                     init_prototypes(student.head, self.dataset, self.config.init, seed)
+                    if self.config.init == "kmeans" and self.config.align_assignment:
+                        align_assignment(student.head)
         self._push()
         self._started = True
 

@@ -9,7 +9,7 @@ from sklearn.cluster import KMeans
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
-__all__ = ["action_groups", "init_prototypes", "kmeans_centroids"]
+__all__ = ["action_groups", "align_assignment", "init_prototypes", "kmeans_centroids"]
 
 
 def action_groups(labels: torch.Tensor, discrete: bool, num_actions: int) -> list[torch.Tensor]:
@@ -76,3 +76,16 @@ def init_prototypes(head: PrototypeHead, dataset: TeacherDataset | None, method:
         extra = torch.randperm(len(dataset), generator=gen)[: m - len(centroids)].sort().values
         centroids = torch.cat([centroids, dataset.buffer.storage[extra].get(dataset.latent_key).float()])
     head.prototypes.copy_(centroids[:m])
+
+
+@torch.no_grad()
+def align_assignment(head: PrototypeHead, strength: float = 1.0) -> None:
+    """Bias each learned slot towards the k-means prototype made for it: slot k of action n
+    towards prototype k·N + n (the centroid of that action's k-th cluster, see
+    :func:`init_prototypes`), by ``strength`` added to its logit. Slots without such a
+    prototype (M < K·N) and fixed assignments are left as they are."""
+    if head.assignment_logits is None:
+        return
+    n_actions = head.num_actions
+    for m in range(min(head.num_prototypes, n_actions * head.num_slots)):
+        head.assignment_logits[m % n_actions, m, m // n_actions] += strength
