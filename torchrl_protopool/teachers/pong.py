@@ -173,14 +173,17 @@ class _Features(nn.Module):
         return self.net.features(obs)
 
 
-def load_pong_dqn(path: str | Path, per_frame_bn: bool = False) -> tuple[Teacher, Callable[..., EnvBase]]:
+def load_pong_dqn(path: str | Path, per_frame_bn: bool = True) -> tuple[Teacher, Callable[..., EnvBase]]:
     """The Pong DuelCNN as a TorchRL ``QValueActor`` (greedy over 6 actions, one-hot), its
     encoder the flattened conv3 features (1536-d), and :func:`make_pong`.
 
     Args:
         path: ``pong-cnn-900.pkl`` (saved from CUDA; loaded on the CPU).
-        per_frame_bn: see :class:`DuelCNN`; the default (running statistics) is the one
-            measured closer to the README's greedy return (docs/benchmarks.md).
+        per_frame_bn: see :class:`DuelCNN`. The default is the original's per-frame
+            statistics: under the paper's protocol (2.5% random actions) it scored
+            13.5 ± 1.9 over 4 episodes against 8.0 ± 2.3 with the running statistics (the
+            paper: 11.94 ± 0.16); the running statistics reproduce the README's greedy 8
+            exactly (docs/benchmarks.md).
     """
     net = DuelCNN(per_frame_bn=per_frame_bn)
     load_state_dict_checked(net, path, "pong-dqn")
