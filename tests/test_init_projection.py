@@ -7,7 +7,7 @@ import pytest
 import torch
 from sklearn.cluster import KMeans
 
-from torchrl_protopool import SharedPWNet, init_prototypes, project_prototypes
+from torchrl_protopool import DistillConfig, Distiller, SharedPWNet, init_prototypes, project_prototypes
 from torchrl_protopool.training import action_groups, kmeans_centroids, nearest_states
 
 
@@ -60,3 +60,18 @@ def test_projection_moves_prototypes_onto_nearest_rows(dataset, teacher):
     assert torch.equal(index, idx_small) and torch.equal(index, brute)  # chunking does not change it
     assert torch.equal(head.prototypes.detach(), latents[index])  # prototypes are real rows
     assert torch.equal(head.prototype_index, index)
+
+
+def test_aligned_assignment_starts_each_slot_on_its_own_centroid(dataset, teacher):
+    def start(align):
+        student = SharedPWNet(teacher, 6, 2)
+        Distiller(student, dataset, DistillConfig(align_assignment=align), logger=None)._start(resume=False)
+        return student.head
+
+    aligned, plain = start(True), start(False)
+    assert torch.equal(aligned.prototypes, plain.prototypes)  # the same k-means prototypes
+    bump = aligned.assignment_logits - plain.assignment_logits
+    expected = torch.zeros(4, 6, 2)
+    for m in range(6):  # prototype m = k·N + n is action n's k-th centroid; slot (1, 1) and (3, 1) have none
+        expected[m % 4, m, m // 4] = 1.0
+    torch.testing.assert_close(bump, expected)

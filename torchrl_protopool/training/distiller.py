@@ -49,8 +49,9 @@ class DistillConfig:
     lr_gamma: float = 0.97
     freeze_last: int = 20
     init: str = "kmeans"
-    # with k-means init, start each slot on the prototype made for it (see align_assignment)
-    align_assignment: bool = False
+    # with k-means init, start each slot on the prototype made for it (see align_assignment;
+    # the reference starts from random logits)
+    align_assignment: bool = True
     distill: str | None = None  # "ce" / "kl" (discrete), "mse" (continuous); None: ce / mse
     seed: int = 0
     gumbel: GumbelSchedule = field(default_factory=GumbelSchedule)
