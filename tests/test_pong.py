@@ -11,7 +11,15 @@ import torch
 cv2 = pytest.importorskip("cv2")
 pytest.importorskip("ale_py")
 
-from torchrl_protopool import CheckpointError, DistillConfig, Distiller, SharedPWNet, collect_teacher_dataset  # noqa: E402
+from torchrl_protopool import (  # noqa: E402
+    CheckpointError,
+    DistillConfig,
+    Distiller,
+    SharedPWNet,
+    collect_teacher_dataset,
+    explain,
+)
+from torchrl_protopool.explain.figures import plot_gallery, prototype_images  # noqa: E402
 from torchrl_protopool.teachers import DEFAULT_WEIGHTS, load_named_teacher  # noqa: E402
 from torchrl_protopool.teachers.pong import DuelCNN, PongFrame, load_pong_dqn, make_pong  # noqa: E402
 
@@ -93,3 +101,7 @@ def test_tiny_end_to_end_on_the_real_teacher(tmp_path):
     assert td["action"].shape == (6,) and td["action"].sum() == 1
     rollout = make_pong().rollout(200, student.eval())  # a real collector-style run of the student
     assert rollout["observation"].shape == (200, 4, 64, 80) and rollout["action"].sum() == 200
+    expl = explain(student, rollout[:20], dataset)
+    assert expl["prototypes", "stack"].shape == (6, 4, 64, 80)  # the stacked frames of each real state
+    assert plot_gallery(expl, tmp_path / "gallery") == 6
+    assert prototype_images(expl)[0].shape == (64, 320, 3)

@@ -37,6 +37,9 @@ def _prototype_table(head: PrototypeHead, dataset: TeacherDataset | None) -> Ten
         table["episode"], table["step"] = rows.get("episode").reshape(-1), rows.get("step").reshape(-1)
         if "frame" in rows.keys():
             table["frame"] = rows.get("frame")
+        obs = rows.get("observation", None)
+        if obs is not None and obs.ndim == 4:  # pixel observations: the stacked frames the net sees
+            table["stack"] = obs
     return table
 
 
@@ -50,7 +53,8 @@ def explain(
     the state's similarity to every prototype, each slot's contribution to the output
     (W · slot similarity), the prototypes' summed contributions and the ``top`` ones. For
     each prototype: the actions it serves and the real training state it was projected onto
-    (dataset index, episode, step and stored frame, with ``dataset``).
+    (dataset index, episode, step, stored frame and, for pixel observations, the stacked
+    frames of that state, with ``dataset``).
 
     Args:
         student: a prototype student (SharedPWNet, PWNet, PWNetStar).

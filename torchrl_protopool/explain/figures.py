@@ -58,9 +58,15 @@ def plot_assignment(
 
 
 def prototype_images(explanation: TensorDictBase) -> list[torch.Tensor | None]:
-    """Per prototype, the [H, W, 3] frame stored with its real training state, or ``None``
-    when the dataset kept no frames (collect with ``frame_size``)."""
+    """Per prototype, an [H, W, 3] uint8 image of its real training state: for pixel
+    observations the stacked frames side by side (what the network saw), otherwise the frame
+    stored at collection; ``None`` when the dataset kept neither (collect with ``frame_size``)."""
     protos = explanation["prototypes"]
+    if "stack" in protos.keys():
+        stack = protos["stack"].float()  # [M, C, H, W] in [0, 1]
+        strip = torch.cat(stack.unbind(1), dim=-1)  # [M, H, C·W]
+        gray = (strip.clamp(0, 1) * 255).round().byte()
+        return list(gray.unsqueeze(-1).expand(*gray.shape, 3).unbind(0))
     if "frame" in protos.keys():
         return list(protos["frame"].unbind(0))
     return [None] * protos.batch_size[0]
