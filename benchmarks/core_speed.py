@@ -73,6 +73,16 @@ def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def epoch_times(distiller: Distiller, epochs: int) -> tuple[float, float | None]:
+    """Mean ± SE of the wall time of each of ``epochs`` epochs, timed one by one."""
+    times = []
+    for e in range(1, epochs + 1):
+        t0 = time.perf_counter()
+        distiller.fit(until_epoch=e)
+        times.append(time.perf_counter() - t0)
+    return mean_se(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", default="runs/demo/data", help="the demo's dataset (collected if missing)")
@@ -96,24 +106,13 @@ def main() -> None:
     # 1. distillation epochs (each timed separately; no projection, no logging)
     student = SharedPWNet(teacher, 8, 2)
     cfg = DistillConfig(epochs=args.epochs, freeze_last=0, batch_size=32)
-    distiller = Distiller(student, dataset, cfg, logger=None, progress=False)
-    epoch_s = []
-    for e in range(1, args.epochs + 1):
-        t0 = time.perf_counter()
-        distiller.fit(until_epoch=e)
-        epoch_s.append(time.perf_counter() - t0)
-    epoch_mean, epoch_se = mean_se(epoch_s)
+    epoch_mean, epoch_se = epoch_times(Distiller(student, dataset, cfg, logger=None, progress=False), args.epochs)
 
     # 1b. several seeds in one vmapped run (how the table harness trains its 15 seeds)
     stacked = Distiller(
         SharedPWNet(teacher, 8, 2), dataset, cfg, seeds=range(args.members), logger=None, progress=False
     )
-    stacked_s = []
-    for e in range(1, args.epochs + 1):
-        t0 = time.perf_counter()
-        stacked.fit(until_epoch=e)
-        stacked_s.append(time.perf_counter() - t0)
-    stacked_mean, stacked_se = mean_se(stacked_s)
+    stacked_mean, stacked_se = epoch_times(stacked, args.epochs)
 
     # 2. forward passes
     student.eval()

@@ -57,15 +57,11 @@ def test_several_seeds_train_at_once_and_resume(dataset, teacher, tmp_path):
     """Four students in one vmapped run: each learns from its own initialisation, gets its
     own prototypes (real states), is saved, and an interrupted run resumes exactly."""
     seeds = [3, 4, 5, 6]
-    whole = Distiller(
-        SharedPWNet(teacher, 6, 2),
-        dataset,
-        _config(6),
-        seeds=seeds,
-        out_dir=tmp_path / "a",
-        logger=None,
-        progress=False,
-    )
+
+    def four(out):
+        return Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(6), seeds=seeds, out_dir=out, progress=False)
+
+    whole = four(tmp_path / "a")
     history = whole.fit()
     assert len(whole.students) == 4 and len(history[0]["member_loss"]) == 4
     assert all(last < first for first, last in zip(history[0]["member_loss"], history[-1]["member_loss"], strict=True))
@@ -77,25 +73,8 @@ def test_several_seeds_train_at_once_and_resume(dataset, teacher, tmp_path):
         assert torch.equal(reloaded.head.prototypes, student.head.prototypes.detach())
     heads = [s.head.assignment_logits.detach() for s in whole.students]
     assert not torch.allclose(heads[0], heads[1])  # independent members
-    part = Distiller(
-        SharedPWNet(teacher, 6, 2),
-        dataset,
-        _config(6),
-        seeds=seeds,
-        out_dir=tmp_path / "b",
-        logger=None,
-        progress=False,
-    )
-    part.fit(until_epoch=4)
-    resumed = Distiller(
-        SharedPWNet(teacher, 6, 2),
-        dataset,
-        _config(6),
-        seeds=seeds,
-        out_dir=tmp_path / "b",
-        logger=None,
-        progress=False,
-    )
+    four(tmp_path / "b").fit(until_epoch=4)
+    resumed = four(tmp_path / "b")  # a new process would start from fresh objects
     resumed.fit()
     for a, b in zip(whole.students, resumed.students, strict=True):
         for (name, x), y in zip(a.head.state_dict().items(), b.head.state_dict().values(), strict=True):

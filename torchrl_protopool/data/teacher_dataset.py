@@ -340,42 +340,35 @@ def collect_teacher_dataset(
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
     torch.manual_seed(seed)
-    if ray_address is not None:
-        from torchrl.collectors.distributed import RayCollector  # needs ray
+    common = {"total_frames": max_frames, "exploration_type": exploration_type}
+    if ray_address is not None or workers > 1:
+        probe.close()
+        if ray_address is not None:
+            from torchrl.collectors.distributed import RayCollector  # needs ray
 
-        probe.close()
-        collector = RayCollector(
-            [env] * streams,
-            policy,
-            frames_per_batch=frames_per_batch * streams,
-            total_frames=max_frames,
-            exploration_type=exploration_type,
-            sync=True,  # one batch per worker, stacked: [workers, T]
-            ray_init_config={"address": ray_address},
-            remote_configs={"num_cpus": 1, "num_gpus": 0},
-        )
-        collector.set_seed(seed)
-    elif workers > 1:
-        probe.close()
-        collector = MultiSyncCollector(
-            [env] * workers,
-            policy,
-            frames_per_batch=frames_per_batch * workers,
-            total_frames=max_frames,
-            exploration_type=exploration_type,
-            cat_results="stack",
-            auto_register_policy_transforms=False,
-        )
+            collector = RayCollector(
+                [env] * streams,
+                policy,
+                frames_per_batch=frames_per_batch * streams,
+                sync=True,  # one batch per worker, stacked: [workers, T]
+                ray_init_config={"address": ray_address},
+                remote_configs={"num_cpus": 1, "num_gpus": 0},
+                **common,
+            )
+        else:
+            collector = MultiSyncCollector(
+                [env] * workers,
+                policy,
+                frames_per_batch=frames_per_batch * workers,
+                cat_results="stack",
+                auto_register_policy_transforms=False,
+                **common,
+            )
         collector.set_seed(seed)
     else:
         probe.set_seed(seed)
         collector = Collector(
-            probe,
-            policy,
-            frames_per_batch=frames_per_batch,
-            total_frames=max_frames,
-            exploration_type=exploration_type,
-            auto_register_policy_transforms=False,
+            probe, policy, frames_per_batch=frames_per_batch, auto_register_policy_transforms=False, **common
         )
     buffer = _new_buffer(max_frames, scratch, 32)
     keys = [*teacher.in_keys, teacher.latent_key, LABEL_KEY, "action", "episode", "step", ("next", "reward")]
