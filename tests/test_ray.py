@@ -35,7 +35,9 @@ def ray_cluster():
     port = _free_port()
     start = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--num-cpus", "2"]
     start += ["--include-dashboard", "false", "--disable-usage-stats"]
-    subprocess.run(start, env=env, check=True, capture_output=True, timeout=180)
+    started = subprocess.run(start, env=env, capture_output=True, text=True, timeout=180)
+    if started.returncode != 0:
+        pytest.skip(f"could not start a local Ray cluster: {started.stderr[-500:]}")
     try:
         yield f"127.0.0.1:{port}"
     finally:
