@@ -116,9 +116,8 @@ PROTOCOLS: dict[str, Protocol] = {
     "pong-dqn": Protocol(
         collect=0.0495, eval_epsilon=0.025, frame_size=(42, 32), shared=(8, 2), grid="6x2,8x2,8x3,10x3"
     ),
-    # two action dimensions: with S=2 one seed in eight shared all prototypes between them
-    # (docs/design.md); S=3 gives each dimension three distinct prototypes
-    "lunarlander-td3": Protocol(shared=(6, 3)),
+    # the best of Table 2 (15 seeds x 30 episodes): P4-S3 k-means, 263.21 ± 3.72 (docs/benchmarks.md)
+    "lunarlander-td3": Protocol(shared=(4, 3)),
 }
 
 
