@@ -154,8 +154,7 @@ class Distiller:
                 f"the loss module trains {self.loss_module.num_members or 1} students, the distiller "
                 f"{len(self.seeds)} seeds: build it from the list of students."
             )
-        # only the stored keys the loss reads are gathered per batch (not frames, not obs)
-        self._data = dataset.storage.select(*self.loss_module.in_keys[1:], self.loss_module.in_keys[0])
+        self._use_dataset(dataset)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         # under torch.distributed every rank trains the same model; rank 0 alone writes
         self.writer = world()[0] == 0
@@ -171,6 +170,12 @@ class Distiller:
         last_projection = max(self.projection_epochs, default=-1)
         self.best_from = max(last_projection + 1, cfg.epochs - cfg.freeze_last)
         self._reset_state()
+
+    def _use_dataset(self, dataset: TeacherDataset) -> None:
+        """Train on ``dataset``; per batch only the stored keys the loss reads are gathered
+        (not frames, not observations)."""
+        self.dataset = dataset
+        self._data = dataset.storage.select(*self.loss_module.in_keys)
 
     @property
     def student(self) -> StudentPolicy:

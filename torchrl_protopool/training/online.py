@@ -137,10 +137,6 @@ class OnlineDistiller(Distiller):
             self._use_dataset(snapshot.grown(self.capacity))
         return ckpt
 
-    def _use_dataset(self, dataset: TeacherDataset) -> None:
-        self.dataset = dataset
-        self._data = dataset.storage.select(*self.loss_module.in_keys[1:], self.loss_module.in_keys[0])
-
     def fit(self, resume: bool = True, until_epoch: int | None = None, until_round: int | None = None) -> list[dict]:
         """Offline epochs (as :meth:`Distiller.fit`), then the rounds not done yet (up to
         ``until_round`` in total, as an interruption would). Returns the epoch history;
