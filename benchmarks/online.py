@@ -6,8 +6,9 @@
 Offline: Shared-PW-Net on the whole teacher dataset (OUT/../<teacher>/data from table1.py, or
 collected here: 30 episodes). Online: the same model on the first half of the episodes, then
 DAgger rounds that add the other half's worth of labels on states the student visits. Each
-(mode, seed) is evaluated over --episodes episodes: return, and agreement with the teacher on
-the student's own states; the teacher is evaluated on the same episodes. Per-seed results in
+(mode, seed) runs in one of --workers processes and is evaluated over --episodes episodes:
+return, and agreement with the teacher on the student's own states; the teacher is evaluated
+on the same episodes. Per-seed results in
 OUT/runs/<mode>/seed<s>.json (re-running resumes); OUT/online.json, OUT/online.md,
 OUT/online.png (mean ± SE over seeds).
 """
@@ -16,16 +17,53 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import time
 from pathlib import Path
 
 import torch
+from tqdm.auto import tqdm
 
 from torchrl_protopool import SharedPWNet, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.benchmark import PROTOCOLS, Protocol, aggregate, write_table
 from torchrl_protopool.evaluation import evaluate
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import DistillConfig, Distiller, OnlineConfig, OnlineDistiller
+
+
+def run_one(job: tuple) -> dict:
+    """Train (mode "offline" / "online") or take the teacher, evaluate, write OUT/runs/<mode>/seed<s>.json."""
+    teacher_name, weights, mode, seed, episodes, rounds, path = job
+    torch.set_num_threads(1)
+    teacher, env_factory = load_named_teacher(teacher_name, weights)
+    protocol = PROTOCOLS.get(teacher_name, Protocol())
+    p, s = protocol.shared or (2 * teacher.num_actions, 2)
+    full = TeacherDataset.load(f"benchmarks/results/{teacher_name}/data")
+    half = full.first_episodes(full.meta["episodes"] // 2)
+    cfg = DistillConfig(seed=seed)
+    history: list[dict] = []
+    policy = teacher.actor if mode == "teacher" else SharedPWNet(teacher, p, s)
+    if mode == "offline":
+        Distiller(policy, full, cfg, logger=None, progress=False).fit(resume=False)
+    elif mode == "online":
+        online = OnlineConfig(rounds=rounds, frames_per_round=(len(full) - len(half)) // rounds, eval_episodes=5)
+        kwargs = {"teacher": teacher, "env_factory": env_factory, "online": online}
+        distiller = OnlineDistiller(policy, half, cfg, logger=None, progress=False, **kwargs)
+        distiller.fit(resume=False)
+        history = distiller.rounds
+    res = evaluate(
+        env_factory,
+        {mode: policy},
+        episodes,
+        seed=10_000 + 1_000 * seed,
+        teacher=None if mode == "teacher" else teacher,
+        epsilon=protocol.eval_epsilon,
+        progress=False,
+    )[mode]
+    row = {"model": mode, "seed": seed, "labels": len(full), "rounds": history, **res}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(row))
+    return row
 
 
 def main() -> None:
@@ -35,58 +73,31 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=30, help="evaluation episodes per student")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--workers", type=int, default=2, help="processes running the (mode, seed) jobs")
     parser.add_argument("--out", default=None, help="default: benchmarks/results/online/<teacher>")
     args = parser.parse_args()
-    torch.set_num_threads(1)
     out = Path(args.out or f"benchmarks/results/online/{args.teacher}")
     teacher, env_factory = load_named_teacher(args.teacher, args.weights)
-    protocol = PROTOCOLS.get(args.teacher, Protocol())
-    p, s = protocol.shared or (2 * teacher.num_actions, 2)
     data_dir = Path(f"benchmarks/results/{args.teacher}/data")
     if not (data_dir / "meta.json").exists():
+        protocol = PROTOCOLS.get(args.teacher, Protocol())
         collect_teacher_dataset(env_factory(), teacher, 30, data_dir, exploration=protocol.collect)
-    full = TeacherDataset.load(data_dir)
-    half = full.first_episodes(full.meta["episodes"] // 2)
-    online_labels = len(full) - len(half)
+    labels = len(TeacherDataset.load(data_dir))
     t0 = time.time()
-    rows = []
+    rows, jobs = [], []
     for mode in ("teacher", "offline", "online"):
         for seed in range(args.seeds):
             path = out / "runs" / mode / f"seed{seed}.json"
             if path.exists():
                 rows.append(json.loads(path.read_text()))
-                continue
-            cfg = DistillConfig(seed=seed)
-            rounds: list[dict] = []
-            if mode == "teacher":
-                policy = teacher.actor
             else:
-                policy = SharedPWNet(teacher, p, s)
-            if mode == "offline":
-                Distiller(policy, full, cfg, logger=None, progress=False).fit(resume=False)
-            elif mode == "online":
-                per_round = online_labels // args.rounds
-                online = OnlineConfig(rounds=args.rounds, frames_per_round=per_round, eval_episodes=5)
-                kwargs = {"teacher": teacher, "env_factory": env_factory, "online": online}
-                d = OnlineDistiller(policy, half, cfg, logger=None, progress=False, **kwargs)
-                d.fit(resume=False)
-                rounds = d.rounds
-            res = evaluate(
-                env_factory,
-                {mode: policy},
-                args.episodes,
-                seed=10_000 + 1_000 * seed,
-                teacher=None if mode == "teacher" else teacher,
-                epsilon=protocol.eval_epsilon,
-                progress=False,
-            )[mode]
-            row = {"model": mode, "seed": seed, "labels": len(full), "rounds": rounds, **res}
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(row))
+                jobs.append((args.teacher, args.weights, mode, seed, args.episodes, args.rounds, path))
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        for row in tqdm(pool.imap_unordered(run_one, jobs), total=len(jobs), desc="runs"):
             rows.append(row)
-            print(mode, seed, f"{res['return_mean']:.1f}", res.get("fidelity"), flush=True)
+            print(row["model"], row["seed"], f"{row['return_mean']:.1f}", row.get("fidelity"), flush=True)
     table = aggregate(rows, teacher.discrete)
-    title = f"offline vs online, {args.teacher}: {args.seeds} seeds x {args.episodes} episodes, {len(full)} labels"
+    title = f"offline vs online, {args.teacher}: {args.seeds} seeds x {args.episodes} episodes, {labels} labels"
     write_table(table, out, "online", title, teacher.discrete)
     print((out / "online.md").read_text())
     print(f"wall time {time.time() - t0:.0f} s")

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import functools
+import gc
 import json
+import os
+import re
 import shutil
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env
-from torchrl_protopool.data.teacher_dataset import _shrink_frame
+from torchrl_protopool.data.teacher_dataset import FORMAT, _new_buffer, _shrink_frame
 from torchrl_protopool.teachers import build_ppo_actor
 
 
@@ -91,7 +95,7 @@ def test_bad_folders_are_explained(dataset, tmp_path):
 
 
 def test_nan_in_dataset_is_found(dataset, tmp_path):
-    copy = TeacherDataset.load(dataset.path)
+    copy = TeacherDataset.load(dataset.path).grown(len(dataset))  # a copy: a loaded dataset maps its files
     copy.buffer.storage._storage["latent"][5, 3] = float("nan")
     copy.save(tmp_path / "nan")
     with pytest.raises(DatasetError, match=r"NaN/inf in 'latent' at row 5"):
@@ -116,3 +120,43 @@ def test_worker_processes_collect_whole_episodes(teacher, tmp_path):
     assert TeacherDataset.load(tmp_path / "w").meta["size"] == len(data)
     with pytest.raises(ValueError, match="factory"):
         collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 1, workers=2)
+
+
+def _mapped_mib(root) -> float:
+    """Resident pages of this process's memory maps of files under ``root``, in MiB."""
+    total, inside = 0, False
+    with open("/proc/self/smaps") as smaps:
+        for line in smaps:
+            if re.match(r"[0-9a-f]+-[0-9a-f]+ ", line):  # a mapping's header: its file is the 6th field
+                fields = line.split(maxsplit=5)
+                inside = len(fields) == 6 and fields[5].startswith(str(root))
+            elif inside and line.startswith("Rss:"):
+                total += int(line.split()[1])
+    return total / 1024
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="reads Linux /proc/self/smaps")
+def test_reading_a_dataset_keeps_mapped_memory_bounded(tmp_path):
+    rows, dim = 8192, 2048  # 64 MiB of latents on disk
+    buffer = _new_buffer(rows, tmp_path / "scratch", 32)
+    for start in range(0, rows, 1024):
+        buffer.extend(TensorDict({"latent": torch.arange(start, start + 1024.0)[:, None].expand(1024, dim)}, [1024]))
+    (tmp_path / "big").mkdir()
+    buffer.dumps(tmp_path / "big" / "buffer")
+    (tmp_path / "big" / "meta.json").write_text(json.dumps({"format": FORMAT, "size": rows, "latent_key": "latent"}))
+    del buffer
+    gc.collect()
+    loaded = TeacherDataset.load(tmp_path / "big", check_finite=False)
+    big = tmp_path / "big"
+    assert _mapped_mib(big) < 1
+    # every row streamed once, then read again at random through a reader renewing its maps every 4 MiB
+    firsts = torch.cat([chunk["latent"][:, 0] for _, chunk in loaded.iter_chunks(512, keys=["latent"])])
+    assert torch.equal(firsts, torch.arange(float(rows)))
+    reader = loaded.reader(["latent"], remap_bytes=4 * 2**20)
+    for index in torch.randperm(rows).split(32):
+        batch = reader[index]["latent"]
+        assert torch.equal(batch[:, -1], index.float())
+    assert _mapped_mib(big) < 16
+    assert torch.equal(loaded.rows([3, 1])["latent"][:, 0], torch.tensor([3.0, 1.0]))
+    # the control: the same pages read through one map all stay resident
+    assert float(loaded.storage["latent"].sum()) > 0 and _mapped_mib(big) > 48

@@ -7,7 +7,7 @@ objective), :class:`Distiller` (the training loop), :func:`evaluate` (student vs
 """
 
 from torchrl_protopool.checkpoint import CheckpointError
-from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data import DatasetError, RowReader, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.envs import make_env
 from torchrl_protopool.evaluation import EpsilonRandomAction, dataset_fidelity, evaluate, mean_se, run_episodes
 from torchrl_protopool.explain import explain, interpretability_metrics, write_report
@@ -54,6 +54,7 @@ __all__ = [
     "ProjectionSchedule",
     "PrototypeDistillationLoss",
     "PrototypeHead",
+    "RowReader",
     "SharedPWNet",
     "SpecMismatchError",
     "StudentPolicy",

@@ -1,3 +1,3 @@
-from torchrl_protopool.data.teacher_dataset import DatasetError, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data.teacher_dataset import DatasetError, RowReader, TeacherDataset, collect_teacher_dataset
 
-__all__ = ["DatasetError", "TeacherDataset", "collect_teacher_dataset"]
+__all__ = ["DatasetError", "RowReader", "TeacherDataset", "collect_teacher_dataset"]

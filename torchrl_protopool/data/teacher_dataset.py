@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDictBase
+from tensordict import MemoryMappedTensor, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 
 from torchrl_protopool.modules.teacher import Teacher
 
-__all__ = ["DatasetError", "TeacherDataset", "action_index", "collect_teacher_dataset"]
+__all__ = ["DatasetError", "RowReader", "TeacherDataset", "action_index", "collect_teacher_dataset"]
 
 FORMAT = "torchrl_protopool.teacher_dataset/1"
 LABEL_KEY = ("teacher", "action")
@@ -53,11 +53,80 @@ def _new_buffer(size: int, scratch_dir: Path | None, batch_size: int) -> TensorD
     )
 
 
+def _file_of(tensor: torch.Tensor) -> str | None:
+    try:
+        return tensor.filename if isinstance(tensor, MemoryMappedTensor) else None
+    except RuntimeError:  # a memory-mapped tensor in anonymous shared memory
+        return None
+
+
+def _remapped(td: TensorDictBase) -> TensorDictBase:
+    """``td`` through fresh memory maps of its files (leaves without a file as they are)."""
+
+    def fresh(tensor: torch.Tensor) -> torch.Tensor:
+        name = _file_of(tensor)
+        return MemoryMappedTensor.from_filename(name, tensor.dtype, tensor.shape) if name else tensor
+
+    return td.apply(fresh)
+
+
+#: pages the kernel maps around each page fault of a file map (Linux's fault_around_bytes)
+_FAULT_AROUND = 64 * 1024
+
+
+class RowReader:
+    """Rows of a dataset by index (a tensor of indices or a slice), as in-memory copies.
+
+    Pages read through a memory map count towards the process's RSS until the map is
+    dropped, however large the dataset: the reader renews its maps once it may have made
+    ``remap_bytes`` resident (a random row costs up to 64 KiB per entry, as the kernel
+    maps the pages around each fault), so reading a dataset larger than RAM keeps RSS
+    bounded; the OS page cache still keeps whatever fits.
+
+    Args:
+        dataset: the dataset to read.
+        keys: the entries to read (default: all).
+        remap_bytes: resident bytes allowed before the maps are renewed; ``0`` renews them
+            on every read.
+    """
+
+    def __init__(
+        self, dataset: TeacherDataset, keys: Sequence[NestedKey] | None = None, remap_bytes: int = 256 * 2**20
+    ) -> None:
+        source = dataset.buffer.storage._storage  # the whole storage: its leaves know their files
+        self._source = source if keys is None else source.select(*keys)
+        self._len = len(dataset)
+        leaves = list(self._source.values(True, True))
+        self._row_bytes = [t[0].numel() * t.element_size() for t in leaves]
+        self._file_bytes = [t.numel() * t.element_size() for t in leaves]
+        self.remap_bytes = remap_bytes
+        self._view: TensorDictBase | None = None
+        self._resident = 0
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __getitem__(self, index: torch.Tensor | slice) -> TensorDictBase:
+        if self._view is None or self._resident >= self.remap_bytes:
+            self._view, self._resident = None, 0  # drop the old maps first
+            self._view = _remapped(self._source)[: self._len]
+        if isinstance(index, slice):
+            rows = self._view[index].clone()  # a slice is a view into the map
+            cost = [rows.numel() * b for b in self._row_bytes]
+        else:
+            rows = self._view[torch.as_tensor(index)]  # advanced indexing copies
+            cost = [rows.numel() * max(b, _FAULT_AROUND) for b in self._row_bytes]
+        self._resident += sum(min(c, f) for c, f in zip(cost, self._file_bytes, strict=True))
+        return rows
+
+
 class TeacherDataset:
     """A teacher dataset on disk: the replay buffer and its metadata.
 
     Iterating over :attr:`buffer` gives one epoch of shuffled batches
-    (``SamplerWithoutReplacement``); :meth:`iter_chunks` streams it in order.
+    (``SamplerWithoutReplacement``); :meth:`iter_chunks` streams it in order and
+    :meth:`rows` / :meth:`reader` read rows by index, both with bounded memory however
+    large the dataset (see :class:`RowReader`).
     """
 
     def __init__(self, buffer: TensorDictReplayBuffer, meta: dict, path: Path | None = None) -> None:
@@ -94,13 +163,22 @@ class TeacherDataset:
         keys: Sequence[NestedKey] | None = None,
         rows: tuple[int, int] | None = None,
     ) -> Iterator[tuple[int, TensorDictBase]]:
-        """Yield ``(start, rows[start:start + chunk_size])`` in dataset order; with ``keys``
-        only those entries are read from disk (e.g. the latents, not Pong's frame stacks);
-        ``rows=(lo, hi)`` restricts to that range (a distributed rank's shard)."""
-        storage = self.storage if keys is None else self.storage.select(*keys)
+        """Yield ``(start, rows[start:start + chunk_size])`` (in-memory copies) in dataset
+        order; with ``keys`` only those entries are read from disk (e.g. the latents, not
+        Pong's frame stacks); ``rows=(lo, hi)`` restricts to that range (a distributed
+        rank's shard). Memory stays bounded by about two chunks."""
+        reader = self.reader(keys, remap_bytes=0)
         lo, hi = rows if rows is not None else (0, len(self))
         for start in range(lo, hi, chunk_size):
-            yield start, storage[start : min(start + chunk_size, hi)]
+            yield start, reader[start : min(start + chunk_size, hi)]
+
+    def reader(self, keys: Sequence[NestedKey] | None = None, remap_bytes: int = 256 * 2**20) -> RowReader:
+        """A :class:`RowReader` of ``keys`` (for many random reads, e.g. training batches)."""
+        return RowReader(self, keys, remap_bytes)
+
+    def rows(self, index: torch.Tensor | Sequence[int], keys: Sequence[NestedKey] | None = None) -> TensorDictBase:
+        """The rows at ``index`` (an in-memory copy; only ``keys`` if given)."""
+        return self.reader(keys, remap_bytes=0)[torch.as_tensor(index)]
 
     def labels(self) -> torch.Tensor:
         """The teacher's actions: class indices [n] (discrete) or actions [n, N]."""
@@ -164,6 +242,10 @@ class TeacherDataset:
     def load(cls, path: str | Path, batch_size: int = 32, check_finite: bool = True) -> TeacherDataset:
         """Load and validate a dataset written by :func:`collect_teacher_dataset`.
 
+        The buffer's files are memory-mapped in place, not copied: loading costs no memory
+        however large the dataset, and writing into the loaded storage writes the files
+        (:meth:`grown` makes a writable copy). ``check_finite`` streams every row once.
+
         Raises:
             DatasetError: the folder is not a dataset, is empty or corrupt, or holds NaN/inf.
         """
@@ -182,7 +264,8 @@ class TeacherDataset:
             raise DatasetError(f"{path} holds format {meta.get('format')!r}, expected {FORMAT!r}.")
         if meta.get("size", 0) < 1:
             raise DatasetError(f"{path} is an empty dataset: collect at least one teacher episode.")
-        buffer = _new_buffer(meta["size"], None, batch_size)
+        # scratch_dir = the saved storage: TorchRL maps its files in place instead of copying them
+        buffer = _new_buffer(meta["size"], path / "buffer" / "storage", batch_size)
         try:
             buffer.loads(path / "buffer")
         except Exception as err:  # memmap/json/pickle errors of a damaged folder

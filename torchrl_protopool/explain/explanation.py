@@ -33,7 +33,7 @@ def _prototype_table(head: PrototypeHead, dataset: TeacherDataset | None) -> Ten
     index = head.prototype_index.clone()
     table = TensorDict({"dataset_index": index, "actions": serves}, [head.num_prototypes])
     if dataset is not None and bool((index >= 0).all()):
-        rows = dataset.storage[index]
+        rows = dataset.rows(index)
         table["episode"], table["step"] = rows.get("episode").reshape(-1), rows.get("step").reshape(-1)
         if "frame" in rows.keys():
             table["frame"] = rows.get("frame")

@@ -124,7 +124,7 @@ class PWNet(StudentPolicy):
             train_prototypes=False,
         )
         if dataset is not None:
-            rows = dataset.buffer.storage[torch.as_tensor(list(prototype_indices))]
+            rows = dataset.rows(list(prototype_indices), [dataset.latent_key])
             with torch.no_grad():
                 head.prototypes.copy_(rows.get(dataset.latent_key).float())
                 head.prototype_index.copy_(torch.as_tensor(list(prototype_indices)))

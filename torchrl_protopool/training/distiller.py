@@ -175,7 +175,7 @@ class Distiller:
         """Train on ``dataset``; per batch only the stored keys the loss reads are gathered
         (not frames, not observations)."""
         self.dataset = dataset
-        self._data = dataset.storage.select(*self.loss_module.in_keys)
+        self._data = dataset.reader(self.loss_module.in_keys)
 
     @property
     def student(self) -> StudentPolicy:
