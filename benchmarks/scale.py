@@ -233,18 +233,16 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    if "collect" in results:
-        rows = results["collect"]
-        labels = [f"{r['mode']}\n{r['workers']} worker{'s' * (r['workers'] > 1)}" for r in rows]
-        axes[0].bar(labels, [r["frames_per_s"] for r in rows], color="tab:blue")
-        axes[0].set_ylabel("teacher frames / s")
-        axes[0].set_title("collection")
-    if "ddp" in results:
-        rows = results["ddp"]
-        labels = [f"{r['processes']} proc\nbatch {r['batch_size']}" for r in rows]
-        axes[1].bar(labels, [r["samples_per_s"] for r in rows], color="tab:orange")
-        axes[1].set_ylabel("training samples / s")
-        axes[1].set_title("distillation (torchrun, gloo)")
+    bars = {
+        "collect": (0, "mode", "workers", "frames_per_s", "teacher frames / s", "collection"),
+        "ddp": (1, "batch_size", "processes", "samples_per_s", "training samples / s", "distillation (torchrun, gloo)"),
+    }
+    for part, (i, group, count, value, ylabel, title) in bars.items():
+        if part in results:
+            rows = results[part]
+            axes[i].bar([f"{group} {r[group]}\n{count} {r[count]}" for r in rows], [r[value] for r in rows])
+            axes[i].set_ylabel(ylabel)
+            axes[i].set_title(title)
     if "memory" in results:
         rows = sorted(results["memory"], key=lambda r: r["states"])
         n = [r["states"] for r in rows]
