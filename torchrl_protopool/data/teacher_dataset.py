@@ -478,23 +478,30 @@ def collect_teacher_dataset(
             f"only {len(returns)} of {episodes} teacher episodes ended within max_frames={max_frames}: "
             "raise max_frames or check that the env terminates."
         )
-    dataset = _compact(buffer, teacher, returns, exploration, seed)
     if path is not None:
         shutil.rmtree(Path(path) / "buffer", ignore_errors=True)
+    dataset = _compact(buffer, teacher, returns, exploration, seed, Path(path) if path is not None else None)
+    if path is not None:
         dataset.save(path)
         shutil.rmtree(scratch, ignore_errors=True)
     return dataset
 
 
 def _compact(
-    buffer: TensorDictReplayBuffer, teacher: Teacher, returns: list[float], exploration: str | float, seed: int
+    buffer: TensorDictReplayBuffer,
+    teacher: Teacher,
+    returns: list[float],
+    exploration: str | float,
+    seed: int,
+    path: Path | None,
 ) -> TeacherDataset:
-    """Copy the rows into a buffer of exactly their size (the scratch one is sized
-    for ``max_frames``), chunk by chunk so memory stays bounded."""
+    """Copy the rows into a buffer of exactly their size (the scratch one is sized for
+    ``max_frames``), chunk by chunk; with ``path``, the buffer's files are written where
+    the dataset is saved (so saving copies nothing and no copy sits in RAM)."""
     size = len(buffer)
-    final = _new_buffer(size, None, 32)
-    for start in range(0, size, 16384):
-        final.extend(buffer.storage[start : min(start + 16384, size)])
+    final = _new_buffer(size, path / "buffer" / "storage" if path is not None else None, 32)
+    for _, chunk in TeacherDataset(buffer, {"size": size}).iter_chunks():
+        final.extend(chunk)
     latent_key = teacher.latent_key
     meta = {
         "format": FORMAT,
