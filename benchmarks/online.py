@@ -60,7 +60,7 @@ def run_one(job: tuple) -> dict:
         epsilon=protocol.eval_epsilon,
         progress=False,
     )[mode]
-    row = {"model": mode, "seed": seed, "labels": len(full), "rounds": history, **res}
+    row = {"model": mode, "seed": seed, "student": f"P{p}-S{s}", "labels": len(full), "rounds": history, **res}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row))
     return row
@@ -83,13 +83,18 @@ def main() -> None:
         protocol = PROTOCOLS.get(args.teacher, Protocol())
         collect_teacher_dataset(env_factory(), teacher, 30, data_dir, exploration=protocol.collect)
     labels = len(TeacherDataset.load(data_dir))
+    p, s = PROTOCOLS.get(args.teacher, Protocol()).shared or (2 * teacher.num_actions, 2)
+    student = f"P{p}-S{s}"
     t0 = time.time()
     rows, jobs = [], []
     for mode in ("teacher", "offline", "online"):
         for seed in range(args.seeds):
             path = out / "runs" / mode / f"seed{seed}.json"
             if path.exists():
-                rows.append(json.loads(path.read_text()))
+                row = json.loads(path.read_text())
+                if mode != "teacher" and row.get("student", student) != student:
+                    raise SystemExit(f"{path} is of a {row['student']} student, not {student}: use another --out.")
+                rows.append(row)
             else:
                 jobs.append((args.teacher, args.weights, mode, seed, args.episodes, args.rounds, path))
     with mp.get_context("spawn").Pool(args.workers) as pool:
@@ -97,7 +102,8 @@ def main() -> None:
             rows.append(row)
             print(row["model"], row["seed"], f"{row['return_mean']:.1f}", row.get("fidelity"), flush=True)
     table = aggregate(rows, teacher.discrete)
-    title = f"offline vs online, {args.teacher}: {args.seeds} seeds x {args.episodes} episodes, {labels} labels"
+    title = f"offline vs online, {args.teacher}, Shared-PW-Net {student}: {args.seeds} seeds x {args.episodes} episodes"
+    title += f", {labels} labels"
     write_table(table, out, "online", title, teacher.discrete)
     print((out / "online.md").read_text())
     print(f"wall time {time.time() - t0:.0f} s")

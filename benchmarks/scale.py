@@ -4,7 +4,7 @@
     python benchmarks/scale.py --parts memory --sizes 10000,100000,1000000
 
 Three parts, each measured in fresh processes and saved in OUT/scale.json as soon as it is
-done (a second run skips the parts already there; --force redoes them):
+done (tables in OUT/scale.md, plot OUT/scale.png) (a second run skips the parts already there; --force redoes them):
 
 - ``collect``: teacher frames/s for 1 and 2 workers, in one process (``Collector``), in worker
   processes (``MultiSyncCollector``) and on a local Ray cluster (``RayCollector``, 127.0.0.1).
@@ -263,6 +263,32 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def markdown(results: dict) -> str:
+    """The results as the tables of docs/scaling.md."""
+    lines = []
+    if "collect" in results:
+        lines += ["| collection | workers | teacher frames/s |", "|---|---|---|"]
+        lines += [f"| {r['mode']} | {r['workers']} | {r['frames_per_s']:,.0f} |" for r in results["collect"]]
+        lines.append("")
+    if "ddp" in results:
+        lines += ["| distillation | global batch | samples/s |", "|---|---|---|"]
+        rows = results["ddp"]
+        lines += [f"| {r['processes']} process(es) | {r['batch_size']} | {r['samples_per_s']:,.0f} |" for r in rows]
+        lines.append("")
+    if "memory" in results:
+        lines += [
+            "| states | on disk | load + NaN check | one epoch | projection | peak RSS (after imports) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in sorted(results["memory"], key=lambda r: r["states"]):
+            lines.append(
+                f"| {r['states']:,} | {r['disk_mib'] / 1024:.2f} GiB | {r['load_s']:.1f} s | {r['epoch_s']:.1f} s "
+                f"| {r['projection_s']:.1f} s | {r['rss_projection_mib'] / 1024:.2f} GiB "
+                f"({r['rss_start_mib'] / 1024:.2f}) |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         return child(sys.argv[2:])
@@ -305,7 +331,9 @@ def main() -> None:
         results.setdefault("seconds", {})[part] = time.perf_counter() - t0
         result_file.write_text(json.dumps(results, indent=2))
     plot(results, out / "scale.png")
-    print(f"wrote {result_file} and {out / 'scale.png'}")
+    (out / "scale.md").write_text(markdown(results))
+    print(markdown(results))
+    print(f"wrote {result_file}, {out / 'scale.md'} and {out / 'scale.png'}")
 
 
 if __name__ == "__main__":
