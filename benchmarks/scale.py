@@ -186,28 +186,26 @@ def part_collect(teacher_name: str, scratch: Path, episodes: tuple[int, int]) ->
     rows = []
     address, stop = ray_cluster(dict(os.environ))
     try:
-        for mode in ("process", "multiprocess", "ray"):
-            for workers in (1, 2):
-                if mode == "multiprocess" and workers == 1:
-                    continue  # one worker process is the single-process collector
-                runs = []
-                for n in episodes:
-                    t0 = time.perf_counter()
-                    data = collect_teacher_dataset(
-                        env_factory,
-                        teacher,
-                        n,
-                        scratch / f"collect-{mode}-{workers}-{n}",
-                        workers=workers,
-                        ray_address=address if mode == "ray" else None,
-                        progress=False,
-                        overwrite=True,
-                    )
-                    runs.append((len(data), time.perf_counter() - t0))
-                (f0, t0_), (f1, t1) = runs
-                row = {"mode": mode, "workers": workers, "frames_per_s": (f1 - f0) / (t1 - t0_), "runs": runs}
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+        # one process holds one env (Collector); 2 workers: MultiSyncCollector, or RayCollector
+        for mode, workers in (("process", 1), ("multiprocess", 2), ("ray", 1), ("ray", 2)):
+            runs = []
+            for n in episodes:
+                t0 = time.perf_counter()
+                data = collect_teacher_dataset(
+                    env_factory,
+                    teacher,
+                    n,
+                    scratch / f"collect-{mode}-{workers}-{n}",
+                    workers=workers,
+                    ray_address=address if mode == "ray" else None,
+                    progress=False,
+                    overwrite=True,
+                )
+                runs.append((len(data), time.perf_counter() - t0))
+            (f0, t0_), (f1, t1) = runs
+            row = {"mode": mode, "workers": workers, "frames_per_s": (f1 - f0) / (t1 - t0_), "runs": runs}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     finally:
         subprocess.run(stop, capture_output=True)
         shutil.rmtree(scratch, ignore_errors=True)
@@ -235,12 +233,12 @@ def plot(results: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     bars = {
         "collect": (0, "mode", "workers", "frames_per_s", "teacher frames / s", "collection"),
-        "ddp": (1, "batch_size", "processes", "samples_per_s", "training samples / s", "distillation (torchrun, gloo)"),
+        "ddp": (1, "batch_size", "processes", "samples_per_s", "training samples / s", "distillation by global batch"),
     }
     for part, (i, group, count, value, ylabel, title) in bars.items():
         if part in results:
             rows = results[part]
-            axes[i].bar([f"{group} {r[group]}\n{count} {r[count]}" for r in rows], [r[value] for r in rows])
+            axes[i].bar([f"{r[group]}\n{r[count]} {count}" for r in rows], [r[value] for r in rows])
             axes[i].set_ylabel(ylabel)
             axes[i].set_title(title)
     if "memory" in results:
@@ -277,7 +275,7 @@ def markdown(results: dict) -> str:
         lines.append("")
     if "memory" in results:
         lines += [
-            "| states | on disk | load + NaN check | one epoch | projection | peak RSS (after imports) |",
+            "| states | on disk | load + NaN check | one epoch | projection | peak RSS (at start, imports only) |",
             "|---|---|---|---|---|---|",
         ]
         for r in sorted(results["memory"], key=lambda r: r["states"]):
