@@ -88,6 +88,11 @@ class RowReader:
         keys: the entries to read (default: all).
         remap_bytes: resident bytes allowed before the maps are renewed; ``0`` renews them
             on every read.
+
+    Examples:
+        >>> reader = dataset.reader(["latent", ("teacher", "action")])
+        >>> batch = reader[torch.randint(len(dataset), (32,))]  # 32 rows, in memory
+        >>> first = reader[0:1024]  # a slice is copied too
     """
 
     def __init__(
