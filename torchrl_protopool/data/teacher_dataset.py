@@ -185,6 +185,10 @@ class TeacherDataset:
         """The rows at ``index`` (an in-memory copy; only ``keys`` if given)."""
         return self.reader(keys, remap_bytes=0)[torch.as_tensor(index)]
 
+    def latents(self, index: torch.Tensor | Sequence[int]) -> torch.Tensor:
+        """The encoder latents at ``index``, as float32 [len(index), latent_dim]."""
+        return self.rows(index, [self.latent_key]).get(self.latent_key).float()
+
     def labels(self) -> torch.Tensor:
         """The teacher's actions: class indices [n] (discrete) or actions [n, N]."""
         chunks = self.iter_chunks(keys=[LABEL_KEY])

@@ -124,9 +124,8 @@ class PWNet(StudentPolicy):
             train_prototypes=False,
         )
         if dataset is not None:
-            rows = dataset.rows(list(prototype_indices), [dataset.latent_key])
             with torch.no_grad():
-                head.prototypes.copy_(rows.get(dataset.latent_key).float())
+                head.prototypes.copy_(dataset.latents(list(prototype_indices)))
                 head.prototype_index.copy_(torch.as_tensor(list(prototype_indices)))
         config = {
             "prototype_indices": [int(i) for i in prototype_indices],

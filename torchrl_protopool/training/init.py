@@ -47,7 +47,7 @@ def kmeans_centroids(dataset: TeacherDataset, num_slots: int, seed: int = 0, max
             )
         if len(idx) > max_states:
             idx = idx[torch.randperm(len(idx), generator=gen)[:max_states]]
-        latents = dataset.rows(idx.sort().values, [dataset.latent_key]).get(dataset.latent_key).float().numpy()
+        latents = dataset.latents(idx.sort().values).numpy()
         km = KMeans(n_clusters=num_slots, n_init=10, random_state=seed).fit(latents.astype(np.float64))
         centroids.append(torch.as_tensor(km.cluster_centers_, dtype=torch.float32))
     return torch.stack(centroids)
@@ -74,7 +74,7 @@ def init_prototypes(head: PrototypeHead, dataset: TeacherDataset | None, method:
     m = head.num_prototypes
     if m > len(centroids):
         extra = torch.randperm(len(dataset), generator=gen)[: m - len(centroids)].sort().values
-        centroids = torch.cat([centroids, dataset.rows(extra, [dataset.latent_key]).get(dataset.latent_key).float()])
+        centroids = torch.cat([centroids, dataset.latents(extra)])
     head.prototypes.copy_(centroids[:m])
 
 

@@ -50,7 +50,7 @@ def project_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size:
     """Replace each prototype by the latent of its nearest training state (in φ space) and
     record that state's dataset index in ``head.prototype_index``; returns the indices."""
     index, _ = nearest_states(head, dataset, chunk_size)
-    latents = dataset.rows(index, [dataset.latent_key]).get(dataset.latent_key).float()
+    latents = dataset.latents(index)
     head.prototypes.copy_(latents)
     head.prototype_index.copy_(index)
     return index
