@@ -38,9 +38,10 @@ def test_harness_tiny_run(tmp_path):
 
 def test_harness_sampling_protocol(tmp_path):
     spec = ModelSpec("Shared-PW-Net P8-S2 kmeans", "shared", 8, 2, config={"epochs": 1, "freeze_last": 0})
-    rows = run_protocol(
-        "demo", [spec], seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1, acting="sample"
-    )
+    kwargs = {"dataset_episodes": 2, "workers": 1, "acting": "sample"}
+    assert run_protocol("demo", [spec], seeds=1, episodes=2, out_dir=tmp_path, collect_only=True, **kwargs) == []
+    assert (tmp_path / "data" / "meta.json").exists() and not (tmp_path / "runs").exists()
+    rows = run_protocol("demo", [spec], seeds=1, episodes=2, out_dir=tmp_path, **kwargs)
     meta = json.loads((tmp_path / "data" / "meta.json").read_text())
     assert meta["exploration"] == "sample"
     student = next(r for r in rows if r["model"] == spec.name)

@@ -6,11 +6,18 @@ import math
 
 import pytest
 import torch
+from torchrl.objectives import ClipPPOLoss
 
 from torchrl_protopool import make_env
 from torchrl_protopool.checkpoint import load_checkpoint
 from torchrl_protopool.teachers import carracing_config, load_named_teacher, train_ppo_teacher
-from torchrl_protopool.teachers.carracing import BetaToCarRacing, CarRacingGray, make_carracing
+from torchrl_protopool.teachers.carracing import (
+    BetaToCarRacing,
+    CarRacingGray,
+    build_carracing_actor_critic,
+    carracing_loss_networks,
+    make_carracing,
+)
 
 
 def test_pipeline_shapes_gray_and_stack():
@@ -44,6 +51,26 @@ def test_paper_protocol_clips_rewards_and_stops_without_progress():
     assert rollout["next", "done"][-1].item() and len(rollout) < 80  # braking in place: no tile, no reward
     with pytest.raises(ValueError, match="standard"):
         make_carracing(protocol="clipped")
+
+
+def test_ppo_loss_runs_the_conv_trunk_once_and_the_critic_loss_trains_it():
+    env = make_carracing()
+    actor, critic = build_carracing_actor_critic(env)
+    trunk = actor.module[0].module[0].module[0].module  # ProbabilisticActor → sequence → trunk
+    calls = []
+    trunk.register_forward_hook(lambda *_: calls.append(1))
+    batch = env.fake_tensordict().expand(8).clone()
+    batch["observation"] = torch.rand(8, 4, 96, 96)
+    with torch.no_grad():
+        actor(batch)
+    batch["advantage"], batch["value_target"] = torch.randn(8, 1), torch.randn(8, 1)
+    loss = ClipPPOLoss(*carracing_loss_networks(actor, critic), entropy_coeff=0.0)
+    loss.set_keys(action="beta_action", sample_log_prob="beta_action_log_prob")
+    calls.clear()
+    out = loss(batch)
+    assert len(calls) == 1
+    out["loss_critic"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in trunk.parameters())
 
 
 def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):

@@ -100,7 +100,8 @@ class Protocol:
     ``collect``: the teacher's acting while collecting (``"deterministic"``, ``"sample"`` or
     an epsilon); ``eval_epsilon``: random actions during evaluation (every policy alike);
     ``frame_size``: small frames kept for visualisation; ``shared``: Table 1's Shared-PW-Net
-    (P, S); ``grid``: Table 2's P×S pairs (``None``: N·1, 2N·2, 2N·3, 3N·3 for N actions).
+    (P, S); ``grid``: Table 2's P×S pairs (``None``: N·1, 2N·2, 2N·3, 3N·3 for N actions);
+    ``batch_size``: the prototype students' minibatch (PW-Net keeps Kenny et al.'s 32).
     """
 
     collect: str | float = "deterministic"
@@ -108,13 +109,19 @@ class Protocol:
     frame_size: tuple[int, int] | None = None
     shared: tuple[int, int] | None = None
     grid: str | None = None
+    batch_size: int = 32
 
 
 #: per teacher; the others use ``Protocol()`` (deterministic, P = 2N, S = 2)
 PROTOCOLS: dict[str, Protocol] = {
     # the paper's Pong: epsilon-greedy teacher data, students greedy with 2.5% random actions
     "pong-dqn": Protocol(
-        collect=0.0495, eval_epsilon=0.025, frame_size=(42, 32), shared=(8, 2), grid="6x2,8x2,8x3,10x3"
+        collect=0.0495,
+        eval_epsilon=0.025,
+        frame_size=(42, 32),
+        shared=(8, 2),
+        grid="6x2,8x2,8x3,10x3",
+        batch_size=64,  # the reference's Pong setting
     ),
     # the best of Table 2 (15 seeds x 30 episodes): P4-S3 k-means, 263.21 ± 3.72 (docs/benchmarks.md)
     "lunarlander-td3": Protocol(shared=(4, 3)),
@@ -171,9 +178,11 @@ def run_protocol(
     workers: int = 2,
     acting: str = "deterministic",
     protocol: Protocol | None = None,
+    collect_only: bool = False,
 ) -> list[dict]:
     """Collect the dataset once (``out_dir/data``), then train/evaluate every (model, seed)
-    not already in ``out_dir/runs``; returns all per-seed rows.
+    not already in ``out_dir/runs``; returns all per-seed rows (none with ``collect_only``:
+    only the dataset, e.g. on one core while another sweep runs).
 
     The seeds of one model train together (:class:`Distiller` with ``seeds``); the models
     and the teacher's evaluation are spread over ``workers`` processes.
@@ -196,6 +205,8 @@ def run_protocol(
         collect_teacher_dataset(
             env, teacher, dataset_episodes, data_path, exploration=exploration, frame_size=protocol.frame_size
         )
+    if collect_only:
+        return []
     jobs, rows = [], []
     for spec in [None, *models]:
         name = "teacher" if spec is None else spec.name
@@ -215,6 +226,8 @@ def run_protocol(
                 out_files.append(out_file)
         if missing:
             spec_dict = None if spec is None else asdict(spec)
+            if spec_dict is not None and spec.kind != "pwnet":
+                spec_dict["config"] = {"batch_size": protocol.batch_size, **spec.config}
             sample = acting == "sample"
             jobs.append(
                 (
@@ -316,6 +329,7 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
         help="how teacher and students act (sample: KL distillation, sampled actions)",
     )
     parser.add_argument("--out", default=None, help="default: benchmarks/results/<teacher>[-sample]")
+    parser.add_argument("--collect-only", action="store_true", help="collect OUT/data (if missing) and stop")
 
 
 def run_table(
@@ -335,7 +349,11 @@ def run_table(
         weights=args.weights,
         workers=args.workers,
         acting=args.acting,
+        collect_only=args.collect_only,
     )
+    if args.collect_only:
+        print(f"dataset in {out / 'data'} ({time.time() - t0:.0f} s)")
+        return []
     table = aggregate(rows, teacher.discrete)
     title = f"{label}, {args.teacher} ({args.acting}): {args.seeds} seeds x {args.episodes} episodes"
     write_table(table, out, stem, title, teacher.discrete)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
-from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
+from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import distributions as D
 from torch import nn
 from torchrl.data import Bounded
@@ -29,6 +29,7 @@ __all__ = [
     "NoProgressTermination",
     "build_carracing_actor_critic",
     "carracing_encoder",
+    "carracing_loss_networks",
     "make_carracing",
 ]
 
@@ -83,7 +84,7 @@ class NoProgressTermination(Transform):
         return next_tensordict
 
 
-def make_carracing(protocol: str = "standard", frame_skip: int = 4, **kwargs) -> TransformedEnv:
+def make_carracing(protocol: str = "standard", frame_skip: int = 8, **kwargs) -> TransformedEnv:
     """``CarRacing-v3`` (continuous) as the teacher and its students see it: action repeat
     ``frame_skip`` (gymnasium's frames, each rendered), gray frames, 4 stacked as
     ``observation`` [4, 96, 96] (oldest first, the first repeated on reset).
@@ -175,3 +176,13 @@ def carracing_encoder(actor: TensorDictSequential) -> TensorDictSequential:
     """The latent the paper wraps: the conv trunk and the actor's FC 256 + ReLU."""
     network = actor.module[0].module[0]  # ProbabilisticActor → its TensorDictSequential
     return TensorDictSequential(network.module[0], network.module[1])
+
+
+def carracing_loss_networks(
+    actor: TensorDictSequential, critic: TensorDictSequential
+) -> tuple[TensorDictModuleBase, TensorDictModuleBase]:
+    """The actor and critic :class:`~torchrl.objectives.ClipPPOLoss` gets: the Beta part of
+    the actor (the env's action is a deterministic map of its sample) and the critic's head
+    alone, which reads the ``features`` the actor wrote into the minibatch. The conv trunk
+    then runs once per minibatch instead of twice, and both losses still train it."""
+    return actor.module[0], critic.module[1]

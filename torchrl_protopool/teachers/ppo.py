@@ -79,12 +79,12 @@ class PPOConfig:
 
 
 def carracing_config(**overrides) -> PPOConfig:
-    """PPO settings for the CarRacing CNN on 2 CPU cores: action repeat 4, 4 envs, short
-    rollouts, a few epochs of large minibatches (see docs/benchmarks.md)."""
+    """PPO settings for the CarRacing CNN on 2 CPU cores: action repeat 8 (the reference
+    agent's), 4 envs, short rollouts, a few epochs of large minibatches (see docs/benchmarks.md)."""
     defaults = dict(
         env_name="CarRacing-v3",
         arch="carracing_cnn",
-        frame_skip=4,
+        frame_skip=8,
         total_frames=1_000_000,
         num_envs=4,
         frames_per_batch=1024,
@@ -192,11 +192,14 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         td = env.fake_tensordict()
         actor(td)
         critic(td)
-    # the CarRacing actor ends with a deterministic map of the Beta sample to the env's action:
-    # the loss gets the probabilistic part, the collector the whole actor
+    loss_actor, loss_critic = actor, critic
+    if cfg.arch == "carracing_cnn":
+        from torchrl_protopool.teachers.carracing import carracing_loss_networks
+
+        loss_actor, loss_critic = carracing_loss_networks(actor, critic)
     loss_module = ClipPPOLoss(
-        actor.module[0] if cfg.arch == "carracing_cnn" else actor,
-        critic,
+        loss_actor,
+        loss_critic,
         clip_epsilon=cfg.clip_epsilon,
         entropy_coeff=cfg.entropy_coeff,
         normalize_advantage=True,
