@@ -213,6 +213,17 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     start_batch, wall = 0, 0.0
     if ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, required=("actor", "critic", "optim", "batch"), what="PPO checkpoint")
+        saved = ckpt.get("config", {})
+        changed = [
+            k for k in ("env_name", "arch", "frame_skip", "num_envs") if k in saved and saved[k] != getattr(cfg, k)
+        ]
+        if changed:
+            raise ValueError(
+                f"{ckpt_path} was trained with "
+                + ", ".join(f"{k}={saved[k]!r}" for k in changed)
+                + f", not {', '.join(f'{k}={getattr(cfg, k)!r}' for k in changed)}: "
+                "resume with the same settings, or train in another out_dir."
+            )
         actor.load_state_dict(ckpt["actor"])
         critic.load_state_dict(ckpt["critic"])
         optim.load_state_dict(ckpt["optim"])
