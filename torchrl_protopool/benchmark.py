@@ -336,6 +336,9 @@ def run_table(
     args: argparse.Namespace, models_for: Callable[[Teacher], list[ModelSpec]], stem: str, label: str
 ) -> list[dict]:
     """Run the protocol for ``models_for(teacher)``, write ``OUT/<stem>.{json,md,png}``, print it."""
+    # the collection here steps one env with one small forward per step: a second torch
+    # thread gains nothing there and, beside the workers or another sweep, stalls on a busy core
+    torch.set_num_threads(1)
     suffix = "-sample" if args.acting == "sample" else ""
     out = Path(args.out or f"benchmarks/results/{args.teacher}{suffix}")
     teacher, _ = load_named_teacher(args.teacher, args.weights)
