@@ -125,6 +125,8 @@ PROTOCOLS: dict[str, Protocol] = {
     ),
     # the best of Table 2 (15 seeds x 30 episodes): P4-S3 k-means, 263.21 ± 3.72 (docs/benchmarks.md)
     "lunarlander-td3": Protocol(shared=(4, 3)),
+    # the best of Table 2 (15 seeds x 30 episodes): P12-S3 k-means, 211.22 ± 3.76 (docs/benchmarks.md)
+    "lunarlander-ac": Protocol(shared=(12, 3)),
 }
 
 
