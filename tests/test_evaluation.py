@@ -82,3 +82,17 @@ def test_epsilon_random_actions_keep_the_policy_choice(teacher):
     assert res["fidelity"]["accuracy"] == 1.0
     with pytest.raises(ValueError, match="epsilon"):
         EpsilonRandomAction(spec, 1.5)
+
+
+def test_run_episodes_keeps_the_thread_count(teacher, monkeypatch):
+    import torchrl
+
+    # as in a worker that imported torchrl with 2 threads and then chose 1
+    monkeypatch.setattr(torchrl, "_THREAD_POOL_INIT", 2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        run_episodes(lambda: make_env("LunarLander-v3"), teacher.actor, 2, seed=0)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)

@@ -150,7 +150,12 @@ def run_episodes(
         bar.refresh()
         if all(len(r) * n + i >= episodes for i, r in enumerate(returns)):
             break
+    threads = torch.get_num_threads()
     collector.shutdown()
+    # closing a batched env resets torch's thread count to what it was when torchrl was
+    # imported: a worker that chose 1 thread would run on 2 from here on, and stall beside
+    # other processes on a busy machine
+    torch.set_num_threads(threads)
     bar.close()
     policy.train(was_training)
     ordered = [returns[i][j] for j in range(per_env) for i in range(n) if j * n + i < episodes]
