@@ -7,11 +7,26 @@ collection and evaluation read episode returns and step indices the same way.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
+import torch
 from torchrl.envs import EnvBase, GymEnv, RewardSum, StepCounter, TransformedEnv
 
-__all__ = ["ENV_FACTORIES", "make_env", "make_lunarlander", "with_counters"]
+__all__ = ["ENV_FACTORIES", "keep_num_threads", "make_env", "make_lunarlander", "with_counters"]
+
+
+@contextmanager
+def keep_num_threads() -> Iterator[None]:
+    """Restore torch's thread count on exit. Closing a batched env (``SerialEnv``,
+    ``ParallelEnv``, e.g. by ``collector.shutdown()``) resets it to the count torchrl was
+    imported with: a worker that chose 1 thread would run on 2 from there on, and stall
+    beside other processes on a busy machine (measured: 3 ms vs 216 ms per Pong forward)."""
+    threads = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def with_counters(env: EnvBase) -> TransformedEnv:

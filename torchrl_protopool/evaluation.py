@@ -15,6 +15,7 @@ from torchrl.envs import EnvBase, ExplorationType, SerialEnv, set_exploration_ty
 from tqdm.auto import tqdm
 
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, TeacherDataset, action_index
+from torchrl_protopool.envs import keep_num_threads
 from torchrl_protopool.modules.policy import StudentPolicy, check_action_spec
 from torchrl_protopool.modules.teacher import Teacher
 
@@ -150,12 +151,8 @@ def run_episodes(
         bar.refresh()
         if all(len(r) * n + i >= episodes for i, r in enumerate(returns)):
             break
-    threads = torch.get_num_threads()
-    collector.shutdown()
-    # closing a batched env resets torch's thread count to what it was when torchrl was
-    # imported: a worker that chose 1 thread would run on 2 from here on, and stall beside
-    # other processes on a busy machine
-    torch.set_num_threads(threads)
+    with keep_num_threads():
+        collector.shutdown()
     bar.close()
     policy.train(was_training)
     ordered = [returns[i][j] for j in range(per_env) for i in range(n) if j * n + i < episodes]
