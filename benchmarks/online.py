@@ -42,6 +42,7 @@ def run_one(job: tuple) -> dict:
     half = full.first_episodes(full.meta["episodes"] // 2)
     cfg = DistillConfig(seed=seed)
     history: list[dict] = []
+    kept = None
     policy = teacher.actor if mode == "teacher" else SharedPWNet(teacher, p, s)
     if mode == "offline":
         Distiller(policy, full, cfg, logger=None, progress=False).fit(resume=False)
@@ -50,7 +51,7 @@ def run_one(job: tuple) -> dict:
         kwargs = {"teacher": teacher, "env_factory": env_factory, "online": online}
         distiller = OnlineDistiller(policy, half, cfg, logger=None, progress=False, **kwargs)
         distiller.fit(resume=False)
-        history = distiller.rounds
+        history, kept = distiller.rounds, distiller.kept_round
     res = evaluate(
         env_factory,
         {mode: policy},
@@ -60,7 +61,15 @@ def run_one(job: tuple) -> dict:
         epsilon=protocol.eval_epsilon,
         progress=False,
     )[mode]
-    row = {"model": mode, "seed": seed, "student": f"P{p}-S{s}", "labels": len(full), "rounds": history, **res}
+    row = {
+        "model": mode,
+        "seed": seed,
+        "student": f"P{p}-S{s}",
+        "labels": len(full),
+        "rounds": history,
+        "kept_round": kept,
+        **res,
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row))
     return row

@@ -11,6 +11,7 @@ from torchrl_protopool import DistillConfig, ProjectionSchedule, SharedPWNet, ma
 from torchrl_protopool.cli import main as cli
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY
 from torchrl_protopool.training import OnlineConfig, OnlineDistiller
+from torchrl_protopool.training import online as online_module
 
 
 def _config():
@@ -18,7 +19,8 @@ def _config():
 
 
 def _distiller(teacher, dataset, out_dir, **online):
-    cfg = OnlineConfig(**{"rounds": 2, "frames_per_round": 200, "epochs_per_round": 1, "eval_episodes": 0, **online})
+    defaults = {"rounds": 2, "frames_per_round": 200, "epochs_per_round": 1, "eval_episodes": 0, "keep": "last"}
+    cfg = OnlineConfig(**{**defaults, **online})
     return OnlineDistiller(
         SharedPWNet(teacher, 6, 2),
         dataset,
@@ -50,6 +52,31 @@ def test_rounds_append_states_labelled_by_the_teacher(teacher, dataset, tmp_path
     assert [r["dataset_size"] for r in d.rounds] == [len(dataset) + 200, len(dataset) + 400]
     assert "accuracy" in d.rounds[0]["fidelity"] and (tmp_path / "online_returns.png").exists()
     assert json.loads((tmp_path / "online.json").read_text())[1]["beta"] == pytest.approx(0.25)
+
+
+def test_keep_best_leaves_the_round_that_agreed_most_on_its_own_states(teacher, dataset, tmp_path, monkeypatch):
+    # the rounds' evaluations say round 0 agreed most: its student must be the one left
+    agreements = iter([0.9, 0.5, 0.7])
+
+    def evaluation(*args, **kwargs):
+        return {"return_mean": 0.0, "return_se": None, "fidelity": {"accuracy": next(agreements), "states": 1}}
+
+    monkeypatch.setattr(online_module, "run_episodes", evaluation)
+    d = _distiller(teacher, dataset, tmp_path, eval_episodes=2, keep="best", rounds=3)
+    states, play = [], d._round
+
+    def round_and_snapshot(r):
+        play(r)
+        states.append({k: v.clone() for k, v in d.student.head.state_dict().items()})
+
+    d._round = round_and_snapshot
+    d.fit()
+    assert d.kept_round == 0
+    assert any(not torch.equal(v, states[2][k]) for k, v in states[0].items())  # the rounds did change it
+    for name, value in d.student.head.state_dict().items():
+        assert torch.equal(value, states[0][name]), name
+    with pytest.raises(ValueError, match="eval_episodes"):
+        _distiller(teacher, dataset, None, keep="best")
 
 
 def test_beta_one_is_the_teacher_driving(teacher, dataset, tmp_path):

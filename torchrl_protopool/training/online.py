@@ -43,6 +43,14 @@ class OnlineConfig:
     prototypes, and trains one more epoch with them frozen (assignment and W only); then
     ``eval_episodes`` episodes (0: none) measure the student's return and its agreement with
     the teacher on its own states.
+
+    ``keep``: which round's student :meth:`OnlineDistiller.fit` leaves in the policy.
+    ``"best"`` (needs ``eval_episodes`` > 0): the round whose evaluation agreed most with the
+    teacher on the student's own states, as DAgger returns the best policy of its sequence
+    (the teacher labels those evaluation states only to measure; they are not added to the
+    dataset). ``"last"``: the latest round's. A round's projection and short training can
+    turn a good student into one that crashes (docs/benchmarks.md), so ``"best"`` is the
+    default; the rounds always go on from the latest student.
     """
 
     rounds: int = 5
@@ -51,6 +59,7 @@ class OnlineConfig:
     beta_decay: float = 0.5
     epochs_per_round: int = 4
     eval_episodes: int = 10
+    keep: str = "best"
 
     def beta_at(self, r: int) -> float:
         return self.beta * self.beta_decay**r
@@ -116,22 +125,32 @@ class OnlineDistiller(Distiller):
     ) -> None:
         if kwargs.get("seeds") is not None and len(list(kwargs["seeds"])) > 1:
             raise ValueError("online distillation trains one student: give one seed (each would drive its own env).")
+        online = online or OnlineConfig()
+        if online.keep not in ("best", "last"):
+            raise ValueError(f"OnlineConfig.keep must be 'best' or 'last', got {online.keep!r}.")
+        if online.keep == "best" and online.eval_episodes < 1:
+            raise ValueError(
+                "OnlineConfig.keep='best' picks a round by its evaluation: set eval_episodes ≥ 1, or keep='last'."
+            )
         super().__init__(student, dataset, config, **kwargs)
         self.teacher, self.env_factory = teacher, env_factory
-        self.online = online or OnlineConfig()
+        self.online = online
         self.rounds: list[dict] = []
         self.offline_size = len(dataset)
+        # (agreement on own states, round, head state) of the best round so far
+        self.best_round: tuple[float, int, dict] | None = None
 
     @property
     def capacity(self) -> int:
         return self.offline_size + self.online.rounds * self.online.frames_per_round
 
     def _state(self) -> dict:
-        return {**super()._state(), "rounds": self.rounds, "online": asdict(self.online)}
+        return {**super()._state(), "rounds": self.rounds, "online": asdict(self.online), "best_round": self.best_round}
 
     def _restore(self, path: Path) -> dict:
         ckpt = super()._restore(path)
         self.rounds = ckpt.get("rounds", [])
+        self.best_round = ckpt.get("best_round")
         if self.rounds:  # the dataset as it was after the last finished round
             snapshot = TeacherDataset.load(self.out_dir / "online")
             self._use_dataset(snapshot.grown(self.capacity))
@@ -149,7 +168,21 @@ class OnlineDistiller(Distiller):
         end = self.online.rounds if until_round is None else min(until_round, self.online.rounds)
         while len(self.rounds) < end:
             self._round(len(self.rounds))
+        if len(self.rounds) == self.online.rounds and self.online.keep == "best" and self.best_round is not None:
+            self.student.head.load_state_dict(self.best_round[2])
+            self.student.eval()
+            if self.out_dir is not None:
+                self.student.save(self.out_dir / "student.pt")
         return self.history
+
+    @property
+    def kept_round(self) -> int | None:
+        """The round whose student :meth:`fit` left in the policy (``None`` before any)."""
+        if not self.rounds:
+            return None
+        if self.online.keep == "best" and self.best_round is not None:
+            return self.best_round[1]
+        return len(self.rounds) - 1
 
     def collect_round(self, r: int) -> TensorDictBase:
         """Collect round ``r``'s states with the β-mixture, labelled by the teacher."""
@@ -195,6 +228,11 @@ class OnlineDistiller(Distiller):
             seed = cfg.seed + 30_000 + 1_000 * r
             res = run_episodes(self.env_factory, self.student, on.eval_episodes, seed=seed, teacher=self.teacher)
             report.update(return_mean=res["return_mean"], return_se=res["return_se"], fidelity=res["fidelity"])
+            agreement = res["fidelity"]["accuracy" if self.teacher.discrete else "mse"]
+            agreement = agreement if self.teacher.discrete else -agreement  # higher is better
+            if self.best_round is None or agreement > self.best_round[0]:
+                state = {k: v.clone() for k, v in head.state_dict().items()}
+                self.best_round = (agreement, r, state)
         self.rounds.append(report)
         # the kept model is now the latest: the offline best epoch must not come back on resume
         self.best = [None] * len(self.seeds)
