@@ -5,7 +5,10 @@
 
 Offline: Shared-PW-Net on the whole teacher dataset (OUT/../<teacher>/data from table1.py, or
 collected here: 30 episodes). Online: the same model on the first half of the episodes, then
-DAgger rounds that add the other half's worth of labels on states the student visits. Each
+DAgger rounds that add the other half's worth of labels on states the student visits; --keep
+picks the online student evaluated (``OnlineConfig.keep``: the round agreeing most with the
+teacher on its own states, the last round's, or a fresh student trained with the offline
+schedule on the aggregated dataset). Each
 (mode, seed) runs in one of --workers processes and is evaluated over --episodes episodes:
 return, and agreement with the teacher on the student's own states; the teacher is evaluated
 on the same episodes. Per-seed results in
@@ -33,7 +36,7 @@ from torchrl_protopool.training import DistillConfig, Distiller, OnlineConfig, O
 
 def run_one(job: tuple) -> dict:
     """Train (mode "offline" / "online") or take the teacher, evaluate, write OUT/runs/<mode>/seed<s>.json."""
-    teacher_name, weights, mode, seed, episodes, rounds, path = job
+    teacher_name, weights, mode, seed, episodes, rounds, keep, path = job
     torch.set_num_threads(1)
     teacher, env_factory = load_named_teacher(teacher_name, weights)
     protocol = PROTOCOLS.get(teacher_name, Protocol())
@@ -47,7 +50,8 @@ def run_one(job: tuple) -> dict:
     if mode == "offline":
         Distiller(policy, full, cfg, logger=None, progress=False).fit(resume=False)
     elif mode == "online":
-        online = OnlineConfig(rounds=rounds, frames_per_round=(len(full) - len(half)) // rounds, eval_episodes=5)
+        frames = (len(full) - len(half)) // rounds
+        online = OnlineConfig(rounds=rounds, frames_per_round=frames, eval_episodes=5, keep=keep)
         kwargs = {"teacher": teacher, "env_factory": env_factory, "online": online}
         distiller = OnlineDistiller(policy, half, cfg, logger=None, progress=False, **kwargs)
         distiller.fit(resume=False)
@@ -68,6 +72,7 @@ def run_one(job: tuple) -> dict:
         "labels": len(full),
         "rounds": history,
         "kept_round": kept,
+        "keep": keep if mode == "online" else None,
         **res,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -82,6 +87,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=30, help="evaluation episodes per student")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument(
+        "--keep",
+        choices=("best", "last", "retrain"),
+        default="best",
+        help="the online student evaluated: the best round, the last, or a fresh one trained on the aggregate",
+    )
     parser.add_argument("--workers", type=int, default=2, help="processes running the (mode, seed) jobs")
     parser.add_argument("--out", default=None, help="default: benchmarks/results/online/<teacher>")
     args = parser.parse_args()
@@ -103,15 +114,20 @@ def main() -> None:
                 row = json.loads(path.read_text())
                 if mode != "teacher" and row.get("student", student) != student:
                     raise SystemExit(f"{path} is of a {row['student']} student, not {student}: use another --out.")
+                if mode == "online" and row.get("keep", "best") != args.keep:
+                    raise SystemExit(
+                        f"{path} kept the {row.get('keep', 'best')} student, not {args.keep}: use another --out."
+                    )
                 rows.append(row)
             else:
-                jobs.append((args.teacher, args.weights, mode, seed, args.episodes, args.rounds, path))
+                jobs.append((args.teacher, args.weights, mode, seed, args.episodes, args.rounds, args.keep, path))
     with mp.get_context("spawn").Pool(args.workers) as pool:
         for row in tqdm(pool.imap_unordered(run_one, jobs), total=len(jobs), desc="runs"):
             rows.append(row)
             print(row["model"], row["seed"], f"{row['return_mean']:.1f}", row.get("fidelity"), flush=True)
     table = aggregate(rows, teacher.discrete)
-    title = f"offline vs online, {args.teacher}, Shared-PW-Net {student}: {args.seeds} seeds x {args.episodes} episodes"
+    title = f"offline vs online (keep {args.keep}), {args.teacher}, Shared-PW-Net {student}: "
+    title += f"{args.seeds} seeds x {args.episodes} episodes"
     title += f", {labels} labels"
     write_table(table, out, "online", title, teacher.discrete)
     print((out / "online.md").read_text())

@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from torchrl_protopool import DistillConfig, ProjectionSchedule, SharedPWNet, make_env
+from torchrl_protopool import DistillConfig, Distiller, ProjectionSchedule, SharedPWNet, TeacherDataset, make_env
 from torchrl_protopool.cli import main as cli
 from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY
 from torchrl_protopool.training import OnlineConfig, OnlineDistiller
@@ -77,6 +77,32 @@ def test_keep_best_leaves_the_round_that_agreed_most_on_its_own_states(teacher, 
         assert torch.equal(value, states[0][name]), name
     with pytest.raises(ValueError, match="eval_episodes"):
         _distiller(teacher, dataset, None, keep="best")
+
+
+def test_keep_retrain_trains_a_fresh_student_on_the_aggregate(teacher, dataset, tmp_path, monkeypatch):
+    d = _distiller(teacher, dataset, tmp_path / "online", keep="retrain")
+    d.fit()
+    assert d.kept_round is None and len(d.retrain_history) == _config().epochs
+    # the same schedule from scratch on the dataset the rounds left gives the same student
+    aggregate = TeacherDataset.load(tmp_path / "online" / "online")
+    assert len(aggregate) == len(dataset) + 400
+    fresh = SharedPWNet(teacher, 6, 2)
+    Distiller(fresh, aggregate, _config(), logger=None, progress=False).fit()
+    for name, value in fresh.head.state_dict().items():
+        assert torch.equal(value, d.student.head.state_dict()[name]), name
+    # an interruption inside the final training resumes there, to the same student
+    class StoppedAfterOneEpoch(Distiller):
+        def fit(self, resume=True, until_epoch=None):
+            return super().fit(resume, until_epoch=1)
+
+    monkeypatch.setattr(online_module, "Distiller", StoppedAfterOneEpoch)
+    _distiller(teacher, dataset, tmp_path / "cut", keep="retrain").fit()
+    monkeypatch.undo()
+    resumed = _distiller(teacher, dataset, tmp_path / "cut", keep="retrain")  # a new process
+    resumed.fit()
+    assert [h["epoch"] for h in resumed.retrain_history] == [0, 1, 2]
+    for name, value in resumed.student.head.state_dict().items():
+        assert torch.equal(value, d.student.head.state_dict()[name]), name
 
 
 def test_beta_one_is_the_teacher_driving(teacher, dataset, tmp_path):

@@ -88,7 +88,7 @@ def _distill(args: argparse.Namespace) -> dict | None:
     student = SharedPWNet(teacher, args.prototypes, args.slots)
     student.check_env(env_factory())
     if args.online:
-        online = OnlineConfig(rounds=args.online, frames_per_round=args.online_frames, beta=args.beta)
+        online = OnlineConfig(rounds=args.online, frames_per_round=args.online_frames, beta=args.beta, keep=args.keep)
         distiller: Distiller = OnlineDistiller(
             student,
             dataset,
@@ -223,6 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--online-frames", type=int, default=2000, help="states collected per round")
             p.add_argument(
                 "--beta", type=float, default=0.5, help="round 0's chance of the teacher's action (×0.5 per round)"
+            )
+            p.add_argument(
+                "--keep",
+                choices=("best", "last", "retrain"),
+                default="best",
+                help="the student left after the rounds: the round agreeing most on its own states, the last, "
+                "or a fresh one trained on the aggregated dataset",
             )
 
     p = sub.add_parser("explain", help="write the HTML explanation report of a run folder")

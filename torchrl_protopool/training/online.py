@@ -50,7 +50,10 @@ class OnlineConfig:
     (the teacher labels those evaluation states only to measure; they are not added to the
     dataset). ``"last"``: the latest round's. A round's projection and short training can
     turn a good student into one that crashes (docs/benchmarks.md), so ``"best"`` is the
-    default; the rounds always go on from the latest student.
+    default; the rounds always go on from the latest student. ``"retrain"``: after the
+    rounds, a fresh student (re-initialised from the seed, k-means on the aggregate) trains
+    with the whole offline schedule on the aggregated dataset, as DAgger trains its final
+    policy on all the data; the rounds' students only choose which states get labelled.
     """
 
     rounds: int = 5
@@ -126,8 +129,8 @@ class OnlineDistiller(Distiller):
         if kwargs.get("seeds") is not None and len(list(kwargs["seeds"])) > 1:
             raise ValueError("online distillation trains one student: give one seed (each would drive its own env).")
         online = online or OnlineConfig()
-        if online.keep not in ("best", "last"):
-            raise ValueError(f"OnlineConfig.keep must be 'best' or 'last', got {online.keep!r}.")
+        if online.keep not in ("best", "last", "retrain"):
+            raise ValueError(f"OnlineConfig.keep must be 'best', 'last' or 'retrain', got {online.keep!r}.")
         if online.keep == "best" and online.eval_episodes < 1:
             raise ValueError(
                 "OnlineConfig.keep='best' picks a round by its evaluation: set eval_episodes ≥ 1, or keep='last'."
@@ -139,6 +142,8 @@ class OnlineDistiller(Distiller):
         self.offline_size = len(dataset)
         # (agreement on own states, round, head state) of the best round so far
         self.best_round: tuple[float, int, dict] | None = None
+        #: the epochs of the final student's training (``keep="retrain"``)
+        self.retrain_history: list[dict] = []
 
     @property
     def capacity(self) -> int:
@@ -168,17 +173,37 @@ class OnlineDistiller(Distiller):
         end = self.online.rounds if until_round is None else min(until_round, self.online.rounds)
         while len(self.rounds) < end:
             self._round(len(self.rounds))
-        if len(self.rounds) == self.online.rounds and self.online.keep == "best" and self.best_round is not None:
+        if len(self.rounds) < self.online.rounds:
+            return self.history
+        if self.online.keep == "retrain":
+            self._retrain(resume)
+        elif self.online.keep == "best" and self.best_round is not None:
             self.student.head.load_state_dict(self.best_round[2])
             self.student.eval()
             if self.out_dir is not None:
                 self.student.save(self.out_dir / "student.pt")
         return self.history
 
+    def _retrain(self, resume: bool) -> None:
+        """Train the student afresh on the aggregated dataset (its own checkpoint in
+        ``out_dir/retrain``, so an interruption there resumes there)."""
+        final = Distiller(
+            self.student,
+            self.dataset,
+            self.config,
+            out_dir=self.out_dir / "retrain" if self.out_dir is not None else None,
+            logger=None,
+            progress=self.progress,
+        )
+        self.retrain_history = final.fit(resume=resume)
+        if self.out_dir is not None:
+            self.student.save(self.out_dir / "student.pt")
+
     @property
     def kept_round(self) -> int | None:
-        """The round whose student :meth:`fit` left in the policy (``None`` before any)."""
-        if not self.rounds:
+        """The round whose student :meth:`fit` left in the policy (``None`` before any, and
+        with ``keep="retrain"``: that student is none of the rounds')."""
+        if not self.rounds or self.online.keep == "retrain":
             return None
         if self.online.keep == "best" and self.best_round is not None:
             return self.best_round[1]
