@@ -90,6 +90,7 @@ def test_keep_retrain_trains_a_fresh_student_on_the_aggregate(teacher, dataset, 
     Distiller(fresh, aggregate, _config(), logger=None, progress=False).fit()
     for name, value in fresh.head.state_dict().items():
         assert torch.equal(value, d.student.head.state_dict()[name]), name
+
     # an interruption inside the final training resumes there, to the same student
     class StoppedAfterOneEpoch(Distiller):
         def fit(self, resume=True, until_epoch=None):

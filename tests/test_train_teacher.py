@@ -13,7 +13,14 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path):
     cfg = PPOConfig(total_frames=512, num_envs=2, frames_per_batch=256, ppo_epochs=1, checkpoint_every=1)
     actor, summary = train_ppo_teacher(cfg, tmp_path, progress=False)
     assert summary["frames"] == 512
-    assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 2
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert ckpt["batch"] == 2 and isinstance(ckpt["recent_returns"], list)
+    # the moments are stored in bfloat16 (a CarRacing checkpoint small enough to commit) and come back as float32
+    moments = ckpt["optim"]["state"][0]
+    assert moments["exp_avg"].dtype == moments["exp_avg_sq"].dtype == torch.bfloat16
+    adam = torch.optim.Adam([torch.nn.Parameter(torch.zeros(moments["exp_avg"].shape))])
+    adam.load_state_dict({"state": {0: moments}, "param_groups": [{**ckpt["optim"]["param_groups"][0], "params": [0]}]})
+    assert adam.state_dict()["state"][0]["exp_avg_sq"].dtype == torch.float32
     before = {k: v.clone() for k, v in actor.state_dict().items()}
     longer = PPOConfig(**{**cfg.__dict__, "total_frames": 768})
     resumed, _ = train_ppo_teacher(longer, tmp_path, progress=False)

@@ -176,6 +176,20 @@ def load_ppo_teacher(path: str | Path, env: EnvBase | None = None) -> TensorDict
     return actor.eval()
 
 
+def _compact_optimizer_state(state: dict) -> dict:
+    """Adam's moments in bfloat16, so that a CarRacing checkpoint (actor, critic, moments)
+    stays small enough to commit between sessions (17 MB instead of 26 MB);
+    ``Optimizer.load_state_dict`` casts them back to the parameters' dtype, so a resumed run
+    differs from an uninterrupted one only by that rounding."""
+    return {
+        **state,
+        "state": {
+            i: {k: v.bfloat16() if k in ("exp_avg", "exp_avg_sq") else v for k, v in s.items()}
+            for i, s in state["state"].items()
+        },
+    }
+
+
 def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True) -> tuple[TensorDictModuleBase, dict]:
     """Train (or resume training) a PPO teacher; returns the actor and a summary dict.
 
@@ -211,6 +225,7 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     n_batches = math.ceil(cfg.total_frames / cfg.frames_per_batch)
     ckpt_path = out_dir / "checkpoint.pt"
     start_batch, wall = 0, 0.0
+    resumed_returns: list[float] = []
     if ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, required=("actor", "critic", "optim", "batch"), what="PPO checkpoint")
         saved = ckpt.get("config", {})
@@ -228,6 +243,7 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         critic.load_state_dict(ckpt["critic"])
         optim.load_state_dict(ckpt["optim"])
         start_batch, wall = ckpt["batch"], ckpt.get("wall_s", 0.0)
+        resumed_returns = ckpt.get("recent_returns", [])
         torch.manual_seed(cfg.seed + start_batch)
         env.set_seed(cfg.seed + start_batch)
     logger = CSVLogger(exp_name="ppo", log_dir=str(out_dir / "logs"))
@@ -238,7 +254,7 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         total_frames=(n_batches - start_batch) * cfg.frames_per_batch,
         auto_register_policy_transforms=False,
     )
-    recent: list[float] = []
+    recent: list[float] = list(resumed_returns)  # the last 100 training episodes' returns
     bar = tqdm(total=n_batches, initial=start_batch, desc="ppo", disable=not progress)
     t0 = time.time()
 
@@ -247,8 +263,9 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
             "config": asdict(cfg),
             "actor": actor.state_dict(),
             "critic": critic.state_dict(),
-            "optim": optim.state_dict(),
+            "optim": _compact_optimizer_state(optim.state_dict()),
             "batch": batch,
+            "recent_returns": recent,
             "frames": batch * cfg.frames_per_batch,
             "wall_s": wall + time.time() - t0,
         }
