@@ -2,8 +2,10 @@
 
     python benchmarks/carracing_speed.py --out benchmarks/results/carracing-ppo
 
-1. env: agent steps per second of one ``make_carracing`` env (random actions), at action
-   repeat 4 and 8 (each frame is rendered, so the cost per agent step grows with the repeat);
+1. env: agent steps per second of one ``make_carracing`` env (random actions) at action
+   repeat 4 and 8, which draws only the last frame of each repeat
+   (:class:`~torchrl_protopool.teachers.carracing.RenderLastFrameRepeat`), against
+   ``GymEnv(frame_skip=8)``, which draws all 8;
 2. PPO update: samples per second of ``ClipPPOLoss`` forward + backward + Adam step on
    minibatches of 128 states, with the critic recomputing the conv trunk (a full critic) and
    with the critic's head reading the features the actor wrote
@@ -21,17 +23,22 @@ import time
 from pathlib import Path
 
 import torch
+from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_protopool.teachers.carracing import (
+    CarRacingGray,
     build_carracing_actor_critic,
     carracing_loss_networks,
     make_carracing,
 )
 
 
-def env_steps_per_s(frame_skip: int, steps: int) -> float:
-    env = make_carracing(frame_skip=frame_skip)
+def env_steps_per_s(frame_skip: int, steps: int, every_frame_drawn: bool = False) -> float:
+    if every_frame_drawn:  # torchrl's own action repeat: gymnasium draws each of the frames
+        env = TransformedEnv(GymEnv("CarRacing-v3", continuous=True, frame_skip=frame_skip), CarRacingGray())
+    else:
+        env = make_carracing(frame_skip=frame_skip)
     env.set_seed(0)
     td = env.reset()
     t0 = time.perf_counter()
@@ -77,10 +84,16 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     results: dict = {"env_agent_steps_per_s": {}, "update_samples_per_s": {}, "threads": args.threads}
-    for repeat in (4, 8):
-        rate = env_steps_per_s(repeat, args.env_steps)
-        results["env_agent_steps_per_s"][f"repeat_{repeat}"] = rate
-        print(f"env, action repeat {repeat}: {rate:.1f} agent steps/s ({rate * repeat:.0f} frames/s)", flush=True)
+    for name, repeat, every in (
+        ("repeat_8_every_frame_drawn", 8, True),
+        ("repeat_8", 8, False),
+        ("repeat_4", 4, False),
+    ):
+        rate = env_steps_per_s(repeat, args.env_steps, every)
+        results["env_agent_steps_per_s"][name] = rate
+        print(f"env, {name}: {rate:.1f} agent steps/s ({rate * repeat:.0f} frames/s)", flush=True)
+    env = results["env_agent_steps_per_s"]
+    results["last_drawn_over_every_drawn"] = env["repeat_8"] / env["repeat_8_every_frame_drawn"]
     torch.set_num_threads(args.threads)
     for name, shared in (("critic_recomputes_trunk", False), ("shared_trunk", True)):
         rate = update_samples_per_s(shared, args.minibatches)

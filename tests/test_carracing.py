@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
+from gymnasium.envs.box2d.car_racing import CarRacing
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_protopool import make_env
@@ -14,6 +17,7 @@ from torchrl_protopool.teachers import carracing_config, load_named_teacher, tra
 from torchrl_protopool.teachers.carracing import (
     BetaToCarRacing,
     CarRacingGray,
+    RenderLastFrameRepeat,
     build_carracing_actor_critic,
     carracing_loss_networks,
     make_carracing,
@@ -35,6 +39,38 @@ def test_pipeline_shapes_gray_and_stack():
     torch.testing.assert_close(nxt["observation"][-1], CarRacingGray()._apply_transform(nxt["pixels"])[0])
     assert torch.equal(nxt["observation"][:3], obs[1:])  # oldest first
     env.close()
+
+
+def test_action_repeat_draws_only_the_seen_frame_and_matches_the_plain_env(monkeypatch):
+    # 20 frames in an episode: two full repeats of 8, then the time limit inside the third
+    fast = RenderLastFrameRepeat(gym.make("CarRacing-v3", continuous=True, max_episode_steps=20), 8)
+    plain = gym.make("CarRacing-v3", continuous=True, max_episode_steps=20)
+    obs, _ = fast.reset(seed=3)
+    expected, _ = plain.reset(seed=3)
+    assert np.array_equal(obs, expected)
+    drawn = []
+    original = CarRacing._render
+
+    def counted(self, mode, *args, **kwargs):
+        drawn.append(self)
+        return original(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(CarRacing, "_render", counted)
+    for action in ([0.3, 1.0, 0.0], [-0.5, 0.2, 0.0], [0.0, 0.0, 0.8]):
+        obs, reward, terminated, truncated, _ = fast.step(np.array(action))
+        total, done = 0.0, False
+        for _ in range(8):
+            if done:
+                break
+            expected, r, term, trunc, _ = plain.step(np.array(action))
+            total += r
+            done = term or trunc
+        assert np.array_equal(obs, expected) and reward == total and (terminated, truncated) == (term, trunc)
+    assert (
+        truncated and sum(env is fast.unwrapped for env in drawn) == 3
+    )  # one drawn frame per agent step, the last one where the episode ended
+    with pytest.raises(ValueError, match="frame_skip"):
+        RenderLastFrameRepeat(plain, 0)
 
 
 def test_action_mapping():

@@ -10,6 +10,7 @@ wraps) → Beta(softplus + 1, softplus + 1) over 2 dims, mapped to the env's 3 a
 
 from __future__ import annotations
 
+import gymnasium as gym
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
@@ -17,7 +18,7 @@ from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBas
 from torch import distributions as D
 from torch import nn
 from torchrl.data import Bounded
-from torchrl.envs import CatFrames, EnvBase, GymEnv, RewardClipping, Transform, TransformedEnv
+from torchrl.envs import CatFrames, EnvBase, GymWrapper, RewardClipping, Transform, TransformedEnv
 from torchrl.modules import ProbabilisticActor
 
 from torchrl_protopool.envs import with_counters
@@ -27,6 +28,7 @@ __all__ = [
     "CarRacingGray",
     "IndependentBeta",
     "NoProgressTermination",
+    "RenderLastFrameRepeat",
     "build_carracing_actor_critic",
     "carracing_encoder",
     "carracing_loss_networks",
@@ -84,21 +86,57 @@ class NoProgressTermination(Transform):
         return next_tensordict
 
 
+class RenderLastFrameRepeat(gym.Wrapper):
+    """Repeat each action ``frame_skip`` times (rewards summed, stopping where the episode
+    ends) and draw only the frame the agent sees.
+
+    CarRacing renders its 96×96 state on every frame, which is nearly all of a frame's cost
+    (46.6 ms against 0.64 ms for the physics alone, measured on this machine beside two busy
+    processes), while the frames inside an action repeat are never observed. Physics,
+    rewards and the returned frame are gymnasium's own: the test compares them, bit for bit,
+    with the plain env stepped ``frame_skip`` times.
+    """
+
+    def __init__(self, env: gym.Env, frame_skip: int) -> None:
+        if frame_skip < 1:
+            raise ValueError(f"frame_skip must be ≥ 1, got {frame_skip}.")
+        super().__init__(env)
+        self.frame_skip = frame_skip
+
+    def step(self, action):
+        car = self.env.unwrapped
+        total = 0.0
+        for i in range(self.frame_skip):
+            if i < self.frame_skip - 1:  # an unseen frame: keep the last drawn state
+                car._render = lambda mode: car.state
+            try:
+                obs, reward, terminated, truncated, info = self.env.step(action)
+            finally:
+                car.__dict__.pop("_render", None)  # back to the class's renderer
+            total += reward
+            if terminated or truncated:
+                if i < self.frame_skip - 1:  # the episode ended on an unseen frame: draw it
+                    obs = car.state = car._render("state_pixels")
+                break
+        return obs, total, terminated, truncated, info
+
+
 def make_carracing(protocol: str = "standard", frame_skip: int = 8, **kwargs) -> TransformedEnv:
     """``CarRacing-v3`` (continuous) as the teacher and its students see it: action repeat
-    ``frame_skip`` (gymnasium's frames, each rendered), gray frames, 4 stacked as
-    ``observation`` [4, 96, 96] (oldest first, the first repeated on reset).
+    ``frame_skip`` (gymnasium's frames; only the last of each repeat is drawn, see
+    :class:`RenderLastFrameRepeat`), gray frames, 4 stacked as ``observation`` [4, 96, 96]
+    (oldest first, the first repeated on reset).
 
     Args:
         protocol: ``"standard"`` (gymnasium's reward, full episode) or ``"paper"`` (per-step
             reward clipped to [−1, 1], episode ended after 30 agent steps without a positive
             reward, as the paper's evaluation; the reward is clipped after the action repeat).
         frame_skip: env frames per agent step (rewards summed).
-        **kwargs: forwarded to :class:`~torchrl.envs.GymEnv`.
+        **kwargs: forwarded to :class:`~torchrl.envs.GymWrapper`.
     """
     if protocol not in ("standard", "paper"):
         raise ValueError(f"protocol must be 'standard' or 'paper', got {protocol!r}.")
-    env = GymEnv("CarRacing-v3", continuous=True, frame_skip=frame_skip, **kwargs)
+    env = GymWrapper(RenderLastFrameRepeat(gym.make("CarRacing-v3", continuous=True), frame_skip), **kwargs)
     env = TransformedEnv(env, CarRacingGray())
     env.append_transform(CatFrames(N=4, dim=-3, in_keys=["frame"], out_keys=["observation"]))
     if protocol == "paper":
