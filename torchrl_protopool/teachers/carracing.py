@@ -136,7 +136,9 @@ def make_carracing(protocol: str = "standard", frame_skip: int = 8, **kwargs) ->
     """
     if protocol not in ("standard", "paper"):
         raise ValueError(f"protocol must be 'standard' or 'paper', got {protocol!r}.")
-    env = GymWrapper(RenderLastFrameRepeat(gym.make("CarRacing-v3", continuous=True), frame_skip), **kwargs)
+    # the unseen frames hand back the same array: gymnasium's checker would warn about sharing
+    car = gym.make("CarRacing-v3", continuous=True, disable_env_checker=True)
+    env = GymWrapper(RenderLastFrameRepeat(car, frame_skip), **kwargs)
     env = TransformedEnv(env, CarRacingGray())
     env.append_transform(CatFrames(N=4, dim=-3, in_keys=["frame"], out_keys=["observation"]))
     if protocol == "paper":
