@@ -119,6 +119,10 @@ def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
     assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 3
     with pytest.raises(ValueError, match="frame_skip=8, not frame_skip=4"):
         train_ppo_teacher(carracing_config(total_frames=256, frame_skip=4, **tiny), tmp_path, progress=False)
+    with pytest.raises(ValueError, match="train_protocol='paper', not train_protocol='standard'"):
+        train_ppo_teacher(
+            carracing_config(total_frames=256, train_protocol="standard", **tiny), tmp_path, progress=False
+        )
     teacher, env_factory = load_named_teacher(tmp_path / "teacher.pt")
     assert any(not torch.equal(before[k], v) for k, v in teacher.actor.state_dict().items())
     assert all(torch.isfinite(v).all() for v in teacher.actor.state_dict().values())

@@ -32,12 +32,13 @@ TEACHER_HELP = (
 
 
 def _train_teacher(args: argparse.Namespace) -> dict:
-    overrides = {"total_frames": args.frames, "seed": args.seed}
+    overrides = {"seed": args.seed}
+    overrides.update({"total_frames": args.frames} if args.frames else {})
     overrides.update({"num_envs": args.num_envs} if args.num_envs else {})
     if args.env == "CarRacing-v3":
         cfg = carracing_config(**overrides)
     else:
-        cfg = PPOConfig(env_name=args.env, **overrides)
+        cfg = PPOConfig(env_name=args.env, **{"total_frames": 1_500_000, **overrides})
     actor, summary = train_ppo_teacher(cfg, args.out)
     res = run_episodes(cfg.make_env, actor, args.eval_episodes, seed=args.seed + 10_000)
     teacher = wrap_teacher(actor, ppo_teacher_encoder(actor, cfg), env=cfg.make_env())
@@ -180,7 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
         "train-teacher", _train_teacher, "train a PPO teacher with TorchRL (resumes from --out)", "runs/teacher"
     )
     p.add_argument("--env", default=DEMO_TEACHER_ENV)
-    p.add_argument("--frames", type=int, default=1_500_000)
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="agent steps (the collector's frames, after action repeat); default 1,500,000 "
+        "(CarRacing-v3: 375,000, i.e. 3M game frames at action repeat 8)",
+    )
     p.add_argument("--num-envs", type=int, default=None, help="default: 8 (CarRacing-v3: 4, in worker processes)")
     p.add_argument("--eval-episodes", type=int, default=20)
 

@@ -48,7 +48,11 @@ __all__ = [
 
 @dataclass
 class PPOConfig:
-    """PPO hyperparameters (defaults: rl-zoo's LunarLander PPO, 8 envs instead of 16)."""
+    """PPO hyperparameters (defaults: rl-zoo's LunarLander PPO, 8 envs instead of 16).
+
+    ``total_frames`` and ``frames_per_batch`` count agent steps, as TorchRL's collectors do
+    (with an action repeat, ``frame_skip`` game frames each).
+    """
 
     env_name: str = "LunarLander-v3"
     total_frames: int = 1_000_000
@@ -68,6 +72,9 @@ class PPOConfig:
     arch: str = "mlp"
     frame_skip: int = 1  # action repeat, passed to the env factory when > 1
     parallel: bool = False  # envs in worker processes (ParallelEnv): for slow envs such as CarRacing
+    # the training envs' protocol, where the env has several (CarRacing: "paper", the reference
+    # agent's training wrapper); the teacher is evaluated and distilled on the default env
+    train_protocol: str | None = None
 
     def env_kwargs(self) -> dict:
         """Keyword arguments of this teacher's env factory."""
@@ -77,15 +84,23 @@ class PPOConfig:
         """One env of this teacher."""
         return make_env(self.env_name, **self.env_kwargs())
 
+    def make_train_env(self) -> EnvBase:
+        """One env as this teacher trains on it (``train_protocol``)."""
+        protocol = {"protocol": self.train_protocol} if self.train_protocol else {}
+        return make_env(self.env_name, **self.env_kwargs(), **protocol)
+
 
 def carracing_config(**overrides) -> PPOConfig:
     """PPO settings for the CarRacing CNN on 2 CPU cores: action repeat 8 (the reference
-    agent's), 4 envs, short rollouts, a few epochs of large minibatches (see docs/benchmarks.md)."""
+    agent's), 375,000 agent steps (3M game frames), 4 envs, short rollouts, a few epochs of
+    large minibatches, trained on the paper's protocol (rewards clipped to [−1, 1], episodes
+    cut after 30 agent steps without progress: the reference agent's training wrapper, which
+    spends no frames on the grass); evaluated on gymnasium's reward (docs/benchmarks.md)."""
     defaults = dict(
         env_name="CarRacing-v3",
         arch="carracing_cnn",
         frame_skip=8,
-        total_frames=1_000_000,
+        total_frames=375_000,
         num_envs=4,
         frames_per_batch=1024,
         ppo_epochs=4,
@@ -96,6 +111,7 @@ def carracing_config(**overrides) -> PPOConfig:
         entropy_coeff=0.0,
         checkpoint_every=2,
         parallel=True,
+        train_protocol="paper",
     )
     return PPOConfig(**{**defaults, **overrides})
 
@@ -199,7 +215,7 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    env = (ParallelEnv if cfg.parallel else SerialEnv)(cfg.num_envs, cfg.make_env)
+    env = (ParallelEnv if cfg.parallel else SerialEnv)(cfg.num_envs, cfg.make_train_env)
     env.set_seed(cfg.seed)
     actor, critic = build_actor_critic(env, cfg)
     with torch.no_grad():
@@ -230,12 +246,14 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         ckpt = load_checkpoint(ckpt_path, required=("actor", "critic", "optim", "batch"), what="PPO checkpoint")
         saved = ckpt.get("config", {})
         changed = [
-            k for k in ("env_name", "arch", "frame_skip", "num_envs") if k in saved and saved[k] != getattr(cfg, k)
+            k
+            for k in ("env_name", "arch", "frame_skip", "num_envs", "train_protocol")
+            if saved.get(k) != getattr(cfg, k) and (k in saved or k == "train_protocol")
         ]
         if changed:
             raise ValueError(
                 f"{ckpt_path} was trained with "
-                + ", ".join(f"{k}={saved[k]!r}" for k in changed)
+                + ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
                 + f", not {', '.join(f'{k}={getattr(cfg, k)!r}' for k in changed)}: "
                 "resume with the same settings, or train in another out_dir."
             )
@@ -302,6 +320,7 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     bar.close()
     summary = {
         "frames": n_batches * cfg.frames_per_batch,
+        "game_frames": n_batches * cfg.frames_per_batch * cfg.frame_skip,
         "wall_s": wall + time.time() - t0,
         "train_return_mean100": sum(recent) / len(recent) if recent else None,
     }
