@@ -71,6 +71,19 @@ def test_action_repeat_draws_only_the_seen_frame_and_matches_the_plain_env(monke
     )  # one drawn frame per agent step, the last one where the episode ended
     with pytest.raises(ValueError, match="frame_skip"):
         RenderLastFrameRepeat(plain, 0)
+    # the paper's protocol clips each frame's reward, then sums the repeat (the first tiles
+    # give more than 1 per frame, so clipping after the sum would differ)
+    clipped = RenderLastFrameRepeat(gym.make("CarRacing-v3", continuous=True), 8, reward_clip=(-1.0, 1.0))
+    plain = gym.make("CarRacing-v3", continuous=True)
+    clipped.reset(seed=4)
+    plain.reset(seed=4)
+    tiles = 0
+    for _ in range(6):
+        _, reward, *_ = clipped.step(np.array([0.0, 1.0, 0.0]))
+        frames = [plain.step(np.array([0.0, 1.0, 0.0]))[1] for _ in range(8)]
+        assert reward == pytest.approx(sum(float(np.clip(r, -1.0, 1.0)) for r in frames))
+        tiles += sum(r > 1.0 for r in frames)
+    assert tiles > 0  # some frames were clipped
 
 
 def test_action_mapping():
@@ -83,7 +96,7 @@ def test_paper_protocol_clips_rewards_and_stops_without_progress():
     env = make_carracing(protocol="paper")
     rollout = env.rollout(200, lambda td: td.set("action", torch.tensor([0.0, 0.0, 1.0])), break_when_any_done=True)
     rewards = rollout["next", "reward"]
-    assert rewards.abs().max() <= 1.0
+    assert rewards.max() <= 8.0 and rewards.min() >= -8.0  # each of the 8 frames clipped to [-1, 1]
     assert rollout["next", "done"][-1].item() and len(rollout) < 80  # braking in place: no tile, no reward
     with pytest.raises(ValueError, match="standard"):
         make_carracing(protocol="clipped")

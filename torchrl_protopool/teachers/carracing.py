@@ -11,6 +11,7 @@ wraps) → Beta(softplus + 1, softplus + 1) over 2 dims, mapped to the env's 3 a
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
@@ -18,7 +19,7 @@ from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBas
 from torch import distributions as D
 from torch import nn
 from torchrl.data import Bounded
-from torchrl.envs import CatFrames, EnvBase, GymWrapper, RewardClipping, Transform, TransformedEnv
+from torchrl.envs import CatFrames, EnvBase, GymWrapper, Transform, TransformedEnv
 from torchrl.modules import ProbabilisticActor
 
 from torchrl_protopool.envs import with_counters
@@ -88,7 +89,8 @@ class NoProgressTermination(Transform):
 
 class RenderLastFrameRepeat(gym.Wrapper):
     """Repeat each action ``frame_skip`` times (rewards summed, stopping where the episode
-    ends) and draw only the frame the agent sees.
+    ends) and draw only the frame the agent sees; ``reward_clip`` (low, high) clips each
+    frame's reward before the sum.
 
     CarRacing renders its 96×96 state on every frame, which is nearly all of a frame's cost
     (46.6 ms against 0.64 ms for the physics alone, measured on this machine beside two busy
@@ -97,11 +99,11 @@ class RenderLastFrameRepeat(gym.Wrapper):
     with the plain env stepped ``frame_skip`` times.
     """
 
-    def __init__(self, env: gym.Env, frame_skip: int) -> None:
+    def __init__(self, env: gym.Env, frame_skip: int, reward_clip: tuple[float, float] | None = None) -> None:
         if frame_skip < 1:
             raise ValueError(f"frame_skip must be ≥ 1, got {frame_skip}.")
         super().__init__(env)
-        self.frame_skip = frame_skip
+        self.frame_skip, self.reward_clip = frame_skip, reward_clip
 
     def step(self, action):
         car = self.env.unwrapped
@@ -113,7 +115,7 @@ class RenderLastFrameRepeat(gym.Wrapper):
                 obs, reward, terminated, truncated, info = self.env.step(action)
             finally:
                 car.__dict__.pop("_render", None)  # back to the class's renderer
-            total += reward
+            total += float(np.clip(reward, *self.reward_clip)) if self.reward_clip else reward
             if terminated or truncated:
                 if i < self.frame_skip - 1:  # the episode ended on an unseen frame: draw it
                     obs = car.state = car._render("state_pixels")
@@ -128,9 +130,11 @@ def make_carracing(protocol: str = "standard", frame_skip: int = 8, **kwargs) ->
     (oldest first, the first repeated on reset).
 
     Args:
-        protocol: ``"standard"`` (gymnasium's reward, full episode) or ``"paper"`` (per-step
-            reward clipped to [−1, 1], episode ended after 30 agent steps without a positive
-            reward, as the paper's evaluation; the reward is clipped after the action repeat).
+        protocol: ``"standard"`` (gymnasium's reward, full episode) or ``"paper"`` (each
+            frame's reward clipped to [−1, 1] and summed over the action repeat, episode
+            ended after 30 agent steps without a positive reward, as the paper's evaluation
+            wrapper: a full lap is then about 280 tiles × 1 − 0.1 per other frame, the
+            scale of the paper's 218.41).
         frame_skip: env frames per agent step (rewards summed).
         **kwargs: forwarded to :class:`~torchrl.envs.GymWrapper`.
     """
@@ -138,11 +142,11 @@ def make_carracing(protocol: str = "standard", frame_skip: int = 8, **kwargs) ->
         raise ValueError(f"protocol must be 'standard' or 'paper', got {protocol!r}.")
     # the unseen frames hand back the same array: gymnasium's checker would warn about sharing
     car = gym.make("CarRacing-v3", continuous=True, disable_env_checker=True)
-    env = GymWrapper(RenderLastFrameRepeat(car, frame_skip), **kwargs)
+    clip = (-1.0, 1.0) if protocol == "paper" else None
+    env = GymWrapper(RenderLastFrameRepeat(car, frame_skip, reward_clip=clip), **kwargs)
     env = TransformedEnv(env, CarRacingGray())
     env.append_transform(CatFrames(N=4, dim=-3, in_keys=["frame"], out_keys=["observation"]))
     if protocol == "paper":
-        env.append_transform(RewardClipping(-1.0, 1.0))
         env.append_transform(NoProgressTermination(30))
     return with_counters(env)
 
