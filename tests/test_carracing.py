@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
+from gymnasium.envs.box2d.car_racing import CarRacing
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_protopool import make_env
@@ -14,6 +17,7 @@ from torchrl_protopool.teachers import carracing_config, load_named_teacher, tra
 from torchrl_protopool.teachers.carracing import (
     BetaToCarRacing,
     CarRacingGray,
+    RenderLastFrameRepeat,
     build_carracing_actor_critic,
     carracing_loss_networks,
     make_carracing,
@@ -37,6 +41,51 @@ def test_pipeline_shapes_gray_and_stack():
     env.close()
 
 
+def test_action_repeat_draws_only_the_seen_frame_and_matches_the_plain_env(monkeypatch):
+    # 20 frames in an episode: two full repeats of 8, then the time limit inside the third
+    fast = RenderLastFrameRepeat(gym.make("CarRacing-v3", continuous=True, max_episode_steps=20), 8)
+    plain = gym.make("CarRacing-v3", continuous=True, max_episode_steps=20)
+    obs, _ = fast.reset(seed=3)
+    expected, _ = plain.reset(seed=3)
+    assert np.array_equal(obs, expected)
+    drawn = []
+    original = CarRacing._render
+
+    def counted(self, mode, *args, **kwargs):
+        drawn.append(self)
+        return original(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(CarRacing, "_render", counted)
+    for action in ([0.3, 1.0, 0.0], [-0.5, 0.2, 0.0], [0.0, 0.0, 0.8]):
+        obs, reward, terminated, truncated, _ = fast.step(np.array(action))
+        total, done = 0.0, False
+        for _ in range(8):
+            if done:
+                break
+            expected, r, term, trunc, _ = plain.step(np.array(action))
+            total += r
+            done = term or trunc
+        assert np.array_equal(obs, expected) and reward == total and (terminated, truncated) == (term, trunc)
+    assert (
+        truncated and sum(env is fast.unwrapped for env in drawn) == 3
+    )  # one drawn frame per agent step, the last one where the episode ended
+    with pytest.raises(ValueError, match="frame_skip"):
+        RenderLastFrameRepeat(plain, 0)
+    # the paper's protocol clips each frame's reward, then sums the repeat (the first tiles
+    # give more than 1 per frame, so clipping after the sum would differ)
+    clipped = RenderLastFrameRepeat(gym.make("CarRacing-v3", continuous=True), 8, reward_clip=(-1.0, 1.0))
+    plain = gym.make("CarRacing-v3", continuous=True)
+    clipped.reset(seed=4)
+    plain.reset(seed=4)
+    tiles = 0
+    for _ in range(6):
+        _, reward, *_ = clipped.step(np.array([0.0, 1.0, 0.0]))
+        frames = [plain.step(np.array([0.0, 1.0, 0.0]))[1] for _ in range(8)]
+        assert reward == pytest.approx(sum(float(np.clip(r, -1.0, 1.0)) for r in frames))
+        tiles += sum(r > 1.0 for r in frames)
+    assert tiles > 0  # some frames were clipped
+
+
 def test_action_mapping():
     a = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.5, 0.5], [0.75, 0.25]])
     expected = torch.tensor([[-1.0, 0.0, 1.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.5, 0.0, 0.5]])
@@ -47,7 +96,7 @@ def test_paper_protocol_clips_rewards_and_stops_without_progress():
     env = make_carracing(protocol="paper")
     rollout = env.rollout(200, lambda td: td.set("action", torch.tensor([0.0, 0.0, 1.0])), break_when_any_done=True)
     rewards = rollout["next", "reward"]
-    assert rewards.abs().max() <= 1.0
+    assert rewards.max() <= 8.0 and rewards.min() >= -8.0  # each of the 8 frames clipped to [-1, 1]
     assert rollout["next", "done"][-1].item() and len(rollout) < 80  # braking in place: no tile, no reward
     with pytest.raises(ValueError, match="standard"):
         make_carracing(protocol="clipped")
@@ -83,6 +132,10 @@ def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
     assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 3
     with pytest.raises(ValueError, match="frame_skip=8, not frame_skip=4"):
         train_ppo_teacher(carracing_config(total_frames=256, frame_skip=4, **tiny), tmp_path, progress=False)
+    with pytest.raises(ValueError, match="train_protocol='paper', not train_protocol='standard'"):
+        train_ppo_teacher(
+            carracing_config(total_frames=256, train_protocol="standard", **tiny), tmp_path, progress=False
+        )
     teacher, env_factory = load_named_teacher(tmp_path / "teacher.pt")
     assert any(not torch.equal(before[k], v) for k, v in teacher.actor.state_dict().items())
     assert all(torch.isfinite(v).all() for v in teacher.actor.state_dict().values())
