@@ -123,7 +123,8 @@ def test_ppo_loss_runs_the_conv_trunk_once_and_the_critic_loss_trains_it():
 
 
 def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
-    tiny = dict(num_envs=2, frames_per_batch=64, ppo_epochs=1, minibatch_size=32, checkpoint_every=1, parallel=False)
+    # parallel: the real layout, two collector workers of one env each
+    tiny = dict(num_envs=2, frames_per_batch=64, ppo_epochs=1, minibatch_size=32, checkpoint_every=1, parallel=True)
     actor, summary = train_ppo_teacher(carracing_config(total_frames=128, **tiny), tmp_path, progress=False)
     assert summary["frames"] == 128 and math.isfinite(summary["wall_s"])
     assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 2
@@ -132,6 +133,8 @@ def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
     assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 3
     with pytest.raises(ValueError, match="frame_skip=8, not frame_skip=4"):
         train_ppo_teacher(carracing_config(total_frames=256, frame_skip=4, **tiny), tmp_path, progress=False)
+    with pytest.raises(ValueError, match="even number"):
+        train_ppo_teacher(carracing_config(**{**tiny, "num_envs": 3}), tmp_path / "odd", progress=False)
     with pytest.raises(ValueError, match="train_protocol='paper', not train_protocol='standard'"):
         train_ppo_teacher(
             carracing_config(total_frames=256, train_protocol="standard", **tiny), tmp_path, progress=False

@@ -12,6 +12,7 @@ running again with the same ``out_dir`` resumes from there.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -22,9 +23,9 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torch.distributions import Categorical as CategoricalDist
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import Categorical, OneHot
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase, SerialEnv
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import NormalParamExtractor, OneHotCategorical
 from torchrl.objectives import ClipPPOLoss
@@ -71,7 +72,9 @@ class PPOConfig:
     checkpoint_every: int = 5
     arch: str = "mlp"
     frame_skip: int = 1  # action repeat, passed to the env factory when > 1
-    parallel: bool = False  # envs in worker processes (ParallelEnv): for slow envs such as CarRacing
+    # collect in 2 worker processes (MultiSyncCollector), each stepping half the envs and
+    # running the policy: for slow envs such as CarRacing (a ParallelEnv spin-waits on a core)
+    parallel: bool = False
     # the training envs' protocol, where the env has several (CarRacing: "paper", the reference
     # agent's training wrapper); the teacher is evaluated and distilled on the default env
     train_protocol: str | None = None
@@ -215,8 +218,12 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    env = (ParallelEnv if cfg.parallel else SerialEnv)(cfg.num_envs, cfg.make_train_env)
-    env.set_seed(cfg.seed)
+    workers = 2 if cfg.parallel else 1
+    if cfg.num_envs % workers:
+        raise ValueError(
+            f"num_envs={cfg.num_envs} does not split over {workers} collector workers: use an even number."
+        )
+    env = SerialEnv(cfg.num_envs // workers, cfg.make_train_env)  # in the workers: one per worker
     actor, critic = build_actor_critic(env, cfg)
     with torch.no_grad():
         td = env.fake_tensordict()
@@ -263,15 +270,20 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         start_batch, wall = ckpt["batch"], ckpt.get("wall_s", 0.0)
         resumed_returns = ckpt.get("recent_returns", [])
         torch.manual_seed(cfg.seed + start_batch)
-        env.set_seed(cfg.seed + start_batch)
     logger = CSVLogger(exp_name="ppo", log_dir=str(out_dir / "logs"))
-    collector = Collector(
-        env,
-        actor,
+    collecting = dict(
         frames_per_batch=cfg.frames_per_batch,
         total_frames=(n_batches - start_batch) * cfg.frames_per_batch,
         auto_register_policy_transforms=False,
     )
+    if cfg.parallel:
+        if not env.is_closed:
+            env.close()
+        worker_env = functools.partial(SerialEnv, cfg.num_envs // workers, cfg.make_train_env)
+        collector = MultiSyncCollector([worker_env] * workers, actor, **collecting)
+    else:
+        collector = Collector(env, actor, **collecting)
+    collector.set_seed(cfg.seed + start_batch)
     recent: list[float] = list(resumed_returns)  # the last 100 training episodes' returns
     bar = tqdm(total=n_batches, initial=start_batch, desc="ppo", disable=not progress)
     t0 = time.time()
