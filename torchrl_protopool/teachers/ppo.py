@@ -280,7 +280,10 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         if not env.is_closed:
             env.close()
         worker_env = functools.partial(SerialEnv, cfg.num_envs // workers, cfg.make_train_env)
-        collector = MultiSyncCollector([worker_env] * workers, actor, **collecting)
+        # the update runs in this process while the workers wait: keep its threads (torchrl
+        # would leave it max(1, threads − workers), i.e. 1 on 2 cores)
+        threads = torch.get_num_threads()
+        collector = MultiSyncCollector([worker_env] * workers, actor, num_threads=threads, **collecting)
     else:
         collector = Collector(env, actor, **collecting)
     collector.set_seed(cfg.seed + start_batch)
