@@ -11,7 +11,7 @@ import torch
 from gymnasium.envs.box2d.car_racing import CarRacing
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_protopool import make_env
+from torchrl_protopool import SharedPWNet, make_env
 from torchrl_protopool.checkpoint import load_checkpoint
 from torchrl_protopool.teachers import carracing_config, load_named_teacher, train_ppo_teacher
 from torchrl_protopool.teachers.carracing import (
@@ -146,3 +146,5 @@ def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
     env = env_factory()
     td = teacher.label(env.reset(seed=1))
     assert env.action_spec.is_in(td["teacher", "action"]) and td["latent"].shape == (256,)
+    # the paper's student outputs: steer tanh, accelerate and brake ReLU
+    assert SharedPWNet(teacher, 6, 2).head.activations == ["tanh", "relu", "relu"]

@@ -47,12 +47,13 @@ class _ClampToSpec(nn.Module):
 
 
 def default_activations(teacher: Teacher) -> str | list[str]:
-    """Logits for discrete teachers; ``tanh`` on [-1, 1] action dimensions, else identity."""
+    """Logits for discrete teachers; ``tanh`` on [-1, 1] action dimensions, ``relu`` on
+    [0, high] ones (an intensity, e.g. CarRacing's gas and brake, as the paper), else identity."""
     if teacher.discrete:
         return "identity"
     low, high = teacher.action_spec.space.low, teacher.action_spec.space.high
     bounds = zip(low.tolist(), high.tolist(), strict=True)
-    return ["tanh" if (lo == -1 and hi == 1) else "identity" for lo, hi in bounds]
+    return ["tanh" if (lo == -1 and hi == 1) else "relu" if lo == 0 else "identity" for lo, hi in bounds]
 
 
 class StudentPolicy(TensorDictSequential):
