@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
-from torchrl_protopool.benchmark import ModelSpec, aggregate, run_protocol, write_table
+from torchrl_protopool.benchmark import ModelSpec, _key_value, aggregate, run_protocol, write_table
 
 
 def test_harness_tiny_run(tmp_path):
@@ -32,8 +33,20 @@ def test_harness_tiny_run(tmp_path):
     # a second run finds every per-seed result on disk and trains nothing
     again = run_protocol("demo", models, seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1)
     assert sorted(json.dumps(r, sort_keys=True) for r in again) == sorted(json.dumps(r, sort_keys=True) for r in rows)
-    with pytest.raises(ValueError, match="evaluated over 2 episodes, not 3"):
+    with pytest.raises(ValueError, match=re.escape("evaluated over 2 episodes in env {}, not 3")):
         run_protocol("demo", models, seeds=1, episodes=3, out_dir=tmp_path, dataset_episodes=2, workers=1)
+    # another evaluation env on the same dataset (as CarRacing's two protocols): nothing collected again
+    other = tmp_path / "frame_skip_2"
+    kwargs = {"out_dir": other, "workers": 1, "data_dir": tmp_path / "data", "eval_env": {"frame_skip": 2}}
+    skipped = run_protocol("demo", models[:1], seeds=1, episodes=2, **kwargs)
+    assert not (other / "data").exists() and all(r["eval_env"] == {"frame_skip": 2} for r in skipped)
+    returns = {r["model"]: r["returns"] for r in rows}
+    assert all(r["returns"] != returns[r["model"]] for r in skipped)  # same episode seeds, another env
+    with pytest.raises(ValueError, match=re.escape("in env {'frame_skip': 2}, not 2 in {}")):
+        run_protocol("demo", models[:1], seeds=1, episodes=2, **{**kwargs, "eval_env": None})
+    assert _key_value("protocol=paper") == ("protocol", "paper") and _key_value("frame_skip=2") == ("frame_skip", 2)
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        _key_value("paper")
 
 
 def test_harness_sampling_protocol(tmp_path):

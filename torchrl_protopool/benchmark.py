@@ -8,6 +8,7 @@ as they finish, so an interrupted sweep resumes; mean ± standard error over see
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import multiprocessing as mp
 import time
@@ -134,9 +135,10 @@ def _job(args: tuple) -> list[dict]:
     """Train the students of one model, one per seed, in one vmapped run, then evaluate
     each on its seed's episodes (``spec_dict`` None: evaluate the teacher on them); runs
     in a worker process and writes each seed's row as soon as it is evaluated."""
-    teacher_name, weights, data_path, spec_dict, seeds, episodes, out_files, sample, eval_epsilon = args
+    teacher_name, weights, data_path, spec_dict, seeds, episodes, out_files, sample, eval_epsilon, eval_env = args
     torch.set_num_threads(1)
     teacher, env_factory = load_named_teacher(teacher_name, weights)
+    eval_factory = functools.partial(env_factory, **eval_env)
     dataset = TeacherDataset.load(data_path)
     if spec_dict is None:
         name, policies = "teacher", [teacher.actor] * len(seeds)
@@ -151,7 +153,7 @@ def _job(args: tuple) -> list[dict]:
     rows = []
     for seed, policy, out_file in zip(seeds, policies, out_files, strict=True):
         res = evaluate(
-            env_factory,
+            eval_factory,
             {name: policy},
             episodes,
             seed=10_000 + 1_000 * seed,
@@ -161,7 +163,7 @@ def _job(args: tuple) -> list[dict]:
             epsilon=eval_epsilon,
             progress=False,
         )
-        row = {"model": name, "seed": seed, **res[name]}
+        row = {"model": name, "seed": seed, "eval_env": eval_env, **res[name]}
         Path(out_file).parent.mkdir(parents=True, exist_ok=True)
         Path(out_file).write_text(json.dumps(row))
         rows.append(row)
@@ -181,6 +183,8 @@ def run_protocol(
     acting: str = "deterministic",
     protocol: Protocol | None = None,
     collect_only: bool = False,
+    data_dir: Path | None = None,
+    eval_env: dict | None = None,
 ) -> list[dict]:
     """Collect the dataset once (``out_dir/data``), then train/evaluate every (model, seed)
     not already in ``out_dir/runs``; returns all per-seed rows (none with ``collect_only``:
@@ -195,12 +199,17 @@ def run_protocol(
     greedy action; ``dataset_executed_accuracy`` is agreement with the sampled one.
 
     ``protocol`` defaults to :data:`PROTOCOLS` of the teacher (e.g. Pong's epsilons).
+    ``data_dir``: the teacher dataset (default ``out_dir/data``), e.g. one dataset shared by
+    two evaluation protocols. ``eval_env``: keyword arguments of the teacher's env factory for
+    the evaluation only (e.g. ``{"protocol": "paper"}`` for CarRacing's clipped rewards); the
+    dataset is collected in the teacher's own env.
     """
     if acting not in ("deterministic", "sample"):
         raise ValueError(f"acting must be 'deterministic' or 'sample', got {acting!r}.")
     protocol = protocol or PROTOCOLS.get(teacher_name, Protocol())
     teacher, env_factory = load_named_teacher(teacher_name, weights)
-    data_path = out_dir / "data"
+    data_path = Path(data_dir) if data_dir is not None else out_dir / "data"
+    eval_env = dict(eval_env or {})
     if not (data_path / "meta.json").exists():
         exploration = acting if acting == "sample" else protocol.collect
         env = env_factory()
@@ -217,10 +226,11 @@ def run_protocol(
             out_file = out_dir / "runs" / name.replace("*", "star").replace(" ", "_") / f"seed{seed}.json"
             if out_file.exists():
                 row = json.loads(out_file.read_text())
-                if row["episodes"] != episodes:
+                if row["episodes"] != episodes or row.get("eval_env", {}) != eval_env:
                     raise ValueError(
-                        f"{out_file} was evaluated over {row['episodes']} episodes, not {episodes}: "
-                        "use another --out for a different protocol, or the same --episodes to resume."
+                        f"{out_file} was evaluated over {row['episodes']} episodes in env {row.get('eval_env', {})}, "
+                        f"not {episodes} in {eval_env}: use another --out for a different protocol, or the same "
+                        "--episodes and --eval-env to resume."
                     )
                 rows.append(row)
             else:
@@ -242,6 +252,7 @@ def run_protocol(
                     out_files,
                     sample,
                     protocol.eval_epsilon,
+                    eval_env,
                 )
             )
     bar = tqdm(total=sum(len(job[4]) for job in jobs), desc=f"{teacher_name}: students", unit="run")
@@ -332,6 +343,25 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default=None, help="default: benchmarks/results/<teacher>[-sample]")
     parser.add_argument("--collect-only", action="store_true", help="collect OUT/data (if missing) and stop")
+    parser.add_argument("--data", default=None, help="the teacher dataset folder (default: OUT/data)")
+    parser.add_argument(
+        "--eval-env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env option for the evaluation only, e.g. protocol=paper (CarRacing); repeatable",
+    )
+
+
+def _key_value(item: str) -> tuple[str, object]:
+    """``KEY=VALUE`` → (key, value), the value read as JSON where it is (numbers, booleans)."""
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise ValueError(f"--eval-env takes KEY=VALUE, got {item!r}.")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def run_table(
@@ -355,12 +385,15 @@ def run_table(
         workers=args.workers,
         acting=args.acting,
         collect_only=args.collect_only,
+        data_dir=args.data,
+        eval_env=dict(_key_value(item) for item in args.eval_env),
     )
     if args.collect_only:
         print(f"dataset in {out / 'data'} ({time.time() - t0:.0f} s)")
         return []
     table = aggregate(rows, teacher.discrete)
     title = f"{label}, {args.teacher} ({args.acting}): {args.seeds} seeds x {args.episodes} episodes"
+    title += f", evaluated with {', '.join(args.eval_env)}" if args.eval_env else ""
     write_table(table, out, stem, title, teacher.discrete)
     print((out / f"{stem}.md").read_text())
     print(f"wall time of this invocation: {time.time() - t0:.0f} s")
