@@ -95,8 +95,8 @@ class PPOConfig:
 
 def carracing_config(**overrides) -> PPOConfig:
     """PPO settings for the CarRacing CNN on 2 CPU cores: action repeat 8 (the reference
-    agent's), 375,000 agent steps (3M game frames), 4 envs, short rollouts, a few epochs of
-    large minibatches, trained on the paper's protocol (rewards clipped to [−1, 1], episodes
+    agent's), 375,000 agent steps (3M game frames), 4 envs, the reference agent's PPO update,
+    trained on the paper's protocol (rewards clipped to [−1, 1], episodes
     cut after 30 agent steps without progress: the reference agent's training wrapper, which
     spends no frames on the grass); evaluated on gymnasium's reward (docs/benchmarks.md)."""
     defaults = dict(
@@ -105,10 +105,13 @@ def carracing_config(**overrides) -> PPOConfig:
         frame_skip=8,
         total_frames=375_000,
         num_envs=4,
-        frames_per_batch=1024,
-        ppo_epochs=4,
+        # the reference CarRacing PPO's update: ~2,000 steps per batch, 10 epochs of
+        # minibatches of 128, lr 1e-3, clip 0.1 (here decayed linearly)
+        frames_per_batch=2048,
+        ppo_epochs=10,
         minibatch_size=128,
-        lr=2.5e-4,
+        lr=1e-3,
+        clip_epsilon=0.1,
         gamma=0.99,
         lmbda=0.95,
         entropy_coeff=0.0,
