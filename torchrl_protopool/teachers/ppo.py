@@ -96,7 +96,7 @@ class PPOConfig:
 def carracing_config(**overrides) -> PPOConfig:
     """PPO settings for the CarRacing CNN on 2 CPU cores: action repeat 8 (the reference
     agent's), 375,000 agent steps (3M game frames), 4 envs, the reference agent's PPO update,
-    trained on the paper's protocol (rewards clipped to [−1, 1], episodes
+    trained on the paper's protocol (each frame's reward clipped to [−1, 1], episodes
     cut after 30 agent steps without progress: the reference agent's training wrapper, which
     spends no frames on the grass); evaluated on gymnasium's reward (docs/benchmarks.md)."""
     defaults = dict(
