@@ -102,6 +102,22 @@ def test_paper_protocol_clips_rewards_and_stops_without_progress():
         make_carracing(protocol="clipped")
 
 
+def test_train_protocol_keeps_tile_rewards_floors_leaving_and_terminates_without_progress():
+    env = make_carracing(protocol="train")
+    gas = env.rollout(40, lambda td: td.set("action", torch.tensor([0.0, 1.0, 0.0])), break_when_any_done=True)
+    assert gas["next", "reward"].max() > 8.0  # several tiles, each worth ~3 in one repeat: unclipped
+    brake = env.rollout(200, lambda td: td.set("action", torch.tensor([0.0, 0.0, 1.0])), break_when_any_done=True)
+    # the start tile pays on the first step, then 12 steps without a tile end the episode
+    idle = brake["next", "reward"].squeeze(-1)[1:]
+    assert len(idle) == 12 and (idle <= 0).all()
+    assert brake["next", "terminated"][-1].item() and not brake["next", "truncated"][-1].item()
+    car = RenderLastFrameRepeat(gym.make("CarRacing-v3", continuous=True), 8, reward_clip=(-1.0, None))
+    car.reset(seed=0)
+    car.unwrapped.car.hull.position = (1e4, 1e4)  # off the playfield: gymnasium gives -100 and ends
+    _, reward, terminated, _, _ = car.step(np.zeros(3, dtype=np.float32))
+    assert terminated and reward == pytest.approx(-1.0)
+
+
 def test_ppo_loss_runs_the_conv_trunk_once_and_the_critic_loss_trains_it():
     env = make_carracing()
     actor, critic = build_carracing_actor_critic(env)
@@ -135,11 +151,15 @@ def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
         train_ppo_teacher(carracing_config(total_frames=256, frame_skip=4, **tiny), tmp_path, progress=False)
     with pytest.raises(ValueError, match="even number"):
         train_ppo_teacher(carracing_config(**{**tiny, "num_envs": 3}), tmp_path / "odd", progress=False)
-    with pytest.raises(ValueError, match="train_protocol='paper', not train_protocol='standard'"):
+    with pytest.raises(ValueError, match="train_protocol='train', not train_protocol='standard'"):
         train_ppo_teacher(
             carracing_config(total_frames=256, train_protocol="standard", **tiny), tmp_path, progress=False
         )
     teacher, env_factory = load_named_teacher(tmp_path / "teacher.pt")
+    named, _ = load_named_teacher("carracing-ppo", tmp_path / "teacher.pt")
+    assert all(torch.equal(v, named.actor.state_dict()[k]) for k, v in teacher.actor.state_dict().items())
+    with pytest.raises(FileNotFoundError, match=r"missing\.pt does not exist.*--weights"):
+        load_named_teacher("carracing-ppo", tmp_path / "missing.pt")
     assert any(not torch.equal(before[k], v) for k, v in teacher.actor.state_dict().items())
     assert all(torch.isfinite(v).all() for v in teacher.actor.state_dict().values())
     assert teacher.latent_dim == 256 and not teacher.discrete and teacher.num_actions == 3

@@ -124,6 +124,9 @@ PROTOCOLS: dict[str, Protocol] = {
         grid="6x2,8x2,8x3,10x3",
         batch_size=64,  # the reference's Pong setting
     ),
+    # the paper's Car Racing: deterministic teacher data (30 episodes), Table 1's P6-S2, the
+    # reference's batch 32; evaluation on the standard reward, or --eval-env protocol=paper
+    "carracing-ppo": Protocol(frame_size=(48, 48), shared=(6, 2), grid="4x2,6x2,6x3,8x3"),
     # the best of Table 2 (15 seeds x 30 episodes): P4-S3 k-means, 263.21 ± 3.72 (docs/benchmarks.md)
     "lunarlander-td3": Protocol(shared=(4, 3)),
     # the best of Table 2 (15 seeds x 30 episodes): P12-S3 k-means, 211.22 ± 3.76 (docs/benchmarks.md)
@@ -330,8 +333,10 @@ def write_table(table: list[dict], out_dir: Path, stem: str, title: str, discret
 
 def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every table script shares."""
-    parser.add_argument("--teacher", default="lunarlander-ac", help="demo, lunarlander-ac, lunarlander-td3, pong-dqn")
-    parser.add_argument("--weights", default=None, help="state-dict path (default: ../shared/teachers/...)")
+    teachers = "demo, lunarlander-ac, lunarlander-td3, pong-dqn, carracing-ppo"
+    parser.add_argument("--teacher", default="lunarlander-ac", help=teachers)
+    weights = "state-dict path (default: ../shared/teachers/...), or carracing-ppo's teacher.pt"
+    parser.add_argument("--weights", default=None, help=weights)
     parser.add_argument("--seeds", type=int, default=15)
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--workers", type=int, default=2)

@@ -26,8 +26,9 @@ from torchrl_protopool.training.online import OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.schedules import ProjectionSchedule
 
 TEACHER_HELP = (
-    "'demo' (the bundled LunarLander teacher), a third-party teacher (lunarlander-ac, lunarlander-td3; "
-    "see --weights), or the teacher.pt written by train-teacher"
+    "'demo' (the bundled LunarLander teacher), 'carracing-ppo' (the project's CarRacing PPO), a "
+    "third-party teacher (lunarlander-ac, lunarlander-td3, pong-dqn; see --weights), or the teacher.pt "
+    "written by train-teacher"
 )
 
 
@@ -199,7 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
         p = command(name, fn, help_, out)
         p.add_argument("--teacher", default="demo", help=TEACHER_HELP)
         p.add_argument(
-            "--weights", default=None, help="a third-party teacher's state dict (default: ../shared/teachers)"
+            "--weights",
+            default=None,
+            help="a third-party teacher's state dict (default: ../shared/teachers), or a teacher.pt for carracing-ppo",
         )
         if name == "collect":
             p.add_argument("--episodes", type=int, default=30)

@@ -26,6 +26,7 @@ from torchrl_protopool.teachers.ppo import (
 from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
 
 __all__ = [
+    "BUNDLED_TEACHERS",
     "DEFAULT_WEIGHTS",
     "DEMO_TEACHER_ENV",
     "TEACHER_LOADERS",
@@ -53,11 +54,18 @@ TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., E
     "lunarlander-td3": load_lunarlander_td3,
     "pong-dqn": load_pong_dqn,
 }
+#: ``train-teacher`` checkpoints shipped in ``teachers/assets``, by name
+BUNDLED_TEACHERS = {"demo": "lunarlander_ppo.pt", "carracing-ppo": "carracing_ppo.pt"}
+
+
+def bundled_teacher_path(name: str) -> Path:
+    """The shipped ``train-teacher`` checkpoint of :data:`BUNDLED_TEACHERS` ``name``."""
+    return Path(str(resources.files("torchrl_protopool.teachers") / "assets" / BUNDLED_TEACHERS[name]))
 
 
 def demo_teacher_path() -> Path:
     """The bundled LunarLander-v3 PPO teacher (trained by ``protopool train-teacher``)."""
-    return Path(str(resources.files("torchrl_protopool.teachers") / "assets" / "lunarlander_ppo.pt"))
+    return bundled_teacher_path("demo")
 
 
 def load_demo_teacher(env: EnvBase | None = None) -> ProbabilisticActor:
@@ -66,16 +74,26 @@ def load_demo_teacher(env: EnvBase | None = None) -> ProbabilisticActor:
 
 
 def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> tuple[Teacher, Callable[..., EnvBase]]:
-    """Resolve a teacher by name: ``"demo"`` (bundled), a third-party loader name
-    (``lunarlander-ac``, ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to
-    :data:`DEFAULT_WEIGHTS`), or the path of a ``train-teacher`` checkpoint.
+    """Resolve a teacher by name: a third-party loader name (``lunarlander-ac``,
+    ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to :data:`DEFAULT_WEIGHTS`), a
+    project-trained one (``demo``, ``carracing-ppo``: :data:`BUNDLED_TEACHERS`, or the
+    ``train-teacher`` checkpoint ``weights``), or the path of a ``train-teacher`` checkpoint.
 
     Returns the wrapped teacher and a factory of its env (keyword arguments such as
-    ``from_pixels=True`` go to the env)."""
+    ``from_pixels=True`` or CarRacing's ``protocol="paper"`` go to the env)."""
     name = str(spec)
     if name in TEACHER_LOADERS:
         return TEACHER_LOADERS[name](weights or DEFAULT_WEIGHTS[name])
-    path = demo_teacher_path() if name == "demo" else Path(name)
+    if name in BUNDLED_TEACHERS:
+        path = Path(weights) if weights is not None else bundled_teacher_path(name)
+        if not path.exists():
+            raise FileNotFoundError(
+                f"{path} does not exist: the {name!r} teacher is not shipped in this version. Train it with "
+                "`protopool --threads 2 train-teacher --env CarRacing-v3 --out DIR` and pass DIR/teacher.pt "
+                "as the weights (--weights)."
+            )
+    else:
+        path = Path(name)
     cfg = PPOConfig(**load_checkpoint(path, required=("config", "actor"), what="PPO teacher")["config"])
     env_factory = functools.partial(make_env, cfg.env_name, **cfg.env_kwargs())
     env = env_factory()

@@ -61,12 +61,15 @@ class CarRacingGray(Transform):
 
 
 class NoProgressTermination(Transform):
-    """End the episode (``truncated``) after ``patience`` agent steps in a row without a
-    positive reward: the reference agent's evaluation wrapper, the paper's protocol."""
+    """End the episode after ``patience`` agent steps in a row without a positive reward.
 
-    def __init__(self, patience: int = 30) -> None:
+    ``terminate=False`` (the paper's evaluation wrapper) marks it ``truncated``;
+    ``terminate=True`` (a training env) marks it ``terminated``, so that the value of stalling
+    off the track is the loss of every tile after it, not a bootstrap."""
+
+    def __init__(self, patience: int = 30, terminate: bool = False) -> None:
         super().__init__(in_keys=[], out_keys=[])
-        self.patience = patience
+        self.patience, self.terminate = patience, terminate
         self._idle: torch.Tensor | None = None
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -82,15 +85,15 @@ class NoProgressTermination(Transform):
         reward = next_tensordict.get("reward").reshape(next_tensordict.batch_size)
         self._idle = torch.where(reward > 0, 0, self._idle + 1)
         stop = (self._idle >= self.patience).unsqueeze(-1)
-        for key in ("truncated", "done"):
+        for key in ("terminated" if self.terminate else "truncated", "done"):
             next_tensordict.set(key, next_tensordict.get(key) | stop)
         return next_tensordict
 
 
 class RenderLastFrameRepeat(gym.Wrapper):
     """Repeat each action ``frame_skip`` times (rewards summed, stopping where the episode
-    ends) and draw only the frame the agent sees; ``reward_clip`` (low, high) clips each
-    frame's reward before the sum.
+    ends) and draw only the frame the agent sees; ``reward_clip`` (low, high; ``None``: no
+    bound) clips each frame's reward before the sum.
 
     CarRacing renders its 96×96 state on every frame, which is nearly all of a frame's cost
     (46.6 ms against 0.64 ms for the physics alone, measured on this machine beside two busy
@@ -123,6 +126,14 @@ class RenderLastFrameRepeat(gym.Wrapper):
         return obs, total, terminated, truncated, info
 
 
+#: per protocol: each frame's reward clip, and (patience, terminate) of the no-progress end
+_PROTOCOLS = {
+    "standard": (None, None),
+    "paper": ((-1.0, 1.0), (30, False)),
+    "train": ((-1.0, None), (12, True)),
+}
+
+
 def make_carracing(protocol: str = "standard", frame_skip: int = 8, **kwargs) -> TransformedEnv:
     """``CarRacing-v3`` (continuous) as the teacher and its students see it: action repeat
     ``frame_skip`` (gymnasium's frames; only the last of each repeat is drawn, see
@@ -130,24 +141,27 @@ def make_carracing(protocol: str = "standard", frame_skip: int = 8, **kwargs) ->
     (oldest first, the first repeated on reset).
 
     Args:
-        protocol: ``"standard"`` (gymnasium's reward, full episode) or ``"paper"`` (each
+        protocol: ``"standard"`` (gymnasium's reward, full episode), ``"paper"`` (each
             frame's reward clipped to [−1, 1] and summed over the action repeat, episode
             ended after 30 agent steps without a positive reward, as the paper's evaluation
             wrapper: a full lap is then about 280 tiles × 1 − 0.1 per other frame, the
-            scale of the paper's 218.41).
+            scale of the paper's 218.41) or ``"train"`` (the teacher's training env, as the
+            public PPO driver of xtma/pytorch_car_caring: gymnasium's reward but the −100 of
+            leaving the playfield, which ends the episode anyway, floored at −1; episode
+            terminated after 12 agent steps, about 100 frames, without a new tile).
         frame_skip: env frames per agent step (rewards summed).
         **kwargs: forwarded to :class:`~torchrl.envs.GymWrapper`.
     """
-    if protocol not in ("standard", "paper"):
-        raise ValueError(f"protocol must be 'standard' or 'paper', got {protocol!r}.")
+    if protocol not in _PROTOCOLS:
+        raise ValueError(f"protocol must be one of {sorted(_PROTOCOLS)}, got {protocol!r}.")
+    clip, cut = _PROTOCOLS[protocol]
     # the unseen frames hand back the same array: gymnasium's checker would warn about sharing
     car = gym.make("CarRacing-v3", continuous=True, disable_env_checker=True)
-    clip = (-1.0, 1.0) if protocol == "paper" else None
     env = GymWrapper(RenderLastFrameRepeat(car, frame_skip, reward_clip=clip), **kwargs)
     env = TransformedEnv(env, CarRacingGray())
     env.append_transform(CatFrames(N=4, dim=-3, in_keys=["frame"], out_keys=["observation"]))
-    if protocol == "paper":
-        env.append_transform(NoProgressTermination(30))
+    if cut is not None:
+        env.append_transform(NoProgressTermination(*cut))
     return with_counters(env)
 
 

@@ -96,9 +96,10 @@ class PPOConfig:
 def carracing_config(**overrides) -> PPOConfig:
     """PPO settings for the CarRacing CNN on 2 CPU cores: action repeat 8 (the reference
     agent's), 375,000 agent steps (3M game frames), 4 envs, the reference agent's PPO update,
-    trained on the paper's protocol (each frame's reward clipped to [−1, 1], episodes
-    cut after 30 agent steps without progress: the reference agent's training wrapper, which
-    spends no frames on the grass); evaluated on gymnasium's reward (docs/benchmarks.md)."""
+    trained on :func:`~torchrl_protopool.teachers.carracing.make_carracing`'s ``"train"``
+    protocol (gymnasium's tile rewards, episodes ended after about 100 frames without a new
+    tile, so that no frames go to the grass; the paper's clipped rewards left the first 90k
+    agent steps without steering, docs/benchmarks.md); evaluated on gymnasium's reward."""
     defaults = dict(
         env_name="CarRacing-v3",
         arch="carracing_cnn",
@@ -117,7 +118,7 @@ def carracing_config(**overrides) -> PPOConfig:
         entropy_coeff=0.0,
         checkpoint_every=2,
         parallel=True,
-        train_protocol="paper",
+        train_protocol="train",
     )
     return PPOConfig(**{**defaults, **overrides})
 
