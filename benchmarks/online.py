@@ -90,7 +90,7 @@ def main() -> None:
     parser.add_argument(
         "--keep",
         choices=("best", "last", "retrain"),
-        default="best",
+        default="retrain",
         help="the online student evaluated: the best round, the last, or a fresh one trained on the aggregate",
     )
     parser.add_argument("--workers", type=int, default=2, help="processes running the (mode, seed) jobs")

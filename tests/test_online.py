@@ -135,3 +135,5 @@ def test_cli_online(teacher, dataset, tmp_path):
     assert cli([*args, "--online", "1", "--online-frames", "100", "--eval-episodes", "1"]) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["online"][0]["dataset_size"] == len(dataset) + 100
+    # the default keeps a fresh student trained with the offline schedule on the aggregate
+    assert metrics["online_kept"] == {"keep": "retrain", "round": None, "retrain_epochs": 2}

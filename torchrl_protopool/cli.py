@@ -109,6 +109,9 @@ def _distill(args: argparse.Namespace) -> dict | None:
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
     if args.online:
         metrics["online"] = distiller.rounds
+        # which student the metrics are of: a round's, or the one retrained on the aggregate
+        retrained = len(distiller.retrain_history)
+        metrics["online_kept"] = {"keep": args.keep, "round": distiller.kept_round, "retrain_epochs": retrained}
     if args.eval_episodes > 0:
         metrics.update(_evaluate_pair(teacher, env_factory, student, args, dataset))
     return metrics
@@ -237,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument(
                 "--keep",
                 choices=("best", "last", "retrain"),
-                default="best",
+                default="retrain",
                 help="the student left after the rounds: the round agreeing most on its own states, the last, "
                 "or a fresh one trained on the aggregated dataset",
             )

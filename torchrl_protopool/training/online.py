@@ -44,16 +44,17 @@ class OnlineConfig:
     ``eval_episodes`` episodes (0: none) measure the student's return and its agreement with
     the teacher on its own states.
 
-    ``keep``: which round's student :meth:`OnlineDistiller.fit` leaves in the policy.
-    ``"best"`` (needs ``eval_episodes`` > 0): the round whose evaluation agreed most with the
-    teacher on the student's own states, as DAgger returns the best policy of its sequence
-    (the teacher labels those evaluation states only to measure; they are not added to the
-    dataset). ``"last"``: the latest round's. A round's projection and short training can
-    turn a good student into one that crashes (docs/benchmarks.md), so ``"best"`` is the
-    default; the rounds always go on from the latest student. ``"retrain"``: after the
-    rounds, a fresh student (re-initialised from the seed, k-means on the aggregate) trains
-    with the whole offline schedule on the aggregated dataset, as DAgger trains its final
-    policy on all the data; the rounds' students only choose which states get labelled.
+    ``keep``: the student :meth:`OnlineDistiller.fit` leaves in the policy. ``"retrain"``
+    (the default): after the rounds, a fresh student (re-initialised from the seed, k-means on
+    the aggregate) trains with the whole offline schedule on the aggregated dataset, as DAgger
+    trains its final policy on all the data; the rounds' students only choose which states
+    get labelled. It is the only choice that closed the gap to the teacher in the benchmark
+    (docs/benchmarks.md). ``"best"`` (needs ``eval_episodes`` > 0): the round whose
+    evaluation agreed most with the teacher on the student's own states, as DAgger returns the
+    best policy of its sequence (the teacher labels those evaluation states only to measure;
+    they are not added to the dataset). ``"last"``: the latest round's; a round's projection
+    and short training can turn a good student into one that crashes. The rounds always go on
+    from the latest student.
     """
 
     rounds: int = 5
@@ -62,7 +63,7 @@ class OnlineConfig:
     beta_decay: float = 0.5
     epochs_per_round: int = 4
     eval_episodes: int = 10
-    keep: str = "best"
+    keep: str = "retrain"
 
     def beta_at(self, r: int) -> float:
         return self.beta * self.beta_decay**r
