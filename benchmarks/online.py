@@ -13,7 +13,7 @@ schedule on the aggregated dataset). Each
 return, and agreement with the teacher on the student's own states; the teacher is evaluated
 on the same episodes. Per-seed results in
 OUT/runs/<mode>/seed<s>.json (re-running resumes); OUT/online.json, OUT/online.md,
-OUT/online.png (mean ± SE over seeds).
+OUT/online.png (mean ± SE over seeds) and OUT/rounds.png (return and agreement per round).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from torchrl_protopool import SharedPWNet, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.benchmark import PROTOCOLS, Protocol, aggregate, write_table
-from torchrl_protopool.evaluation import evaluate
+from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import DistillConfig, Distiller, OnlineConfig, OnlineDistiller
 
@@ -78,6 +78,43 @@ def run_one(job: tuple) -> dict:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row))
     return row
+
+
+def plot_rounds(rows: list[dict], path: Path, discrete: bool) -> None:
+    """Per DAgger round, mean ± SE over seeds of the round's return and agreement on its own
+    states, beside the teacher, offline and the final online student (30-episode returns)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def mean_se0(values: list[float]) -> tuple[float, float]:
+        mean, se = mean_se(values)
+        return mean, se or 0.0
+
+    online = [r for r in rows if r["model"] == "online"]
+    n_rounds = min(len(r["rounds"]) for r in online)
+    fid = "accuracy" if discrete else "mse"
+    fig, (ax_ret, ax_fid) = plt.subplots(1, 2, figsize=(9, 3.5))
+    for ax, value in ((ax_ret, lambda rd: rd["return_mean"]), (ax_fid, lambda rd: rd["fidelity"][fid])):
+        stats = [mean_se0([value(r["rounds"][i]) for r in online]) for i in range(n_rounds)]
+        ax.errorbar(range(n_rounds), *zip(*stats, strict=True), marker="o", capsize=3, label="round (5 episodes)")
+        ax.set_xlabel("DAgger round")
+    final = {fid: lambda r: r["fidelity"][fid], "return": lambda r: r["return_mean"]}
+    for model, color in (("teacher", "tab:gray"), ("offline", "tab:orange"), ("online", "tab:green")):
+        for ax, key in ((ax_ret, "return"), (ax_fid, fid)):
+            chosen = [r for r in rows if r["model"] == model]
+            if not chosen or (key == fid and model == "teacher"):
+                continue
+            m, se = mean_se0([final[key](r) for r in chosen])
+            ax.axhline(m, color=color, ls="--", label=f"{model}{', final' if model == 'online' else ''} (30 episodes)")
+            ax.axhspan(m - se, m + se, color=color, alpha=0.15)
+    ax_ret.set_ylabel("return (mean ± SE over seeds)")
+    ax_fid.set_ylabel(f"{fid} on the student's own states")
+    ax_ret.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -130,6 +167,7 @@ def main() -> None:
     title += f"{args.seeds} seeds x {args.episodes} episodes"
     title += f", {labels} labels"
     write_table(table, out, "online", title, teacher.discrete)
+    plot_rounds(rows, out / "rounds.png", teacher.discrete)
     print((out / "online.md").read_text())
     print(f"wall time {time.time() - t0:.0f} s")
 

@@ -11,6 +11,7 @@ import argparse
 import functools
 import json
 import multiprocessing as mp
+import textwrap
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -324,7 +325,7 @@ def write_table(table: list[dict], out_dir: Path, stem: str, title: str, discret
         color=["tab:gray"] + ["tab:blue"] * (len(table) - 1),
     )
     ax.set_ylabel("return (mean ± SE over seeds)")
-    ax.set_title(title)
+    ax.set_title("\n".join(textwrap.wrap(title, 70)), fontsize=9)
     ax.tick_params(axis="x", rotation=20)
     fig.tight_layout()
     fig.savefig(out_dir / f"{stem}.png", dpi=120)
