@@ -103,9 +103,16 @@ def test_paper_protocol_clips_rewards_and_stops_without_progress():
 
 
 def test_train_protocol_keeps_tile_rewards_floors_leaving_and_terminates_without_progress():
+    def full_gas(protocol: str) -> torch.Tensor:
+        env = make_carracing(protocol=protocol)
+        env.set_seed(0)  # the same track and the same drive under both protocols
+        policy = lambda td: td.set("action", torch.tensor([0.0, 1.0, 0.0]))  # noqa: E731
+        return env.rollout(20, policy, break_when_any_done=True)["next", "reward"]
+
+    train, paper = full_gas("train"), full_gas("paper")
+    assert train.shape == paper.shape and (train >= paper).all()
+    assert train.max() > paper.max() + 1.0  # a new tile pays ~3.4, not the clipped 1
     env = make_carracing(protocol="train")
-    gas = env.rollout(40, lambda td: td.set("action", torch.tensor([0.0, 1.0, 0.0])), break_when_any_done=True)
-    assert gas["next", "reward"].max() > 8.0  # several tiles, each worth ~3 in one repeat: unclipped
     brake = env.rollout(200, lambda td: td.set("action", torch.tensor([0.0, 0.0, 1.0])), break_when_any_done=True)
     # the start tile pays on the first step, then 12 steps without a tile end the episode
     idle = brake["next", "reward"].squeeze(-1)[1:]
