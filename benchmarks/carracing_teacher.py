@@ -1,13 +1,13 @@
 """Evaluate a trained CarRacing PPO teacher on both protocols (its deterministic, mean action):
 
-    python benchmarks/carracing_teacher.py --weights benchmarks/results/carracing-ppo/teacher/teacher.pt \
-        --episodes 10 --out benchmarks/results/carracing-ppo
+    python benchmarks/carracing_teacher.py --episodes 10 --out benchmarks/results/carracing-ppo
 
 ``standard``: gymnasium's reward over the full episode (the ≥ 700 target); ``paper``: each
 frame's reward clipped to [−1, 1], the episode ended after 30 agent steps without a positive
 reward (the paper's scale: its black box scored 218.41 ± 3.00). Both on the same episode
-seeds. Writes OUT/teacher.json with the training progress read from the checkpoint beside the
-weights (agent steps, game frames, wall time), so it can be re-run as training goes on.
+seeds. ``--weights`` defaults to the shipped teacher (``carracing-ppo``); a ``train-teacher``
+output's ``teacher.pt`` evaluates a run in progress. Writes OUT/teacher.json with the training
+progress read from ``--checkpoint`` (agent steps, game frames, wall time).
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ from torchrl_protopool.teachers import load_named_teacher
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--weights", default="benchmarks/results/carracing-ppo/teacher/teacher.pt")
+    parser.add_argument("--weights", default="carracing-ppo", help="'carracing-ppo' or a teacher.pt")
+    parser.add_argument("--checkpoint", default="benchmarks/results/carracing-ppo/teacher/checkpoint.pt")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--num-envs", type=int, default=2, help="envs stepping together (one batched forward)")
     parser.add_argument("--seed", type=int, default=10_000)
@@ -36,7 +37,7 @@ def main() -> None:
     torch.set_num_threads(1)
     teacher, env_factory = load_named_teacher(args.weights)
     results: dict = {"weights": args.weights, "episodes": args.episodes, "seed": args.seed}
-    ckpt_path = Path(args.weights).with_name("checkpoint.pt")
+    ckpt_path = Path(args.checkpoint)
     if ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, required=("batch", "config"), what="PPO checkpoint")
         results["training"] = {

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.envs.box2d.car_racing import CarRacing
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_protopool import SharedPWNet, make_env
@@ -175,3 +176,16 @@ def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
     assert env.action_spec.is_in(td["teacher", "action"]) and td["latent"].shape == (256,)
     # the paper's student outputs: steer tanh, accelerate and brake ReLU
     assert SharedPWNet(teacher, 6, 2).head.activations == ["tanh", "relu", "relu"]
+
+
+def test_shipped_teacher_loads_acts_within_spec_and_drives():
+    teacher, env_factory = load_named_teacher("carracing-ppo")
+    assert teacher.latent_dim == 256 and not teacher.discrete and teacher.num_actions == 3
+    env = env_factory(protocol="standard")
+    env.set_seed(3)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(60, teacher.actor, break_when_any_done=True)
+    assert env.action_spec.is_in(rollout["action"])
+    assert torch.isfinite(rollout["concentration0"]).all() and torch.isfinite(rollout["concentration1"]).all()
+    # an untrained policy loses ~0.8 per agent step (0.1 per frame); the teacher collects tiles
+    assert rollout["next", "reward"].sum() > 50

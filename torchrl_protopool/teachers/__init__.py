@@ -88,9 +88,8 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
         path = Path(weights) if weights is not None else bundled_teacher_path(name)
         if not path.exists():
             raise FileNotFoundError(
-                f"{path} does not exist: the {name!r} teacher is not shipped in this version. Train it with "
-                "`protopool --threads 2 train-teacher --env CarRacing-v3 --out DIR` and pass DIR/teacher.pt "
-                "as the weights (--weights)."
+                f"{path} does not exist: pass the teacher.pt that `protopool train-teacher ... --out DIR` wrote "
+                f"(DIR/teacher.pt) as the weights (--weights), or leave them out for the shipped {name!r} teacher."
             )
     else:
         path = Path(name)
