@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 
 from torchrl_protopool import PrototypeHead, SharedPWNet, SpecMismatchError, make_env, wrap_teacher
-from torchrl_protopool.modules.prototype_head import log_similarity
+from torchrl_protopool.modules.prototype_head import log_similarity, pass_through_relu
 from torchrl_protopool.teachers import load_demo_teacher
 
 
@@ -60,6 +60,15 @@ def test_head_formula_and_modes():
     torch.testing.assert_close(soft.sum(1), torch.ones(3, 2))
     assert ((soft > 0) & (soft < 1)).any()
     assert log_similarity(torch.tensor(0.0)) > log_similarity(torch.tensor(10.0)) > 0
+
+
+def test_relu_output_is_exact_and_cannot_die():
+    x = torch.randn(1000, requires_grad=True)
+    assert torch.equal(pass_through_relu(x), torch.relu(x))
+    # every pre-activation below zero: a plain ReLU would give no gradient at all
+    dead = torch.full((4,), -2.0, requires_grad=True)
+    ((pass_through_relu(dead) - torch.tensor([0.5, 0.5, 0.0, 0.0])) ** 2).sum().backward()
+    assert (dead.grad[:2] < 0).all() and (dead.grad[2:] == 0).all()  # up towards gas, still where 0 is right
 
 
 def test_bad_construction_is_explained(teacher):

@@ -19,12 +19,24 @@ __all__ = [
     "default_projection",
     "log_similarity",
     "pairwise_sq_distance",
+    "pass_through_relu",
 ]
+
+def pass_through_relu(x: torch.Tensor) -> torch.Tensor:
+    """``relu(x)`` exactly, with the identity's gradient where it clamps.
+
+    A plain ReLU output that goes negative on every state (a projection step can push it
+    there) gets no gradient again and stays at zero for good: on CarRacing, half the seeds of
+    a student ended with gas (or brake) dead at 0 and a car that never moves. Passed through,
+    an MSE target above zero pulls the output back, and a target of zero gives no gradient
+    (the clamped output already equals it)."""
+    return x + (x.clamp(min=0) - x).detach()
+
 
 ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "identity": lambda x: x,
     "tanh": torch.tanh,
-    "relu": torch.relu,
+    "relu": pass_through_relu,
     "sigmoid": torch.sigmoid,
 }
 
