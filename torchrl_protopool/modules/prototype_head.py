@@ -22,6 +22,7 @@ __all__ = [
     "pass_through_relu",
 ]
 
+
 def pass_through_relu(x: torch.Tensor) -> torch.Tensor:
     """``relu(x)`` exactly, with the identity's gradient where it clamps.
 
