@@ -61,3 +61,19 @@ def test_harness_sampling_protocol(tmp_path):
     assert 0.0 <= student["fidelity"]["dataset_executed_accuracy"] <= 1.0
     table = aggregate(rows, discrete=True)
     assert "dataset_executed_accuracy" in table[1]
+
+
+def test_continuous_table_reports_the_papers_per_episode_mse(tmp_path):
+    def row(model: str, seed: int, ret: float, mse: float | None = None, states: int = 0) -> dict:
+        fidelity = {} if mse is None else {"fidelity": {"mse": mse, "states": states, "dataset_mse": mse / 2}}
+        return {"model": model, "seed": seed, "return_mean": ret, "episodes": 2, **fidelity}
+
+    rows = [row("teacher", 0, 100.0), row("teacher", 1, 110.0)]
+    rows += [row("S", 0, 90.0, 0.01, 250), row("S", 1, 120.0, 0.03, 200)]
+    table = aggregate(rows, discrete=False)
+    assert table[0]["return_mean"] == 105.0 and table[1]["return_ratio"] == 1.0
+    # seed 0: 0.01 per step over 250 steps in 2 episodes = 1.25 per episode; seed 1: 3.0
+    assert table[1]["mse"] == pytest.approx(0.02) and table[1]["mse_per_episode"] == pytest.approx(2.125)
+    write_table(table, tmp_path, "table1", "tiny", discrete=False)
+    assert "mse (own states, summed per episode)" in (tmp_path / "table1.md").read_text()
+    assert "| 2.1250 |" in (tmp_path / "table1.md").read_text()

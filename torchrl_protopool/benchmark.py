@@ -289,6 +289,10 @@ def aggregate(rows: list[dict], discrete: bool) -> list[dict]:
             for key in (f"dataset_{fid}", f"dataset_executed_{fid}"):
                 if all(key in r["fidelity"] for r in mine):
                     row[key] = mean_se([r["fidelity"][key] for r in mine])[0]
+            if not discrete:
+                # the paper's "MSE": the per-step errors summed over an episode, averaged over episodes
+                per_episode = [r["fidelity"]["mse"] * r["fidelity"]["states"] / r["episodes"] for r in mine]
+                row["mse_per_episode"] = mean_se(per_episode)[0]
             row["return_ratio"] = mean / out[0]["return_mean"] if out[0]["return_mean"] else None
         out.append(row)
     return out
@@ -307,6 +311,8 @@ def write_table(table: list[dict], out_dir: Path, stem: str, title: str, discret
     columns = {fid: "own states", f"dataset_{fid}": "teacher dataset"}
     if any(f"dataset_executed_{fid}" in row for row in table):
         columns[f"dataset_executed_{fid}"] = "teacher's executed actions"
+    if not discrete:
+        columns["mse_per_episode"] = "own states, summed per episode"
     header = " | ".join(f"{fid} ({what})" for what in columns.values())
     lines = [f"| model | return (mean ± SE over seeds) | ratio | {header} | seeds |", "|---" * (len(columns) + 4) + "|"]
     for row in table:
@@ -336,7 +342,7 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every table script shares."""
     teachers = "demo, lunarlander-ac, lunarlander-td3, pong-dqn, carracing-ppo"
     parser.add_argument("--teacher", default="lunarlander-ac", help=teachers)
-    weights = "state-dict path (default: ../shared/teachers/...), or carracing-ppo's teacher.pt"
+    weights = "state-dict path (default: ../shared/teachers/...), or a teacher.pt for carracing-ppo (default: shipped)"
     parser.add_argument("--weights", default=None, help=weights)
     parser.add_argument("--seeds", type=int, default=15)
     parser.add_argument("--episodes", type=int, default=30)

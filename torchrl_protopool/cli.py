@@ -205,7 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--weights",
             default=None,
-            help="a third-party teacher's state dict (default: ../shared/teachers), or a teacher.pt for carracing-ppo",
+            help="a third-party teacher's state dict (default: ../shared/teachers), or a teacher.pt for carracing-ppo "
+            "(default: the shipped one)",
         )
         if name == "collect":
             p.add_argument("--episodes", type=int, default=30)
