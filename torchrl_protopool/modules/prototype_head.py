@@ -27,7 +27,7 @@ def pass_through_relu(x: torch.Tensor) -> torch.Tensor:
     """``relu(x)`` exactly, with the identity's gradient where it clamps.
 
     A plain ReLU output that goes negative on every state (a projection step can push it
-    there) gets no gradient again and stays at zero for good: on CarRacing, half the seeds of
+    there) gets no gradient again and stays at zero for good: on CarRacing, 6 of 10 seeds of
     a student ended with gas (or brake) dead at 0 and a car that never moves. Passed through,
     an MSE target above zero pulls the output back, and a target of zero gives no gradient
     (the clamped output already equals it)."""
