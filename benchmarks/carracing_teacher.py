@@ -39,12 +39,12 @@ def main() -> None:
     results: dict = {"weights": args.weights, "episodes": args.episodes, "seed": args.seed}
     ckpt_path = Path(args.checkpoint)
     if ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path, required=("batch", "config"), what="PPO checkpoint")
+        ckpt = load_checkpoint(ckpt_path, "ppo_trainer", required=("batch", "frames"))
         results["training"] = {
-            "agent_steps": ckpt["frames"],
-            "game_frames": ckpt["frames"] * ckpt["config"]["frame_skip"],
-            "wall_s": ckpt.get("wall_s"),
-            "train_protocol": ckpt["config"].get("train_protocol"),
+            "agent_steps": ckpt.state["frames"],
+            "game_frames": ckpt.state["frames"] * ckpt.config["frame_skip"],
+            "wall_s": ckpt.state.get("wall_s"),
+            "train_protocol": ckpt.config.get("train_protocol"),
         }
     for protocol in ("standard", "paper"):
         t0 = time.perf_counter()

@@ -50,7 +50,7 @@ def time_call(fn, repeats: int) -> float:
 
 
 def forward_ratio(student, teacher, dataset, batch: int, repeats: int) -> dict:
-    obs = dataset.storage[:batch].select("observation").to_tensordict()
+    obs = dataset.all_rows[:batch].select("observation").to_tensordict()
     if batch == 1:
         obs = obs[0]
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

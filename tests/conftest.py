@@ -9,6 +9,17 @@ import os
 os.environ.setdefault("RAY_AUTH_MODE", "disabled")
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
+import sys
+from pathlib import Path
+
+# the third-party teachers' weights lie beside the checkout in this project's layout; a user
+# points PROTOPOOL_TEACHERS_DIR at their own copy (tests that need them skip when absent)
+SHARED_TEACHERS = Path(__file__).resolve().parents[2] / "shared" / "teachers"
+if SHARED_TEACHERS.is_dir():
+    os.environ.setdefault("PROTOPOOL_TEACHERS_DIR", str(SHARED_TEACHERS))
+# the paper harness lives beside the benchmark scripts, not in the package
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
 import pytest
 import torch
 

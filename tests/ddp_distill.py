@@ -7,14 +7,14 @@ import sys
 
 import torch
 
-from torchrl_protopool import DistillConfig, Distiller, ProjectionSchedule, SharedPWNet, TeacherDataset, make_env
+from torchrl_protopool import DistillConfig, Distiller, PushSchedule, SharedPWNet, TeacherDataset, make_env
 from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.modules.teacher import wrap_teacher
 from torchrl_protopool.teachers import load_demo_teacher
 
 
 def config() -> DistillConfig:
-    return DistillConfig(epochs=4, freeze_last=1, batch_size=64, projection=ProjectionSchedule(start=1, every=1))
+    return DistillConfig(epochs=4, freeze_last=1, batch_size=64, push=PushSchedule(start=1, every=1))
 
 
 def main() -> None:

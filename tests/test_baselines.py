@@ -9,8 +9,8 @@ from torchrl_protopool import (
     BCMLP,
     DistillConfig,
     Distiller,
-    ProjectionSchedule,
     PrototypeDistillationLoss,
+    PushSchedule,
     PWNet,
     PWNetStar,
     StudentPolicy,
@@ -32,7 +32,7 @@ def test_slots_from_weight_reproduces_w_prime():
 def test_automatic_prototypes_discrete(dataset, teacher):
     indices, w = select_pwnet_prototypes(dataset)
     labels = dataset.labels()
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     assert w == torch.eye(4).tolist()
     for action, idx in enumerate(indices):
         assert labels[idx] == action  # a real state of the right action ...
@@ -62,7 +62,7 @@ def test_pwnet_only_projections_train(dataset, teacher, tmp_path):
     indices, w = select_pwnet_prototypes(dataset)
     student = PWNet(teacher, indices, w, dataset=dataset)
     assert _trainable(student) == {"projection.w1", "projection.b1", "projection.w2", "projection.b2"}
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     protos_before = student.head.prototypes.detach().clone()
     assert torch.equal(protos_before, latents[indices])
     td = student(make_env("LunarLander-v3").reset())
@@ -88,12 +88,12 @@ def test_pwnet_star_projection_schedules(dataset, teacher, final_only):
     assert head.num_prototypes == 8 and _trainable(student) >= {"prototypes", "weight"}
     assert "assignment_logits" not in _trainable(student)
     assert head.assigned_prototypes().tolist() == [[0, 4], [1, 5], [2, 6], [3, 7]]  # k-means layout
-    schedule = ProjectionSchedule(start=1, every=1, final_only=final_only)
-    cfg = DistillConfig(epochs=4, freeze_last=1, batch_size=64, projection=schedule)
+    schedule = PushSchedule(start=1, every=1, final_only=final_only)
+    cfg = DistillConfig(epochs=4, freeze_last=1, batch_size=64, push=schedule)
     history = Distiller(student, dataset, cfg, logger=None, progress=False).fit()
-    projected = [h["epoch"] for h in history if h["projected"]]
+    projected = [h["epoch"] for h in history if h["pushed"]]
     assert projected == ([2] if final_only else [1, 2])  # PW-Net*: once, at the end of the free epochs
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     assert torch.equal(head.prototypes.detach(), latents[head.prototype_index])
 
 
@@ -103,7 +103,7 @@ def test_bc_mlp(dataset, teacher, continuous_teacher):
     assert td["logits"].shape == (4,)
     assert ("protopool", "similarity") not in td.keys(include_nested=True)
     loss = PrototypeDistillationLoss(student)
-    assert set(loss(dataset.storage[:32]).keys()) == {"loss_distill"}
+    assert set(loss(dataset.all_rows[:32]).keys()) == {"loss_distill"}
     history = Distiller(
         student, dataset, DistillConfig(epochs=3, freeze_last=0, batch_size=64), logger=None, progress=False
     ).fit()

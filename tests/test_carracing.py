@@ -151,10 +151,10 @@ def test_tiny_ppo_run_checkpoints_resumes_and_wraps(tmp_path):
     tiny = dict(num_envs=2, frames_per_batch=64, ppo_epochs=1, minibatch_size=32, checkpoint_every=1, parallel=True)
     actor, summary = train_ppo_teacher(carracing_config(total_frames=128, **tiny), tmp_path, progress=False)
     assert summary["frames"] == 128 and math.isfinite(summary["wall_s"])
-    assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 2
+    assert load_checkpoint(tmp_path / "checkpoint.pt", "ppo_trainer").state["batch"] == 2
     before = {k: v.clone() for k, v in actor.state_dict().items()}
     train_ppo_teacher(carracing_config(total_frames=192, **tiny), tmp_path, progress=False)
-    assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 3
+    assert load_checkpoint(tmp_path / "checkpoint.pt", "ppo_trainer").state["batch"] == 3
     with pytest.raises(ValueError, match="frame_skip=8, not frame_skip=4"):
         train_ppo_teacher(carracing_config(total_frames=256, frame_skip=4, **tiny), tmp_path, progress=False)
     with pytest.raises(ValueError, match="even number"):

@@ -48,4 +48,4 @@ def test_demo_pipeline_tiny(tmp_path):
         metrics["report"] == str(tmp_path / "report" / "index.html") and (tmp_path / "report" / "gallery.png").exists()
     )
     assert json.loads((tmp_path / "run.json").read_text())["teacher"] == "demo"
-    assert TeacherDataset.load(tmp_path / "data").storage["frame"].shape[1:] == (80, 120, 3)
+    assert TeacherDataset.load(tmp_path / "data").all_rows["frame"].shape[1:] == (80, 120, 3)

@@ -15,12 +15,13 @@ from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env
-from torchrl_protopool.data.teacher_dataset import FORMAT, _new_buffer, _shrink_frame
+from torchrl_protopool.data.collect import _shrink_frame
+from torchrl_protopool.data.teacher_dataset import FORMAT, new_buffer
 from torchrl_protopool.teachers import build_ppo_actor
 
 
 def test_dataset_rows_are_the_teachers(dataset, teacher):
-    rows = dataset.storage
+    rows = dataset.all_rows
     assert len(dataset) == dataset.meta["size"] > 0 and dataset.meta["episodes"] == 3
     # episodes 0..2, each step index running 0, 1, 2, ... within its episode
     assert rows["episode"].unique().tolist() == [0, 1, 2]
@@ -41,7 +42,7 @@ def test_save_load_round_trip(dataset):
     loaded = TeacherDataset.load(dataset.path, batch_size=7)
     assert len(loaded) == len(dataset)
     for key in ("latent", ("teacher", "action"), "episode", "step"):
-        assert torch.equal(loaded.storage[key], dataset.storage[key])
+        assert torch.equal(loaded.all_rows[key], dataset.all_rows[key])
     seen = torch.cat([b["index"] for b in loaded.batches(7)])
     assert sorted(seen.tolist()) == list(range(len(loaded)))  # one epoch = every row once
 
@@ -50,7 +51,7 @@ def test_epsilon_greedy_keeps_greedy_labels(teacher, tmp_path):
     data = collect_teacher_dataset(
         make_env("LunarLander-v3"), teacher, 1, tmp_path / "eps", exploration=0.5, seed=3, progress=False
     )
-    rows = data.storage
+    rows = data.all_rows
     executed, label = rows["action"].argmax(-1), rows["teacher", "action"].argmax(-1)
     assert (executed != label).float().mean() > 0.1  # exploration happened
     assert torch.equal(label, rows["teacher", "logits"].argmax(-1))  # labels stay greedy
@@ -63,7 +64,7 @@ def test_frames_are_stored_small(tmp_path):
 
     crasher = wrap_teacher(build_ppo_actor(env), env=env)  # untrained: crashes within a few hundred steps
     data = collect_teacher_dataset(env, crasher, 1, tmp_path / "frames", frame_size=(20, 30), progress=False)
-    frames = data.storage["frame"]
+    frames = data.all_rows["frame"]
     assert frames.shape == (len(data), 20, 30, 3) and frames.dtype == torch.uint8
     assert frames.float().std() > 0
     pixels = torch.arange(4 * 6 * 3, dtype=torch.uint8).reshape(1, 4, 6, 3)
@@ -108,7 +109,7 @@ def test_worker_processes_collect_whole_episodes(teacher, tmp_path):
     data = collect_teacher_dataset(
         functools.partial(make_env, "LunarLander-v3"), teacher, 4, tmp_path / "w", workers=2, progress=False
     )
-    rows = data.storage
+    rows = data.all_rows
     assert rows["episode"].unique().tolist() == [0, 1, 2, 3] and data.meta["episodes"] == 4
     for e in range(4):
         mine = rows[rows["episode"] == e]
@@ -138,7 +139,7 @@ def _mapped_mib(root) -> float:
 @pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="reads Linux /proc/self/smaps")
 def test_reading_a_dataset_keeps_mapped_memory_bounded(tmp_path):
     rows, dim = 8192, 2048  # 64 MiB of latents on disk
-    buffer = _new_buffer(rows, tmp_path / "scratch", 32)
+    buffer = new_buffer(rows, tmp_path / "scratch", 32)
     for start in range(0, rows, 1024):
         buffer.extend(TensorDict({"latent": torch.arange(start, start + 1024.0)[:, None].expand(1024, dim)}, [1024]))
     (tmp_path / "big").mkdir()
@@ -159,4 +160,4 @@ def test_reading_a_dataset_keeps_mapped_memory_bounded(tmp_path):
     assert _mapped_mib(big) < 16
     assert torch.equal(loaded.rows([3, 1])["latent"][:, 0], torch.tensor([3.0, 1.0]))
     # the control: the same pages read through one map all stay resident
-    assert float(loaded.storage["latent"].sum()) > 0 and _mapped_mib(big) > 48
+    assert float(loaded.all_rows["latent"].sum()) > 0 and _mapped_mib(big) > 48

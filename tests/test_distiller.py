@@ -10,15 +10,15 @@ from torchrl_protopool import (
     DistillConfig,
     Distiller,
     NonFiniteLossError,
-    ProjectionSchedule,
+    PushSchedule,
     SharedPWNet,
     TeacherDataset,
-    dataset_fidelity,
 )
+from torchrl_protopool.evaluation import dataset_fidelity
 
 
 def _config(epochs=8, batch_size=64, **kw):
-    projection = ProjectionSchedule(start=3)
+    projection = PushSchedule(start=3)
     return DistillConfig(epochs=epochs, freeze_last=2, batch_size=batch_size, projection=projection, **kw)
 
 
@@ -27,9 +27,9 @@ def test_short_distillation_learns(dataset, teacher, tmp_path):
     history = Distiller(student, dataset, _config(12, batch_size=16), out_dir=tmp_path, progress=False).fit()
     first, last = history[0]["loss_distill"], history[-1]["loss_distill"]
     assert last < 0.5 * first
-    assert [h["epoch"] for h in history if h["projected"]] == [3, 5, 7, 9]  # 9: the last epoch before the frozen phase
+    assert [h["epoch"] for h in history if h["pushed"]] == [3, 5, 7, 9]  # 9: the last epoch before the frozen phase
     # kept model: prototypes are real training states, its assignment is hard, it agrees with the teacher
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     assert torch.equal(student.head.prototypes.detach(), latents[student.head.prototype_index])
     assert not student.training
     accuracy = dataset_fidelity(student, teacher, dataset)["dataset_accuracy"]
@@ -37,7 +37,7 @@ def test_short_distillation_learns(dataset, teacher, tmp_path):
     assert (tmp_path / "student.pt").exists() and (tmp_path / "history.json").exists()
     assert any((tmp_path / "logs").rglob("*.csv"))
     reloaded = SharedPWNet.load(tmp_path / "student.pt", teacher)
-    obs = dataset.storage[:16].select("observation").to_tensordict()
+    obs = dataset.all_rows[:16].select("observation").to_tensordict()
     assert torch.equal(reloaded(obs.clone())["logits"], student(obs.clone())["logits"])
 
 
@@ -65,7 +65,7 @@ def test_several_seeds_train_at_once_and_resume(dataset, teacher, tmp_path):
     history = whole.fit()
     assert len(whole.students) == 4 and len(history[0]["member_loss"]) == 4
     assert all(last < first for first, last in zip(history[0]["member_loss"], history[-1]["member_loss"], strict=True))
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     for student, seed in zip(whole.students, seeds, strict=True):
         assert torch.equal(student.head.prototypes.detach(), latents[student.head.prototype_index])
         assert dataset_fidelity(student, teacher, dataset)["dataset_accuracy"] > 0.6

@@ -32,7 +32,7 @@ def test_two_ranks_hold_identical_prototypes_matching_one_process(dataset, teach
     assert torch.equal(single.head.prototype_index, rank0["prototype_index"])
     ranked = SharedPWNet(teacher, 6, 2)
     ranked.head.load_state_dict(rank0)
-    latents = dataset.storage.select("latent").to_tensordict()
+    latents = dataset.all_rows.select("latent").to_tensordict()
     ours = ranked.eval().act_from_latent(latents.clone())["logits"].argmax(-1)
     theirs = single.eval().act_from_latent(latents.clone())["logits"].argmax(-1)
     assert (ours == theirs).float().mean() >= 0.99

@@ -6,15 +6,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_protopool import (
-    EpsilonRandomAction,
-    SharedPWNet,
-    SpecMismatchError,
-    evaluate,
-    make_env,
-    mean_se,
-    run_episodes,
-)
+from torchrl_protopool import SharedPWNet, SpecMismatchError, evaluate, make_env
+from torchrl_protopool.evaluation import EpsilonRandomAction, mean_se, run_episodes
 
 
 def test_mean_se():

@@ -13,10 +13,10 @@ from torchrl_protopool import (
     BCMLP,
     DistillConfig,
     Distiller,
-    ProjectionSchedule,
+    PushSchedule,
     SharedPWNet,
     collect_teacher_dataset,
-    explain,
+    explain_decisions,
     interpretability_metrics,
     make_env,
     write_report,
@@ -33,7 +33,7 @@ def framed_run(teacher, tmp_path_factory):
     env = make_env("LunarLander-v3", from_pixels=True)
     dataset = collect_teacher_dataset(env, teacher, 1, path / "data", frame_size=(60, 90), seed=2, progress=False)
     student = SharedPWNet(teacher, 6, 2)
-    cfg = DistillConfig(epochs=5, freeze_last=1, batch_size=32, projection=ProjectionSchedule(start=1))
+    cfg = DistillConfig(epochs=5, freeze_last=1, batch_size=32, push=PushSchedule(start=1))
     Distiller(student, dataset, cfg, out_dir=path / "student", logger=None, progress=False).fit()
     return path, student, dataset
 
@@ -41,7 +41,7 @@ def framed_run(teacher, tmp_path_factory):
 def test_explanation_adds_up_and_points_to_real_states(framed_run, teacher):
     _, student, dataset = framed_run
     rollout = make_env("LunarLander-v3").rollout(30, student)
-    expl = explain(student, rollout, dataset, top=2)
+    expl = explain_decisions(student, rollout, dataset, top=2)
     states = expl["states"]
     # logits are W · slot similarities: the contributions sum to the output, per slot and per prototype
     torch.testing.assert_close(states["contribution"].sum(-1), states["output"])
@@ -52,17 +52,17 @@ def test_explanation_adds_up_and_points_to_real_states(framed_run, teacher):
     protos = expl["prototypes"]
     head = student.head
     assert torch.equal(protos["dataset_index"], head.prototype_index)
-    assert torch.equal(protos["frame"], dataset.storage["frame"][head.prototype_index].as_subclass(torch.Tensor))
+    assert torch.equal(protos["frame"], dataset.all_rows["frame"][head.prototype_index].as_subclass(torch.Tensor))
     assert torch.equal(
-        protos["step"], dataset.storage["step"][head.prototype_index].reshape(-1).as_subclass(torch.Tensor)
+        protos["step"], dataset.all_rows["step"][head.prototype_index].reshape(-1).as_subclass(torch.Tensor)
     )
     assert torch.equal(expl["slots", "prototype"], head.assigned_prototypes())
-    one = explain(student, make_env("LunarLander-v3").reset())
+    one = explain_decisions(student, make_env("LunarLander-v3").reset())
     assert one["states"].batch_size == torch.Size([]) and one["states", "decision_prototypes"].shape == (3,)
     exported = json.loads(json.dumps(explanation_to_dict(expl)))
     assert len(exported["states"]["decision"]) == 30 and "frame" not in exported["prototypes"]
     with pytest.raises(TypeError, match="no prototypes"):
-        explain(BCMLP(teacher), rollout)
+        explain_decisions(BCMLP(teacher), rollout)
 
 
 def test_figures_show_what_the_model_holds(framed_run, tmp_path):
@@ -72,7 +72,7 @@ def test_figures_show_what_the_model_holds(framed_run, tmp_path):
     expected = torch.nn.functional.one_hot(held, student.head.num_prototypes).transpose(1, 2).float()
     assert torch.equal(matrix, expected)
     assert (tmp_path / "assignment.png").stat().st_size > 0 and (tmp_path / "assignment.svg").exists()
-    expl = explain(student, make_env("LunarLander-v3").rollout(20, student), dataset)
+    expl = explain_decisions(student, make_env("LunarLander-v3").rollout(20, student), dataset)
     assert plot_gallery(expl, tmp_path / "gallery") == student.head.num_prototypes  # one real frame each
     dominant = plot_timeline(expl, tmp_path / "timeline")
     assert torch.equal(dominant, expl["states", "decision_prototypes"][:, 0])

@@ -7,14 +7,15 @@ import pytest
 import torch
 from sklearn.cluster import KMeans
 
-from torchrl_protopool import DistillConfig, Distiller, SharedPWNet, init_prototypes, project_prototypes
-from torchrl_protopool.training import action_groups, kmeans_centroids, nearest_states
+from torchrl_protopool import DistillConfig, Distiller, SharedPWNet
+from torchrl_protopool.data import action_groups
+from torchrl_protopool.training import init_prototypes, kmeans_centroids, nearest_states, push_prototypes
 
 
 def test_kmeans_clusters_each_actions_own_states(dataset):
     centroids = kmeans_centroids(dataset, num_slots=2, seed=0)
     labels = dataset.labels()
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     assert centroids.shape == (4, 2, 64)
     for action in range(4):
         own = latents[labels == action].numpy().astype(np.float64)
@@ -31,7 +32,7 @@ def test_init_interleaves_and_fills(dataset, teacher):
     torch.testing.assert_close(protos[:4], centroids[:, 0])
     torch.testing.assert_close(protos[4:8], centroids[:, 1])
     # M > K·N: the rest are real training latents
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     for p in protos[8:]:
         assert (latents == p).all(-1).any()
 
@@ -53,10 +54,10 @@ def test_projection_moves_prototypes_onto_nearest_rows(dataset, teacher):
     torch.manual_seed(0)
     student = SharedPWNet(teacher, 8, 2)
     head = student.head
-    latents = dataset.storage["latent"].as_subclass(torch.Tensor)
+    latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     brute = head.sq_distance(latents).detach().argmin(0)  # nearest row to each prototype, in φ space
     idx_small, _ = nearest_states(head, dataset, chunk_size=37)
-    index = project_prototypes(head, dataset, chunk_size=100_000)
+    index = push_prototypes(head, dataset, chunk_size=100_000)
     assert torch.equal(index, idx_small) and torch.equal(index, brute)  # chunking does not change it
     assert torch.equal(head.prototypes.detach(), latents[index])  # prototypes are real rows
     assert torch.equal(head.prototype_index, index)

@@ -8,7 +8,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_protopool import PrototypeDistillationLoss, SharedPWNet, slot_orthogonality
+from torchrl_protopool import PrototypeDistillationLoss, SharedPWNet
+from torchrl_protopool.objectives import slot_orthogonality
 
 
 def test_orthogonality_hand_computed():

@@ -7,7 +7,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 
-from torchrl_protopool import PrototypeHead, SharedPWNet, SpecMismatchError, make_env, wrap_teacher
+from torchrl_protopool import SharedPWNet, SpecMismatchError, make_env, wrap_teacher
+from torchrl_protopool.modules import PrototypeHead
 from torchrl_protopool.modules.prototype_head import log_similarity, pass_through_relu
 from torchrl_protopool.teachers import load_demo_teacher
 

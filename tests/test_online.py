@@ -7,15 +7,14 @@ import json
 import pytest
 import torch
 
-from torchrl_protopool import DistillConfig, Distiller, ProjectionSchedule, SharedPWNet, TeacherDataset, make_env
+from torchrl_protopool import DistillConfig, Distiller, PushSchedule, SharedPWNet, TeacherDataset, keys, make_env
 from torchrl_protopool.cli import main as cli
-from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY
 from torchrl_protopool.training import OnlineConfig, OnlineDistiller
 from torchrl_protopool.training import online as online_module
 
 
 def _config():
-    return DistillConfig(epochs=3, freeze_last=1, batch_size=64, projection=ProjectionSchedule(start=1))
+    return DistillConfig(epochs=3, freeze_last=1, batch_size=64, push=PushSchedule(start=1))
 
 
 def _distiller(teacher, dataset, out_dir, **online):
@@ -37,15 +36,16 @@ def _distiller(teacher, dataset, out_dir, **online):
 def test_rounds_append_states_labelled_by_the_teacher(teacher, dataset, tmp_path):
     d = _distiller(teacher, dataset, tmp_path, eval_episodes=1)
     d.fit()
-    rows = d.dataset.storage
+    rows = d.dataset.all_rows
     assert len(rows) == len(dataset) + 400
     assert torch.bincount(rows["source"]).tolist() == [len(dataset), 200, 200]
     new = rows[rows["source"] > 0].to_tensordict()
     relabelled = teacher.label(new.select("observation").clone())
-    assert torch.equal(relabelled[LABEL_KEY], new[LABEL_KEY])  # the label is the teacher's output on that state
-    torch.testing.assert_close(relabelled[LOGITS_KEY], new[LOGITS_KEY])
+    # the label is the teacher's output on that state
+    assert torch.equal(relabelled[keys.TEACHER_ACTION], new[keys.TEACHER_ACTION])
+    torch.testing.assert_close(relabelled[keys.TEACHER_LOGITS], new[keys.TEACHER_LOGITS])
     torch.testing.assert_close(relabelled["latent"], new["latent"])
-    assert not torch.equal(new["action"], new[LABEL_KEY])  # the student drove some of them
+    assert not torch.equal(new["action"], new[keys.TEACHER_ACTION])  # the student drove some of them
     latents = rows["latent"].as_subclass(torch.Tensor)
     head = d.student.head
     assert torch.equal(head.prototypes.detach(), latents[head.prototype_index])  # still real stored states
@@ -109,8 +109,8 @@ def test_keep_retrain_trains_a_fresh_student_on_the_aggregate(teacher, dataset, 
 def test_beta_one_is_the_teacher_driving(teacher, dataset, tmp_path):
     d = _distiller(teacher, dataset, None, beta=1.0, beta_decay=1.0, rounds=1)
     d.fit()
-    new = d.dataset.storage[len(dataset) :]
-    assert torch.equal(new["action"], new[LABEL_KEY])  # every executed action is the teacher's
+    new = d.dataset.all_rows[len(dataset) :]
+    assert torch.equal(new["action"], new[keys.TEACHER_ACTION])  # every executed action is the teacher's
 
 
 def test_resume_in_the_middle_of_the_rounds(teacher, dataset, tmp_path):
@@ -123,7 +123,7 @@ def test_resume_in_the_middle_of_the_rounds(teacher, dataset, tmp_path):
     ours, theirs = whole.student.head.state_dict(), resumed.student.head.state_dict()
     for name, value in ours.items():
         assert torch.equal(value, theirs[name]), name
-    assert torch.equal(resumed.dataset.storage["latent"], whole.dataset.storage["latent"])
+    assert torch.equal(resumed.dataset.all_rows["latent"], whole.dataset.all_rows["latent"])
     with pytest.raises(ValueError, match="one seed"):
         OnlineDistiller(
             SharedPWNet(teacher, 6, 2), dataset, _config(), teacher=teacher, env_factory=make_env, seeds=[0, 1]

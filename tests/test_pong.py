@@ -17,7 +17,7 @@ from torchrl_protopool import (  # noqa: E402
     Distiller,
     SharedPWNet,
     collect_teacher_dataset,
-    explain,
+    explain_decisions,
 )
 from torchrl_protopool.explain.figures import plot_gallery, prototype_images  # noqa: E402
 from torchrl_protopool.teachers import DEFAULT_WEIGHTS, load_named_teacher  # noqa: E402
@@ -92,7 +92,7 @@ def test_tiny_end_to_end_on_the_real_teacher(tmp_path):
     dataset = collect_teacher_dataset(
         env_factory(), teacher, 1, tmp_path / "data", exploration=0.0495, frame_size=(42, 32), progress=False
     )
-    assert len(dataset) > 500 and dataset.storage["frame"].shape[1:] == (42, 32, 3)
+    assert len(dataset) > 500 and dataset.all_rows["frame"].shape[1:] == (42, 32, 3)
     cfg = DistillConfig(epochs=3, freeze_last=1, batch_size=64)
     student = SharedPWNet(teacher, 6, 2)
     history = Distiller(student, dataset, cfg, logger=None, progress=False).fit()
@@ -101,7 +101,7 @@ def test_tiny_end_to_end_on_the_real_teacher(tmp_path):
     assert td["action"].shape == (6,) and td["action"].sum() == 1
     rollout = make_pong().rollout(200, student.eval())  # a real collector-style run of the student
     assert rollout["observation"].shape == (200, 4, 64, 80) and rollout["action"].sum() == 200
-    expl = explain(student, rollout[:20], dataset)
+    expl = explain_decisions(student, rollout[:20], dataset)
     assert expl["prototypes", "stack"].shape == (6, 4, 64, 80)  # the stacked frames of each real state
     assert plot_gallery(expl, tmp_path / "gallery") == 6
     assert prototype_images(expl)[0].shape == (64, 320, 3)

@@ -52,7 +52,7 @@ def test_two_ray_workers_fill_one_buffer(ray_cluster, teacher, tmp_path):
     data = collect_teacher_dataset(
         factory, teacher, 3, tmp_path / "ray", workers=2, ray_address=ray_cluster, progress=False
     )
-    rows = TeacherDataset.load(tmp_path / "ray").storage
+    rows = TeacherDataset.load(tmp_path / "ray").all_rows
     assert rows["episode"].unique().tolist() == [0, 1, 2] and len(rows) == len(data)
     for e in range(3):
         mine = rows[rows["episode"] == e]

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from torchrl_protopool import GumbelSchedule, ProjectionSchedule
+from torchrl_protopool import GumbelSchedule, PushSchedule
 
 
 def test_gumbel_schedule_shapes():
@@ -27,8 +27,8 @@ def test_gumbel_schedule_shapes():
 
 
 def test_projection_schedule():
-    assert ProjectionSchedule().epochs(100, 20) == [*range(10, 79, 2), 79]
-    assert ProjectionSchedule(final_only=True).epochs(10, 0) == [9]
-    assert ProjectionSchedule(final_only=True).epochs(10, 3) == [6]
-    assert ProjectionSchedule(start=2, every=3).epochs(10, 2) == [2, 5, 7]
-    assert ProjectionSchedule(start=2, every=3, stop=4).epochs(10, 2) == [2, 7]
+    assert PushSchedule().epochs(100, 20) == [*range(10, 79, 2), 79]
+    assert PushSchedule(final_only=True).epochs(10, 0) == [9]
+    assert PushSchedule(final_only=True).epochs(10, 3) == [6]
+    assert PushSchedule(start=2, every=3).epochs(10, 2) == [2, 5, 7]
+    assert PushSchedule(start=2, every=3, stop=4).epochs(10, 2) == [2, 7]

@@ -8,8 +8,8 @@ import pytest
 import torch
 from torchrl.envs import ExplorationType
 
-from torchrl_protopool import CheckpointError, mean_se
-from torchrl_protopool.evaluation import run_seeded_episodes
+from torchrl_protopool import CheckpointError
+from torchrl_protopool.evaluation import mean_se, run_seeded_episodes
 from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "teachers"

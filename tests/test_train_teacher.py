@@ -13,7 +13,7 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path):
     cfg = PPOConfig(total_frames=512, num_envs=2, frames_per_batch=256, ppo_epochs=1, checkpoint_every=1)
     actor, summary = train_ppo_teacher(cfg, tmp_path, progress=False)
     assert summary["frames"] == 512
-    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt", "ppo_trainer").state
     assert ckpt["batch"] == 2 and isinstance(ckpt["recent_returns"], list)
     # the moments are stored in bfloat16 (a CarRacing checkpoint small enough to commit) and come back as float32
     moments = ckpt["optim"]["state"][0]
@@ -24,7 +24,7 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path):
     before = {k: v.clone() for k, v in actor.state_dict().items()}
     longer = PPOConfig(**{**cfg.__dict__, "total_frames": 768})
     resumed, _ = train_ppo_teacher(longer, tmp_path, progress=False)
-    assert load_checkpoint(tmp_path / "checkpoint.pt")["batch"] == 3  # one more batch, not three
+    assert load_checkpoint(tmp_path / "checkpoint.pt", "ppo_trainer").state["batch"] == 3  # one more batch, not three
     loaded = load_ppo_teacher(tmp_path / "teacher.pt")
     after = loaded.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)

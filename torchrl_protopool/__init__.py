@@ -1,20 +1,23 @@
 """torchrl-protopool: distil any TorchRL actor into a self-interpretable prototype policy.
 
-The pieces, in the order a run uses them: :func:`wrap_teacher` (a TorchRL actor and its
-frozen encoder), :func:`collect_teacher_dataset` (a replay buffer on disk),
-:class:`SharedPWNet` (the student policy), :class:`PrototypeDistillationLoss` (its
-objective), :class:`Distiller` (the training loop), :func:`evaluate` (student vs teacher).
+The names below are the ones a run needs, in the order it uses them: an env and a teacher
+(:func:`make_env`, :func:`load_named_teacher` or :func:`wrap_teacher` on your own actor), its
+dataset (:func:`collect_teacher_dataset`, :class:`TeacherDataset`), a student
+(:class:`SharedPWNet` or a baseline), its objective (:class:`PrototypeDistillationLoss`), the
+training loop (:class:`Distiller`, :class:`OnlineDistiller`), the evaluation
+(:func:`evaluate`) and the explanations (:mod:`torchrl_protopool.explain`). The layers'
+own helpers stay in their subpackages (``modules``, ``objectives``, ``data``, ``training``,
+``explain``, ``teachers``); the tensordict keys are in :mod:`torchrl_protopool.keys`.
 """
 
+from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError
-from torchrl_protopool.data import DatasetError, RowReader, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset, select_pwnet_prototypes
 from torchrl_protopool.envs import make_env
-from torchrl_protopool.evaluation import EpsilonRandomAction, dataset_fidelity, evaluate, mean_se, run_episodes
-from torchrl_protopool.explain import explain, interpretability_metrics, write_report
+from torchrl_protopool.evaluation import evaluate
+from torchrl_protopool.explain import explain_decisions, interpretability_metrics, write_report
 from torchrl_protopool.modules import (
     BCMLP,
-    PROTOPOOL_KEY,
-    PrototypeHead,
     PWNet,
     PWNetStar,
     SharedPWNet,
@@ -22,58 +25,58 @@ from torchrl_protopool.modules import (
     StudentPolicy,
     Teacher,
     TeacherSplitError,
-    default_projection,
-    select_pwnet_prototypes,
     wrap_teacher,
 )
-from torchrl_protopool.objectives import PrototypeDistillationLoss, slot_orthogonality
+from torchrl_protopool.objectives import PrototypeDistillationLoss
+from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import (
     DistillConfig,
     Distiller,
     GumbelSchedule,
     NonFiniteLossError,
-    ProjectionSchedule,
-    init_prototypes,
-    project_prototypes,
+    OnlineConfig,
+    OnlineDistiller,
+    PushSchedule,
 )
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "BCMLP",
-    "PROTOPOOL_KEY",
-    "CheckpointError",
+#: deprecated: the group key is :data:`keys.PROTOPOOL` (kept for one release)
+PROTOPOOL_KEY = keys.PROTOPOOL
+
+__all__ = [  # noqa: RUF022 (in the order a run uses them, not alphabetical)
+    # an env and a teacher
+    "make_env",
+    "load_named_teacher",
+    "wrap_teacher",
+    "Teacher",
+    "TeacherSplitError",
+    # its dataset
+    "collect_teacher_dataset",
+    "TeacherDataset",
     "DatasetError",
-    "DistillConfig",
-    "Distiller",
-    "EpsilonRandomAction",
-    "GumbelSchedule",
-    "NonFiniteLossError",
+    # students
+    "SharedPWNet",
     "PWNet",
     "PWNetStar",
-    "ProjectionSchedule",
-    "PrototypeDistillationLoss",
-    "PrototypeHead",
-    "RowReader",
-    "SharedPWNet",
-    "SpecMismatchError",
+    "BCMLP",
     "StudentPolicy",
-    "Teacher",
-    "TeacherDataset",
-    "TeacherSplitError",
-    "collect_teacher_dataset",
-    "dataset_fidelity",
-    "default_projection",
-    "evaluate",
-    "explain",
-    "init_prototypes",
-    "interpretability_metrics",
-    "make_env",
-    "mean_se",
-    "project_prototypes",
-    "run_episodes",
+    "SpecMismatchError",
     "select_pwnet_prototypes",
-    "slot_orthogonality",
-    "wrap_teacher",
+    # objective and training
+    "PrototypeDistillationLoss",
+    "DistillConfig",
+    "GumbelSchedule",
+    "PushSchedule",
+    "Distiller",
+    "OnlineConfig",
+    "OnlineDistiller",
+    "NonFiniteLossError",
+    "CheckpointError",
+    # evaluation and explanations
+    "evaluate",
+    "explain_decisions",
+    "interpretability_metrics",
     "write_report",
+    "keys",
 ]

@@ -21,15 +21,14 @@ import torch
 from torchrl.envs import ExplorationType
 from tqdm.auto import tqdm
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset, select_pwnet_prototypes
 from torchrl_protopool.evaluation import evaluate, mean_se
-from torchrl_protopool.modules.baselines import BCMLP, PWNet, PWNetStar, select_pwnet_prototypes
+from torchrl_protopool.modules.baselines import BCMLP, PWNet, PWNetStar
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
-from torchrl_protopool.training.schedules import ProjectionSchedule
 
 __all__ = [
     "PROTOCOLS",
@@ -65,11 +64,10 @@ class ModelSpec:
             student: StudentPolicy = SharedPWNet(teacher, self.prototypes, self.slots)
         elif self.kind == "pwnet":
             indices, w_prime = select_pwnet_prototypes(dataset)
-            student = PWNet(teacher, indices, w_prime, dataset=dataset)
+            student = PWNet(teacher, indices, w_prime, prototype_latents=dataset.latents(indices))
         elif self.kind == "pwnet_star":
-            student = PWNetStar(teacher, self.slots)
-            if self.final_projection:
-                cfg["projection"] = ProjectionSchedule(final_only=True)
+            build = PWNetStar.pwnet_star if self.final_projection else PWNetStar.pwnet_star_star
+            student = build(teacher, self.slots)
         elif self.kind == "bc_mlp":
             student = BCMLP(teacher)
         else:

@@ -1,52 +1,156 @@
-"""Atomic checkpoint writes and loads that fail with an explanation, not a pickle trace."""
+"""The library's one checkpoint format: atomic writes, ``weights_only`` loads, clear errors.
+
+Every file the library writes with :func:`save_checkpoint` (a student, a distillation run's
+resume state, a PPO teacher, a PPO training run's resume state) is one dict::
+
+    {"format": "torchrl_protopool.checkpoint", "version": 1, "kind": "student",
+     "config": {...JSON-able settings that rebuild the object...},
+     "state": {...state dicts and tensors...}}
+
+:func:`load_checkpoint` reads it with ``torch.load(weights_only=True)`` (a crafted pickle
+cannot run code) onto ``map_location`` (a GPU-trained student loads on a CPU-only
+machine), and refuses a file of another kind, or of a newer version, with a message that
+says what to do. Files written before the format was versioned (a dict with ``"config"``
+and the state entries side by side) still load, with a :class:`DeprecationWarning`, for
+one release.
+"""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
-__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
+__all__ = ["FORMAT", "KINDS", "VERSION", "Checkpoint", "CheckpointError", "load_checkpoint", "save_checkpoint"]
+
+FORMAT = "torchrl_protopool.checkpoint"
+VERSION = 1
+Kind = Literal["student", "distiller", "teacher", "ppo_trainer"]
+KINDS: tuple[str, ...] = ("student", "distiller", "teacher", "ppo_trainer")
+_WRITTEN_BY = {
+    "student": "Distiller.fit() or StudentPolicy.save()",
+    "distiller": "Distiller.fit() (out_dir/checkpoint.pt)",
+    "teacher": "`protopool train-teacher` (OUT/teacher.pt)",
+    "ppo_trainer": "`protopool train-teacher` (OUT/checkpoint.pt)",
+}
+
+
+#: an entry that identifies each kind's files from before the versioned format
+_LEGACY_MARKERS = {"student": "head", "teacher": "actor", "ppo_trainer": "optim"}
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint is missing, truncated, corrupt or of the wrong kind."""
+    """A checkpoint is missing, truncated, corrupt, of another kind or of another version."""
 
 
-def save_checkpoint(state: dict[str, Any], path: str | Path) -> None:
-    """Write ``state`` to ``path`` through a temporary file, so an interruption never
-    leaves a half-written checkpoint behind."""
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: what it is (``kind``, ``version``), the settings that rebuild
+    its object (``config``) and its tensors (``state``)."""
+
+    kind: str
+    config: dict[str, Any] = field(default_factory=dict)
+    state: dict[str, Any] = field(default_factory=dict)
+    version: int = VERSION
+
+
+def save_checkpoint(path: str | Path, kind: Kind, config: dict[str, Any], state: dict[str, Any]) -> None:
+    """Write a checkpoint of ``kind`` to ``path`` through a temporary file, so an
+    interruption never leaves a half-written checkpoint behind."""
+    if kind not in KINDS:
+        raise ValueError(f"checkpoint kind must be one of {KINDS}, got {kind!r}.")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
+    torch.save({"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "state": state}, tmp)
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str | Path, required: Iterable[str] = (), what: str = "checkpoint") -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint` and check it holds ``required``.
-
-    Raises:
-        CheckpointError: the file is absent, unreadable, or lacks one of the required entries.
-    """
-    path = Path(path)
+def _read(path: Path, what: str, map_location: Any) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"{what} not found at {path}: pass the path of a file written by torchrl_protopool.")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        raw = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several unrelated types for a corrupt file
         raise CheckpointError(
             f"{what} at {path} is corrupt or not a torch checkpoint ({type(err).__name__}: {err}). "
-            "Delete it and re-run the step that writes it (training resumes from scratch)."
+            "Delete it and re-run the step that writes it."
         ) from err
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{what} at {path} holds a {type(state).__name__}, expected a dict.")
-    missing = [key for key in required if key not in state]
-    if missing:
+    if not isinstance(raw, dict):
         raise CheckpointError(
-            f"{what} at {path} lacks {missing} (it has {sorted(state)}): is it a file of another kind?"
+            f"{what} at {path} holds a {type(raw).__name__}, expected a torchrl_protopool checkpoint."
         )
-    return state
+    return raw
+
+
+def _from_unversioned(raw: dict[str, Any], kind: str, path: Path) -> Checkpoint:
+    """A file written before the format was versioned: ``config`` beside the state entries
+    (a student also named its class under ``kind``)."""
+    warnings.warn(
+        f"{path} was written by an older torchrl-protopool (no versioned format); it loads for one more "
+        "release: save it again (e.g. StudentPolicy.load(...).save(...)) to upgrade it.",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    state = {k: v for k, v in raw.items() if k not in ("config", "kind")}
+    config = dict(raw.get("config", {}))
+    if kind == "student":
+        config = {**config, "class": raw.get("kind")}
+    return Checkpoint(kind, config, state, version=0)
+
+
+def load_checkpoint(
+    path: str | Path,
+    kind: Kind | tuple[Kind, ...],
+    required: tuple[str, ...] = (),
+    what: str | None = None,
+    map_location: Any = "cpu",
+) -> Checkpoint:
+    """Load a checkpoint of ``kind`` written by :func:`save_checkpoint`.
+
+    Args:
+        path: the file.
+        kind: the kind expected (``"student"``, ``"distiller"``, ``"teacher"``,
+            ``"ppo_trainer"``), or a tuple of the kinds accepted.
+        required: entries its ``state`` must hold.
+        what: how errors name the file (default: "<kind> checkpoint").
+        map_location: where tensors go, as ``torch.load``'s (default ``"cpu"``).
+
+    Raises:
+        CheckpointError: the file is absent, unreadable, of another kind or version, or lacks
+            a required entry.
+    """
+    path = Path(path)
+    kinds = (kind,) if isinstance(kind, str) else tuple(kind)
+    what = what or f"{kinds[0]} checkpoint"
+    written_by = " or ".join(_WRITTEN_BY[k] for k in kinds)
+    raw = _read(path, what, map_location)
+    if raw.get("format") != FORMAT:
+        # the most specific kind first: a PPO run's checkpoint also holds an actor
+        legacy = [k for k in ("ppo_trainer", "student", "teacher") if k in kinds and _LEGACY_MARKERS[k] in raw]
+        if not legacy:
+            raise CheckpointError(
+                f"{what} at {path} is not a torchrl_protopool checkpoint (it has {sorted(raw)}): pass a file "
+                f"written by {written_by}."
+            )
+        ckpt = _from_unversioned(raw, legacy[0], path)
+    else:
+        ckpt = Checkpoint(raw.get("kind", "?"), raw.get("config", {}), raw.get("state", {}), raw.get("version", -1))
+        if ckpt.kind not in kinds:
+            raise CheckpointError(
+                f"{path} is a {ckpt.kind} checkpoint, not a {' or '.join(kinds)} one: pass a file written by "
+                f"{written_by}."
+            )
+        if ckpt.version > VERSION:
+            raise CheckpointError(
+                f"{path} has format version {ckpt.version}, newer than this torchrl-protopool reads ({VERSION}): "
+                "upgrade torchrl-protopool."
+            )
+    missing = [key for key in required if key not in ckpt.state]
+    if missing:
+        raise CheckpointError(f"{what} at {path} lacks {missing} (it has {sorted(ckpt.state)}): is it truncated?")
+    return ckpt

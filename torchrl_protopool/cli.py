@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
@@ -23,7 +23,7 @@ from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
 from torchrl_protopool.teachers.ppo import PPOConfig, carracing_config, ppo_teacher_encoder, train_ppo_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 from torchrl_protopool.training.online import OnlineConfig, OnlineDistiller
-from torchrl_protopool.training.schedules import ProjectionSchedule
+from torchrl_protopool.training.schedules import PushSchedule
 
 TEACHER_HELP = (
     "'demo' (the bundled LunarLander teacher), 'carracing-ppo' (the project's CarRacing PPO), a "
@@ -85,7 +85,7 @@ def _distill(args: argparse.Namespace) -> dict | None:
         init=args.init,
         distill=args.distill,
         seed=args.seed,
-        projection=ProjectionSchedule(start=args.projection_start, every=args.projection_every),
+        push=PushSchedule(start=args.push_start, every=args.push_every),
     )
     student = SharedPWNet(teacher, args.prototypes, args.slots)
     student.check_env(env_factory())
@@ -229,8 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--batch-size", type=int, default=32)
             p.add_argument("--lr", type=float, default=0.01)
             p.add_argument("--freeze-last", type=int, default=20)
-            p.add_argument("--projection-start", type=int, default=10)
-            p.add_argument("--projection-every", type=int, default=2)
+            # --projection-*: the names of earlier releases, kept for one more
+            p.add_argument("--push-start", "--projection-start", type=int, default=10, help="first push epoch")
+            p.add_argument("--push-every", "--projection-every", type=int, default=2, help="epochs between pushes")
             p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
             p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
             p.add_argument("--online", type=int, default=0, help="DAgger rounds after the offline epochs (0: none)")

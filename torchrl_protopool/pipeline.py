@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet

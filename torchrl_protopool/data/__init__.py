@@ -1,3 +1,15 @@
-from torchrl_protopool.data.teacher_dataset import DatasetError, RowReader, TeacherDataset, collect_teacher_dataset
+"""Teacher datasets: replay buffers on disk, their collection, and state selections."""
 
-__all__ = ["DatasetError", "RowReader", "TeacherDataset", "collect_teacher_dataset"]
+from torchrl_protopool.data.collect import collect_teacher_dataset
+from torchrl_protopool.data.states import action_groups, select_pwnet_prototypes
+from torchrl_protopool.data.teacher_dataset import DatasetError, RowReader, TeacherDataset, new_buffer
+
+__all__ = [
+    "DatasetError",
+    "RowReader",
+    "TeacherDataset",
+    "action_groups",
+    "collect_teacher_dataset",
+    "new_buffer",
+    "select_pwnet_prototypes",
+]

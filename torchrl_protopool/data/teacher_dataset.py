@@ -16,36 +16,31 @@ observation keys, and optionally a small rendered ``frame`` (uint8, H×W×3).
 from __future__ import annotations
 
 import json
-import shutil
-from collections.abc import Callable, Iterator, Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from tensordict import MemoryMappedTensor, TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.envs import EnvBase, ExplorationType
-from torchrl.modules import EGreedyModule
-from tqdm.auto import tqdm
 
-from torchrl_protopool.modules.teacher import Teacher
+from torchrl_protopool import keys
+from torchrl_protopool.modules.teacher import action_index
 
-__all__ = ["DatasetError", "RowReader", "TeacherDataset", "action_index", "collect_teacher_dataset"]
+__all__ = ["DatasetError", "RowReader", "TeacherDataset", "new_buffer"]
 
 FORMAT = "torchrl_protopool.teacher_dataset/1"
-LABEL_KEY = ("teacher", "action")
-LOGITS_KEY = ("teacher", "logits")
 
 
 class DatasetError(RuntimeError):
     """A teacher dataset folder is missing, empty, corrupt or holds invalid values."""
 
 
-def _new_buffer(size: int, scratch_dir: Path | None, batch_size: int) -> TensorDictReplayBuffer:
+def new_buffer(size: int, scratch_dir: Path | None = None, batch_size: int = 32) -> TensorDictReplayBuffer:
+    """A replay buffer of the datasets' kind: ``LazyMemmapStorage(size)`` (its files under
+    ``scratch_dir``, or a temporary folder) with ``SamplerWithoutReplacement``."""
     return TensorDictReplayBuffer(
         storage=LazyMemmapStorage(size, scratch_dir=scratch_dir),
         sampler=SamplerWithoutReplacement(drop_last=False),
@@ -141,14 +136,42 @@ class TeacherDataset:
         return len(self.buffer)
 
     @property
-    def storage(self) -> TensorDictBase:
-        """The stored rows as one TensorDict (memory-mapped while collecting)."""
+    def all_rows(self) -> TensorDictBase:
+        """Every stored row as one memory-mapped TensorDict (a view of the files, not a copy;
+        the replay buffer's own torchrl ``Storage`` is ``buffer.storage``)."""
         return self.buffer.storage[: len(self)]
+
+    @property
+    def storage(self) -> TensorDictBase:
+        """Deprecated name of :attr:`all_rows` (it returns rows, not a torchrl Storage)."""
+        warnings.warn("TeacherDataset.storage is now TeacherDataset.all_rows", DeprecationWarning, stacklevel=2)
+        return self.all_rows
 
     @property
     def latent_key(self):
         key = self.meta["latent_key"]
         return tuple(key) if isinstance(key, list) else key
+
+    @property
+    def label_key(self) -> NestedKey:
+        """Where the teacher's labels are stored (its ``teacher_action_key``)."""
+        key = self.meta.get("label_key", keys.TEACHER_ACTION)
+        return tuple(key) if isinstance(key, list) else key
+
+    @property
+    def logits_key(self) -> NestedKey:
+        """Where a discrete teacher's logits are stored (its ``teacher_logits_key``)."""
+        key = self.meta.get("logits_key", keys.TEACHER_LOGITS)
+        return tuple(key) if isinstance(key, list) else key
+
+    @property
+    def explored(self) -> bool:
+        """Whether the teacher explored while collecting (sampling, epsilon-greedy): then the
+        executed ``action`` may differ from the label."""
+        meta = self.meta
+        if "exploration_type" in meta:
+            return meta["exploration_type"] != "deterministic" or meta.get("epsilon", 0.0) > 0
+        return meta.get("exploration", "deterministic") != "deterministic"  # datasets of older versions
 
     @property
     def discrete(self) -> bool:
@@ -191,8 +214,8 @@ class TeacherDataset:
 
     def labels(self) -> torch.Tensor:
         """The teacher's actions: class indices [n] (discrete) or actions [n, N]."""
-        chunks = self.iter_chunks(keys=[LABEL_KEY])
-        out = [action_index(c.get(LABEL_KEY)) if self.discrete else c.get(LABEL_KEY) for _, c in chunks]
+        chunks = self.iter_chunks(keys=[self.label_key])
+        out = [action_index(c.get(self.label_key)) if self.discrete else c.get(self.label_key) for _, c in chunks]
         return torch.cat(out)
 
     def grown(self, capacity: int, scratch_dir: str | Path | None = None) -> TeacherDataset:
@@ -201,7 +224,7 @@ class TeacherDataset:
         own episodes)."""
         if capacity < len(self):
             raise ValueError(f"capacity {capacity} is smaller than the dataset ({len(self)} rows).")
-        buffer = _new_buffer(capacity, Path(scratch_dir) if scratch_dir is not None else None, 32)
+        buffer = new_buffer(capacity, Path(scratch_dir) if scratch_dir is not None else None, 32)
         for _, chunk in self.iter_chunks():
             chunk = chunk.to_tensordict()
             if "source" not in chunk.keys():
@@ -213,8 +236,8 @@ class TeacherDataset:
         """A copy holding only episodes ``0 .. episodes - 1`` (in memory)."""
         if not 1 <= episodes <= self.meta["episodes"]:
             raise ValueError(f"episodes must be in [1, {self.meta['episodes']}], got {episodes}.")
-        rows = self.storage[self.storage["episode"] < episodes].to_tensordict()
-        buffer = _new_buffer(len(rows), None, 32)
+        rows = self.all_rows[self.all_rows[keys.EPISODE] < episodes].to_tensordict()
+        buffer = new_buffer(len(rows), None, 32)
         buffer.extend(rows)
         returns = self.meta["teacher_returns"][:episodes]
         meta = {**self.meta, "size": len(rows), "episodes": episodes, "teacher_returns": returns}
@@ -228,8 +251,8 @@ class TeacherDataset:
                 f"appending {len(rows)} rows to a dataset of {len(self)} would exceed its capacity {capacity}: "
                 "grow it first with TeacherDataset.grown(capacity)."
             )
-        keys = [k for k in self.storage.keys(include_nested=True, leaves_only=True) if k != "index"]  # the buffer's own
-        self.buffer.extend(rows.select(*keys))
+        stored = [k for k in self.all_rows.keys(include_nested=True, leaves_only=True) if k != "index"]  # buffer's own
+        self.buffer.extend(rows.select(*stored))
         self.meta["size"] = len(self)
 
     def save(self, path: str | Path) -> None:
@@ -239,7 +262,7 @@ class TeacherDataset:
         path.mkdir(parents=True, exist_ok=True)
         buffer = self.buffer
         if buffer.storage.max_size != len(self):
-            buffer = _new_buffer(len(self), None, 32)
+            buffer = new_buffer(len(self), None, 32)
             for _, chunk in self.iter_chunks():
                 buffer.extend(chunk)
         buffer.dumps(path / "buffer")
@@ -248,16 +271,25 @@ class TeacherDataset:
         self.path = path
 
     @classmethod
-    def load(cls, path: str | Path, batch_size: int = 32, check_finite: bool = True) -> TeacherDataset:
+    def load(cls, path: str | Path, batch_size: int | None = None, check_finite: bool = True) -> TeacherDataset:
         """Load and validate a dataset written by :func:`collect_teacher_dataset`.
 
         The buffer's files are memory-mapped in place, not copied: loading costs no memory
         however large the dataset, and writing into the loaded storage writes the files
         (:meth:`grown` makes a writable copy). ``check_finite`` streams every row once.
 
+        ``batch_size`` is deprecated and ignored: the training batch size is
+        :class:`~torchrl_protopool.DistillConfig`'s.
+
         Raises:
             DatasetError: the folder is not a dataset, is empty or corrupt, or holds NaN/inf.
         """
+        if batch_size is not None:
+            warnings.warn(
+                "TeacherDataset.load(batch_size=) has no effect and is deprecated: set DistillConfig.batch_size",
+                DeprecationWarning,
+                stacklevel=2,
+            )
         path = Path(path)
         meta_file = path / "meta.json"
         if not meta_file.is_file():
@@ -274,7 +306,7 @@ class TeacherDataset:
         if meta.get("size", 0) < 1:
             raise DatasetError(f"{path} is an empty dataset: collect at least one teacher episode.")
         # scratch_dir = the saved storage: TorchRL maps its files in place instead of copying them
-        buffer = _new_buffer(meta["size"], path / "buffer" / "storage", batch_size)
+        buffer = new_buffer(meta["size"], path / "buffer" / "storage")
         try:
             buffer.loads(path / "buffer")
         except Exception as err:  # memmap/json/pickle errors of a damaged folder
@@ -294,9 +326,9 @@ class TeacherDataset:
 
     def check_finite(self) -> None:
         """Raise :class:`DatasetError` naming the first row and key holding NaN or inf."""
-        keys = [self.latent_key, LABEL_KEY] + ([LOGITS_KEY] if self.meta.get("has_logits") else [])
-        for start, chunk in self.iter_chunks(keys=keys):
-            for key in keys:
+        checked = [self.latent_key, self.label_key] + ([self.logits_key] if self.meta.get("has_logits") else [])
+        for start, chunk in self.iter_chunks(keys=checked):
+            for key in checked:
                 value = chunk.get(key)
                 if value.is_floating_point() and not torch.isfinite(value).all():
                     row = start + int((~torch.isfinite(value)).flatten(1).any(1).nonzero()[0])
@@ -304,225 +336,3 @@ class TeacherDataset:
                         f"dataset {self.path or ''} holds NaN/inf in {key!r} at row {row}: check the teacher "
                         "and its encoder on that state, then collect again."
                     )
-
-
-def action_index(action: torch.Tensor) -> torch.Tensor:
-    """Discrete actions as class indices, whether one-hot [.., n] or categorical."""
-    if action.ndim >= 2 and action.shape[-1] > 1:
-        return action.argmax(-1)
-    return action.reshape(action.shape[0]).long()
-
-
-def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """[B, H, W, 3] uint8 → [B, h, w, 3] uint8 (area average: no torchvision needed)."""
-    x = pixels.permute(0, 3, 1, 2).float()
-    return F.interpolate(x, size=size, mode="area").round().clamp(0, 255).byte().permute(0, 2, 3, 1)
-
-
-class _EpisodeAssembler:
-    """Cut the env streams of collector batches ([streams, T]) into complete episodes,
-    numbered globally in the order they end, until ``target`` of them are complete; the
-    unfinished tail of every stream waits for its next batch, and is dropped at the end."""
-
-    def __init__(self, streams: int, target: int, sink: Callable[[TensorDictBase], None]) -> None:
-        self.pending: list[TensorDictBase | None] = [None] * streams
-        self.target, self.sink = target, sink
-        self.returns: list[float] = []
-
-    @property
-    def complete(self) -> bool:
-        return len(self.returns) >= self.target
-
-    def add(self, batch: TensorDictBase) -> int:
-        """Take one batch; returns how many episodes it completed."""
-        before = len(self.returns)
-        for i, rows in enumerate(batch.unbind(0)):
-            start = 0
-            for end in rows["next", "done"].reshape(-1).nonzero().reshape(-1).tolist():
-                if self.complete:
-                    return len(self.returns) - before
-                part = rows[start : end + 1]
-                episode = part if self.pending[i] is None else torch.cat([self.pending[i], part])
-                self.pending[i], start = None, end + 1
-                episode["episode"] = torch.full((len(episode),), len(self.returns), dtype=torch.long)
-                episode["step"] = episode["step_count"].reshape(-1)
-                self.returns.append(float(episode["next", "episode_reward"][-1]))
-                self.sink(episode)
-            if start < rows.shape[0]:
-                tail = rows[start:]
-                self.pending[i] = tail if self.pending[i] is None else torch.cat([self.pending[i], tail])
-        return len(self.returns) - before
-
-
-def collect_teacher_dataset(
-    env: EnvBase | Callable[[], EnvBase],
-    teacher: Teacher,
-    episodes: int = 30,
-    path: str | Path | None = None,
-    *,
-    exploration: str | float = "deterministic",
-    frame_size: tuple[int, int] | None = None,
-    max_frames: int = 1_000_000,
-    frames_per_batch: int = 250,
-    seed: int = 0,
-    workers: int = 1,
-    ray_address: str | None = None,
-    overwrite: bool = False,
-    progress: bool = True,
-) -> TeacherDataset:
-    """Run the teacher with a :class:`~torchrl.collectors.Collector` and store its states.
-
-    Args:
-        env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``,
-            or a picklable factory of one (needed with ``workers`` > 1); with ``frame_size``
-            it must render ``"pixels"`` (``from_pixels=True``).
-        teacher: the wrapped teacher.
-        episodes: complete episodes to keep (the paper: 30).
-        path: dataset folder; the dataset is saved there when given.
-
-    Keyword Args:
-        exploration: how the teacher acts: ``"deterministic"`` (mode / greedy, the default),
-            ``"sample"`` (draws from its distribution), or a float epsilon for
-            epsilon-greedy (the paper's Pong protocol: 0.0495). The stored label is always
-            the teacher's deterministic answer.
-        frame_size: (height, width) of a small frame stored per state for visualisation.
-        max_frames: safety bound on collected states.
-        frames_per_batch: collector batch size.
-        seed: env and exploration seed.
-        workers: env worker processes (TorchRL's ``MultiSyncCollector``, one env each). The
-            kept episodes are the first ``episodes`` to end, whichever worker played them;
-            ``episode`` numbers them in that order and ``step`` counts within each.
-        ray_address: run the ``workers`` on a Ray cluster instead (TorchRL's
-            ``RayCollector``, one remote collector per worker, 1 CPU each), e.g.
-            ``"127.0.0.1:6379"`` or ``"auto"``; same dataset format.
-        overwrite: replace a dataset already at ``path`` (otherwise a :class:`DatasetError`).
-        progress: show a tqdm bar over episodes.
-
-    Examples:
-        >>> env = make_env("LunarLander-v3")
-        >>> teacher = wrap_teacher(load_demo_teacher(env), env=env)
-        >>> data = collect_teacher_dataset(env, teacher, episodes=2, path="/tmp/ll-data")
-        >>> data.storage["latent"].shape[-1]
-        64
-    """
-    if episodes < 1:
-        raise ValueError(f"episodes must be ≥ 1, got {episodes}.")
-    streams = max(workers, 1)
-    if (workers > 1 or ray_address is not None) and isinstance(env, EnvBase):
-        raise ValueError(
-            "with workers > 1 or ray_address, pass a picklable env factory (e.g. functools.partial(make_env, name))."
-        )
-    probe = env if isinstance(env, EnvBase) else env()
-    if probe.batch_size != torch.Size([]):
-        raise ValueError(f"collect_teacher_dataset needs an unbatched env, got batch_size {tuple(probe.batch_size)}.")
-    policy: TensorDictModuleBase = teacher.actor
-    exploration_type = ExplorationType.DETERMINISTIC
-    if exploration == "sample":
-        exploration_type = ExplorationType.RANDOM
-    elif isinstance(exploration, float):
-        if not teacher.discrete:
-            raise ValueError("epsilon-greedy exploration needs a discrete teacher.")
-        greedy = EGreedyModule(teacher.action_spec, eps_init=exploration, eps_end=exploration)
-        policy, exploration_type = TensorDictSequential(teacher.actor, greedy), ExplorationType.RANDOM
-    elif exploration != "deterministic":
-        raise ValueError(f"exploration must be 'deterministic', 'sample' or a float epsilon, got {exploration!r}.")
-    if path is not None and (Path(path) / "meta.json").exists() and not overwrite:
-        raise DatasetError(f"{path} already holds a teacher dataset: load it, or pass overwrite=True.")
-    scratch = Path(path) / ".scratch" if path is not None else None
-    if scratch is not None:
-        shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
-    torch.manual_seed(seed)
-    common = {"total_frames": max_frames, "exploration_type": exploration_type}
-    if ray_address is not None or workers > 1:
-        probe.close()
-        if ray_address is not None:
-            from torchrl.collectors.distributed import RayCollector  # needs ray
-
-            collector = RayCollector(
-                [env] * streams,
-                policy,
-                frames_per_batch=frames_per_batch * streams,
-                sync=True,  # one batch per worker, stacked: [workers, T]
-                ray_init_config={"address": ray_address},
-                remote_configs={"num_cpus": 1, "num_gpus": 0},
-                **common,
-            )
-        else:
-            collector = MultiSyncCollector(
-                [env] * workers,
-                policy,
-                frames_per_batch=frames_per_batch * workers,
-                cat_results="stack",
-                auto_register_policy_transforms=False,
-                **common,
-            )
-        collector.set_seed(seed)
-    else:
-        probe.set_seed(seed)
-        collector = Collector(
-            probe, policy, frames_per_batch=frames_per_batch, auto_register_policy_transforms=False, **common
-        )
-    buffer = _new_buffer(max_frames, scratch, 32)
-    keys = [*teacher.in_keys, teacher.latent_key, LABEL_KEY, "action", "episode", "step", ("next", "reward")]
-    keys += [LOGITS_KEY] if teacher.logits_key is not None else []
-    keys += ["frame"] if frame_size is not None else []
-
-    def store(episode: TensorDictBase) -> None:
-        teacher.label(episode)
-        if frame_size is not None:
-            episode["frame"] = _shrink_frame(episode["pixels"], frame_size)
-        buffer.extend(episode.select(*keys))
-
-    assembler = _EpisodeAssembler(streams, episodes, store)
-    bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
-    for batch in collector:
-        bar.update(assembler.add(batch if batch.batch_dims == 2 else batch.unsqueeze(0)))
-        if assembler.complete:
-            break
-    collector.shutdown()
-    bar.close()
-    returns = assembler.returns
-    if len(returns) < episodes:
-        raise RuntimeError(
-            f"only {len(returns)} of {episodes} teacher episodes ended within max_frames={max_frames}: "
-            "raise max_frames or check that the env terminates."
-        )
-    if path is not None:
-        shutil.rmtree(Path(path) / "buffer", ignore_errors=True)
-    dataset = _compact(buffer, teacher, returns, exploration, seed, Path(path) if path is not None else None)
-    if path is not None:
-        dataset.save(path)
-        shutil.rmtree(scratch, ignore_errors=True)
-    return dataset
-
-
-def _compact(
-    buffer: TensorDictReplayBuffer,
-    teacher: Teacher,
-    returns: list[float],
-    exploration: str | float,
-    seed: int,
-    path: Path | None,
-) -> TeacherDataset:
-    """Copy the rows into a buffer of exactly their size (the scratch one is sized for
-    ``max_frames``), chunk by chunk; with ``path``, the buffer's files are written where
-    the dataset is saved (so saving copies nothing and no copy sits in RAM)."""
-    size = len(buffer)
-    final = _new_buffer(size, path / "buffer" / "storage" if path is not None else None, 32)
-    for _, chunk in TeacherDataset(buffer, {"size": size}).iter_chunks():
-        final.extend(chunk)
-    latent_key = teacher.latent_key
-    meta = {
-        "format": FORMAT,
-        "size": size,
-        "episodes": len(returns),
-        "teacher_returns": returns,
-        "latent_key": list(latent_key) if isinstance(latent_key, tuple) else latent_key,
-        "latent_dim": teacher.latent_dim,
-        "discrete": teacher.discrete,
-        "num_actions": teacher.num_actions,
-        "has_logits": teacher.logits_key is not None,
-        "exploration": exploration,
-        "seed": seed,
-    }
-    return TeacherDataset(final, meta)

@@ -8,11 +8,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool import keys
+from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
-__all__ = ["explain", "explanation_to_dict", "prototype_head"]
+__all__ = ["explain_decisions", "explanation_to_dict", "prototype_head"]
 
 
 def prototype_head(student: StudentPolicy) -> PrototypeHead:
@@ -34,9 +35,9 @@ def _prototype_table(head: PrototypeHead, dataset: TeacherDataset | None) -> Ten
     table = TensorDict({"dataset_index": index, "actions": serves}, [head.num_prototypes])
     if dataset is not None and bool((index >= 0).all()):
         rows = dataset.rows(index)
-        table["episode"], table["step"] = rows.get("episode").reshape(-1), rows.get("step").reshape(-1)
-        if "frame" in rows.keys():
-            table["frame"] = rows.get("frame")
+        table["episode"], table["step"] = rows.get(keys.EPISODE).reshape(-1), rows.get(keys.STEP).reshape(-1)
+        if keys.FRAME in rows.keys():
+            table["frame"] = rows.get(keys.FRAME)
         obs = rows.get("observation", None)
         if obs is not None and obs.ndim == 4:  # pixel observations: the stacked frames the net sees
             table["stack"] = obs
@@ -44,7 +45,7 @@ def _prototype_table(head: PrototypeHead, dataset: TeacherDataset | None) -> Ten
 
 
 @torch.no_grad()
-def explain(
+def explain_decisions(
     student: StudentPolicy, tensordict: TensorDictBase, dataset: TeacherDataset | None = None, top: int = 3
 ) -> TensorDict:
     """Explain the student's decisions on one state or a batch (e.g. a rollout).
@@ -73,7 +74,7 @@ def explain(
 
     Examples:
         >>> rollout = env.rollout(200, student)
-        >>> expl = explain(student, rollout, dataset)
+        >>> expl = explain_decisions(student, rollout, dataset)
         >>> expl["states", "decision_prototypes"][:5]  # the prototypes behind 5 decisions
     """
     head = prototype_head(student)
@@ -100,7 +101,7 @@ def explain(
     decision = output.argmax(-1) if student.discrete else output.abs().argmax(-1)
     states = TensorDict(
         {
-            "action": td.get("action"),
+            "action": td.get(keys.ACTION),
             "output": output,
             "similarity": sim,
             "slot_similarity": slot_sim,

@@ -6,6 +6,7 @@ tests check the figure's content, not only that a file exists.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,7 +21,14 @@ from tensordict import TensorDictBase
 from torchrl_protopool.explain.explanation import prototype_head
 from torchrl_protopool.modules.policy import StudentPolicy
 
-__all__ = ["plot_assignment", "plot_gallery", "plot_timeline", "prototype_images", "save_episode_video"]
+__all__ = [
+    "plot_assignment",
+    "plot_gallery",
+    "plot_online_rounds",
+    "plot_timeline",
+    "prototype_images",
+    "save_episode_video",
+]
 
 
 def _save(fig: plt.Figure, stem: Path) -> None:
@@ -155,3 +163,17 @@ def save_episode_video(
     anim.save(str(path), writer=animation.PillowWriter(fps=fps))
     plt.close(fig)
     return len(steps)
+
+
+def plot_online_rounds(rounds: list[dict], path: str | Path) -> None:
+    """Student return (± SE) per DAgger round, from ``OnlineDistiller.rounds`` or ``online.json``."""
+    fig, ax = plt.subplots(figsize=(5, 3))
+    x = [r["round"] for r in rounds]
+    y = [r["return_mean"] for r in rounds]
+    err = [r["return_se"] if r["return_se"] is not None and math.isfinite(r["return_se"]) else 0 for r in rounds]
+    ax.errorbar(x, y, yerr=err, marker="o", capsize=3)
+    ax.set_xlabel("DAgger round")
+    ax.set_ylabel("student return (± SE)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -7,10 +7,9 @@ import math
 import torch
 import torch.nn.functional as F
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset
-from torchrl_protopool.explain.explanation import explain, prototype_head
+from torchrl_protopool.data import TeacherDataset, action_groups
+from torchrl_protopool.explain.explanation import explain_decisions, prototype_head
 from torchrl_protopool.modules.policy import StudentPolicy
-from torchrl_protopool.training.init import action_groups
 
 __all__ = ["interpretability_metrics"]
 
@@ -20,7 +19,7 @@ def interpretability_metrics(student: StudentPolicy, dataset: TeacherDataset, pu
     """Usage, sharing, slot orthogonality, assignment sharpness and purity.
 
     - ``usage``: per prototype, the fraction of dataset states whose decision it drives
-      most (the top of :func:`explain`'s ``decision_prototypes``); ``dead``: those never on
+      most (the top of :func:`explain_decisions`'s ``decision_prototypes``); ``dead``: those never on
       top.
     - ``sharing``: per prototype, how many actions hold it in a slot; ``shared``: those
       held by more than one action.
@@ -40,7 +39,7 @@ def interpretability_metrics(student: StudentPolicy, dataset: TeacherDataset, pu
     best_d = torch.full((purity_k, m), float("inf"))
     best_i = torch.zeros((purity_k, m), dtype=torch.long)
     for start, chunk in dataset.iter_chunks(4096, keys=[dataset.latent_key]):
-        states = explain(student, chunk, top=1)["states"]
+        states = explain_decisions(student, chunk, top=1)["states"]
         counts += torch.bincount(states["decision_prototypes"][:, 0], minlength=m).float()
         dist = head.sq_distance(chunk.get(dataset.latent_key).float())  # [B, M]
         merged_d = torch.cat([best_d, dist])

@@ -15,8 +15,8 @@ import torch
 import torch.nn.functional as F
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset
-from torchrl_protopool.explain.explanation import explain, explanation_to_dict
+from torchrl_protopool.data import TeacherDataset
+from torchrl_protopool.explain.explanation import explain_decisions, explanation_to_dict
 from torchrl_protopool.explain.figures import (
     plot_assignment,
     plot_gallery,
@@ -105,7 +105,7 @@ def write_report(
     n = student.head.num_actions
     names = list(action_names) if action_names is not None else [f"action {a}" for a in range(n)]
     rollout, frames = _episode(student, env_factory, steps, seed)
-    expl = explain(student, rollout, dataset)
+    expl = explain_decisions(student, rollout, dataset)
     (out / "explanation.json").write_text(json.dumps(explanation_to_dict(expl)))
     plot_assignment(student, out / "assignment", names)
     plot_gallery(expl, out / "gallery", names)

@@ -1,17 +1,23 @@
-from torchrl_protopool.modules.baselines import BCMLP, MLPHead, PWNet, PWNetStar, select_pwnet_prototypes
-from torchrl_protopool.modules.policy import PROTOPOOL_KEY, SpecMismatchError, StudentPolicy, check_action_spec
+"""Policies: the teacher wrapper, the prototype head, Shared-PW-Net and its baselines.
+
+Modules know no datasets and no training: they map tensordicts to tensordicts.
+"""
+
+from torchrl_protopool.modules.baselines import BCMLP, MLPHead, PWNet, PWNetStar, slots_from_weight
+from torchrl_protopool.modules.policy import SpecMismatchError, StudentPolicy, check_action_spec, default_activations
 from torchrl_protopool.modules.prototype_head import (
+    ACTIVATIONS,
     PerPrototypeProjection,
     PrototypeHead,
     default_projection,
     log_similarity,
 )
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
-from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, wrap_teacher
+from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, action_index, wrap_teacher
 
 __all__ = [
+    "ACTIVATIONS",
     "BCMLP",
-    "PROTOPOOL_KEY",
     "MLPHead",
     "PWNet",
     "PWNetStar",
@@ -22,9 +28,11 @@ __all__ = [
     "StudentPolicy",
     "Teacher",
     "TeacherSplitError",
+    "action_index",
     "check_action_spec",
+    "default_activations",
     "default_projection",
     "log_similarity",
-    "select_pwnet_prototypes",
+    "slots_from_weight",
     "wrap_teacher",
 ]

@@ -4,61 +4,29 @@
   states), one projection network per prototype, a fixed human-defined W'; only the
   projections train.
 - :class:`PWNetStar`: one shared projection, trainable prototypes owned by fixed action
-  slots, trainable W. PW-Net* projects its prototypes once, at the end of training
-  (``ProjectionSchedule(final_only=True)``); PW-Net** uses Shared-PW-Net's schedule.
+  slots, trainable W. :meth:`PWNetStar.pwnet_star` pushes its prototypes onto real states
+  once, at the end of training; :meth:`PWNetStar.pwnet_star_star` on Shared-PW-Net's
+  schedule.
 - :class:`BCMLP`: the uninterpretable reference, an MLP head on the same frozen latent.
 """
 
 from __future__ import annotations
 
 import itertools
+import warnings
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import Any
 
 import torch
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_protopool import keys
 from torchrl_protopool.modules.policy import StudentPolicy, default_activations
 from torchrl_protopool.modules.prototype_head import ACTIVATIONS, PerPrototypeProjection, PrototypeHead
 from torchrl_protopool.modules.teacher import Teacher
 
-if TYPE_CHECKING:  # the data package imports this one
-    from torchrl_protopool.data.teacher_dataset import TeacherDataset
-
-__all__ = ["BCMLP", "MLPHead", "PWNet", "PWNetStar", "select_pwnet_prototypes", "slots_from_weight"]
-
-
-def select_pwnet_prototypes(dataset: TeacherDataset) -> tuple[list[int], list[list[float]]]:
-    """PW-Net's automatic human-defined prototypes and their W' ([N, P]).
-
-    Discrete: for each action, the training state whose latent is nearest that action's
-    mean latent; W' is the identity. Continuous: per action dimension, the state with the
-    largest action (W' entry +1) and, where the teacher's actions go negative, the one with
-    the smallest (W' entry −1): left / right / accelerate / brake for CarRacing.
-    """
-    labels = dataset.labels()
-    latents = dataset.storage.get(dataset.latent_key).as_subclass(torch.Tensor).float()
-    n = dataset.meta["num_actions"]
-    indices: list[int] = []
-    rows: list[tuple[int, float]] = []
-    if dataset.discrete:
-        for a in range(n):
-            own = (labels == a).nonzero().reshape(-1)
-            if len(own) == 0:
-                raise ValueError(f"action {a} never occurs in the dataset: PW-Net needs one state per action.")
-            mean = latents[own].mean(0)
-            indices.append(int(own[(latents[own] - mean).pow(2).sum(-1).argmin()]))
-            rows.append((a, 1.0))
-    else:
-        for d in range(n):
-            if labels[:, d].min() < 0:
-                indices.append(int(labels[:, d].argmin()))
-                rows.append((d, -1.0))
-            indices.append(int(labels[:, d].argmax()))
-            rows.append((d, 1.0))
-    weight = [[sign if action == i else 0.0 for action, sign in rows] for i in range(n)]
-    return indices, weight
+__all__ = ["BCMLP", "MLPHead", "PWNet", "PWNetStar", "slots_from_weight"]
 
 
 def slots_from_weight(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -82,18 +50,21 @@ class PWNet(StudentPolicy):
 
     Args:
         teacher: the wrapped teacher.
-        prototype_indices: dataset rows used as prototypes (see :func:`select_pwnet_prototypes`).
+        prototype_indices: dataset rows used as prototypes (see
+            :func:`~torchrl_protopool.data.select_pwnet_prototypes`).
         weight: W' as [N, P] (rows: actions / action dimensions, columns: prototypes).
 
     Keyword Args:
-        dataset: the teacher dataset the indices refer to (needed to place the prototypes;
-            :meth:`load` restores them from the checkpoint instead).
+        prototype_latents: [P, D] the latents of those rows, which become the prototypes
+            (``dataset.latents(prototype_indices)``; :meth:`load` restores them from the
+            checkpoint instead).
+        dataset: deprecated, use ``prototype_latents``: anything with ``latents(indices)``.
         activations: as :class:`SharedPWNet`.
         hidden: width of each projection. Defaults to 50.
 
     Examples:
         >>> indices, w_prime = select_pwnet_prototypes(dataset)
-        >>> student = PWNet(teacher, indices, w_prime, dataset=dataset)
+        >>> student = PWNet(teacher, indices, w_prime, prototype_latents=dataset.latents(indices))
     """
 
     def __init__(
@@ -102,10 +73,11 @@ class PWNet(StudentPolicy):
         prototype_indices: Sequence[int],
         weight: Sequence[Sequence[float]],
         *,
-        dataset: TeacherDataset | None = None,
+        prototype_latents: torch.Tensor | None = None,
+        dataset: Any = None,
         activations: str | Sequence[str] | None = None,
         hidden: int = 50,
-        logits_key: NestedKey = "logits",
+        logits_key: NestedKey = keys.LOGITS,
     ) -> None:
         w = torch.as_tensor(weight, dtype=torch.float32)
         m = len(prototype_indices)
@@ -123,9 +95,12 @@ class PWNet(StudentPolicy):
             fixed_weight=slot_weight,
             train_prototypes=False,
         )
-        if dataset is not None:
+        if prototype_latents is None and dataset is not None:
+            warnings.warn("PWNet(dataset=) is deprecated: pass prototype_latents=", DeprecationWarning, stacklevel=2)
+            prototype_latents = dataset.latents(list(prototype_indices))
+        if prototype_latents is not None:
             with torch.no_grad():
-                head.prototypes.copy_(dataset.latents(list(prototype_indices)))
+                head.prototypes.copy_(prototype_latents)
                 head.prototype_index.copy_(torch.as_tensor(list(prototype_indices)))
         config = {
             "prototype_indices": [int(i) for i in prototype_indices],
@@ -141,21 +116,42 @@ class PWNetStar(StudentPolicy):
     (prototype ``k·N + n`` in slot k of action n: the order in which k-means
     initialisation lays out each action's centroids), trainable W.
 
+    The two differ only in when their prototypes are pushed onto real training states:
+    PW-Net* once, after its last free epoch (:meth:`pwnet_star`, ``push_at_end_only``);
+    PW-Net** on the distiller's schedule, as Shared-PW-Net (:meth:`pwnet_star_star`).
+
     Args:
         teacher: the wrapped teacher.
         num_slots: K prototypes per action (M = N·K).
 
     Keyword Args:
+        push_at_end_only: push once at the end (PW-Net*); the :class:`Distiller` reads it.
         activations: as :class:`SharedPWNet`.
+
+    Examples:
+        >>> star = PWNetStar.pwnet_star(teacher, num_slots=1)
+        >>> star.push_at_end_only, PWNetStar.pwnet_star_star(teacher).push_at_end_only
+        (True, False)
     """
+
+    @classmethod
+    def pwnet_star(cls, teacher: Teacher, num_slots: int = 1, **kwargs: Any) -> PWNetStar:
+        """PW-Net*: prototypes pushed onto real states once, at the end of training."""
+        return cls(teacher, num_slots, push_at_end_only=True, **kwargs)
+
+    @classmethod
+    def pwnet_star_star(cls, teacher: Teacher, num_slots: int = 1, **kwargs: Any) -> PWNetStar:
+        """PW-Net**: prototypes pushed on Shared-PW-Net's schedule."""
+        return cls(teacher, num_slots, push_at_end_only=False, **kwargs)
 
     def __init__(
         self,
         teacher: Teacher,
         num_slots: int = 1,
         *,
+        push_at_end_only: bool = False,
         activations: str | Sequence[str] | None = None,
-        logits_key: NestedKey = "logits",
+        logits_key: NestedKey = keys.LOGITS,
     ) -> None:
         n = teacher.num_actions
         assignment = torch.zeros(n, n * num_slots, num_slots)
@@ -170,7 +166,9 @@ class PWNetStar(StudentPolicy):
             activations=activations if activations is not None else default_activations(teacher),
             fixed_assignment=assignment,
         )
-        super().__init__(teacher, head, {"num_slots": num_slots, "activations": head.activations}, logits_key)
+        config = {"num_slots": num_slots, "push_at_end_only": push_at_end_only, "activations": head.activations}
+        super().__init__(teacher, head, config, logits_key)
+        self.push_at_end_only = push_at_end_only
 
 
 class MLPHead(nn.Module):
@@ -210,7 +208,7 @@ class BCMLP(StudentPolicy):
         *,
         hidden: Sequence[int] = (50, 50),
         activations: str | Sequence[str] | None = None,
-        logits_key: NestedKey = "logits",
+        logits_key: NestedKey = keys.LOGITS,
     ) -> None:
         acts = activations if activations is not None else default_activations(teacher)
         names = [acts] * teacher.num_actions if isinstance(acts, str) else list(acts)

@@ -15,19 +15,15 @@ from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.modules.distributions import OneHotCategorical
 
+from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import Teacher
 
-__all__ = ["PROTOPOOL_KEY", "SpecMismatchError", "StudentPolicy", "check_action_spec", "default_activations"]
+__all__ = ["SpecMismatchError", "StudentPolicy", "check_action_spec", "default_activations"]
 
-PROTOPOOL_KEY = "protopool"
-PROTOTYPE_OUT_KEYS = [
-    (PROTOPOOL_KEY, "similarity"),
-    (PROTOPOOL_KEY, "distance"),
-    (PROTOPOOL_KEY, "slot_similarity"),
-    (PROTOPOOL_KEY, "assignment"),
-]
+#: what a :class:`PrototypeHead` writes besides its output, in the order it returns them
+PROTOTYPE_OUT_KEYS = [keys.SIMILARITY, keys.SQ_DISTANCE, keys.SLOT_SIMILARITY, keys.ASSIGNMENT]
 
 
 class SpecMismatchError(ValueError):
@@ -61,7 +57,7 @@ class StudentPolicy(TensorDictSequential):
 
     Subclasses build the head and pass the JSON-able keyword arguments that rebuild them
     as ``config`` (used by :meth:`save` / :meth:`load`). A :class:`PrototypeHead` also writes
-    its intermediates under ``("protopool", ...)``.
+    its intermediates under :data:`keys.PROTOPOOL` (``"protopool"``).
     """
 
     registry: ClassVar[dict[str, type[StudentPolicy]]] = {}
@@ -70,8 +66,8 @@ class StudentPolicy(TensorDictSequential):
         super().__init_subclass__(**kwargs)
         StudentPolicy.registry[cls.__name__] = cls
 
-    def __init__(self, teacher: Teacher, head: nn.Module, config: dict, logits_key: NestedKey = "logits") -> None:
-        output_key = logits_key if teacher.discrete else (PROTOPOOL_KEY, "output")
+    def __init__(self, teacher: Teacher, head: nn.Module, config: dict, logits_key: NestedKey = keys.LOGITS) -> None:
+        output_key = logits_key if teacher.discrete else keys.OUTPUT
         extra = PROTOTYPE_OUT_KEYS if isinstance(head, PrototypeHead) else []
         head_module = TensorDictModule(head, in_keys=[teacher.latent_key], out_keys=[output_key, *extra])
         spec = teacher.action_spec
@@ -81,11 +77,11 @@ class StudentPolicy(TensorDictSequential):
             # KL to a sampling teacher can act as it does)
             dist = OneHotCategorical if isinstance(spec, OneHot) else torch.distributions.Categorical
             to_action = ProbabilisticTensorDictModule(
-                in_keys={"logits": output_key}, out_keys=["action"], distribution_class=dist
+                in_keys={"logits": output_key}, out_keys=[keys.ACTION], distribution_class=dist
             )
         else:
             to_action = TensorDictModule(
-                _ClampToSpec(spec.space.low, spec.space.high), in_keys=[output_key], out_keys=["action"]
+                _ClampToSpec(spec.space.low, spec.space.high), in_keys=[output_key], out_keys=[keys.ACTION]
             )
         super().__init__(teacher.encoder, head_module, to_action)
         key = list(logits_key) if isinstance(logits_key, tuple) else logits_key
@@ -120,24 +116,27 @@ class StudentPolicy(TensorDictSequential):
         return dict(self._config)
 
     def save(self, path: str | Path) -> None:
-        """Write the trainable head and its settings (not the teacher's encoder)."""
-        state = {"kind": type(self).__name__, "config": self.student_config(), "head": self.head.state_dict()}
-        save_checkpoint(state, path)
+        """Write the trainable head and its settings (not the teacher's encoder) as a
+        ``"student"`` checkpoint (:mod:`torchrl_protopool.checkpoint`)."""
+        config = {"class": type(self).__name__, **self.student_config()}
+        save_checkpoint(path, "student", config, {"head": self.head.state_dict()})
 
     @classmethod
-    def load(cls, path: str | Path, teacher: Teacher, **kwargs: Any) -> StudentPolicy:
+    def load(cls, path: str | Path, teacher: Teacher, map_location: Any = "cpu", **kwargs: Any) -> StudentPolicy:
         """Rebuild a student saved by :meth:`save` on top of ``teacher`` (in eval mode).
 
-        ``kwargs`` go to the constructor (e.g. a custom ``projection=``)."""
-        ckpt = load_checkpoint(path, required=("kind", "config", "head"), what="student checkpoint")
-        kind = StudentPolicy.registry.get(ckpt["kind"])
+        ``map_location`` is where its tensors are loaded (a GPU-trained student loads on a
+        CPU); ``kwargs`` go to the constructor (e.g. a custom ``projection=``)."""
+        ckpt = load_checkpoint(path, "student", required=("head",), map_location=map_location)
+        cfg = dict(ckpt.config)
+        name = cfg.pop("class", None)
+        kind = StudentPolicy.registry.get(name)
         if kind is None or not issubclass(kind, cls):
-            raise CheckpointError(f"{path} holds a {ckpt['kind']}, not a {cls.__name__}.")
-        cfg = dict(ckpt["config"])
+            raise CheckpointError(f"{path} holds a {name}, not a {cls.__name__}.")
         key = cfg.pop("logits_key")
         student = kind(teacher, **cfg, **kwargs, logits_key=tuple(key) if isinstance(key, list) else key)
         try:
-            student.head.load_state_dict(ckpt["head"])
+            student.head.load_state_dict(ckpt.state["head"])
         except RuntimeError as err:
             raise CheckpointError(
                 f"{path} does not fit this teacher (latent {teacher.latent_dim}, {teacher.num_actions} actions): {err}"

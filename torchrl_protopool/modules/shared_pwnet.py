@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.modules.policy import StudentPolicy, default_activations
 from torchrl_protopool.modules.prototype_head import PrototypeHead
@@ -60,7 +61,7 @@ class SharedPWNet(StudentPolicy):
         *,
         projection: nn.Module | None = None,
         activations: str | Sequence[str] | None = None,
-        logits_key: NestedKey = "logits",
+        logits_key: NestedKey = keys.LOGITS,
         default_projection: bool = True,
     ) -> None:
         if not default_projection and projection is None:

@@ -22,7 +22,9 @@ from torchrl.data import Categorical, OneHot, TensorSpec
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import QValueModule
 
-__all__ = ["Teacher", "TeacherSplitError", "wrap_teacher"]
+from torchrl_protopool import keys
+
+__all__ = ["Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
 
 _OPTIONS = (
     "pass encoder=<a TensorDictModule writing the latent key, or an nn.Module applied to the "
@@ -52,6 +54,10 @@ class Teacher:
         latent_dim: size of the latent's last dimension.
         logits_key: for discrete teachers, where the actor writes logits / Q-values
             (``None`` if it writes none, e.g. continuous teachers).
+        teacher_action_key: where :meth:`label` writes the teacher's answer (the label the
+            loss reads as ``teacher_action``). Defaults to :data:`keys.TEACHER_ACTION`.
+        teacher_logits_key: where :meth:`label` writes its logits (the loss's
+            ``teacher_logits``). Defaults to :data:`keys.TEACHER_LOGITS`.
     """
 
     actor: TensorDictModuleBase
@@ -60,6 +66,8 @@ class Teacher:
     latent_key: NestedKey
     latent_dim: int
     logits_key: NestedKey | None
+    teacher_action_key: NestedKey = keys.TEACHER_ACTION
+    teacher_logits_key: NestedKey = keys.TEACHER_LOGITS
 
     @property
     def discrete(self) -> bool:
@@ -77,17 +85,24 @@ class Teacher:
     @torch.no_grad()
     def label(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the teacher's deterministic answer on each state of ``tensordict``:
-        ``("teacher", "action")`` (and ``("teacher", "logits")`` for discrete teachers)
-        plus ``latent_key``. The input's own ``"action"`` (what was executed) is kept."""
+        ``teacher_action_key`` (and ``teacher_logits_key`` for discrete teachers) plus
+        ``latent_key``. The input's own ``"action"`` (what was executed) is kept."""
         td = tensordict.select(*self.actor.in_keys, strict=False).copy()
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             self.actor(td)
             self.encoder(td)
-        tensordict.set(("teacher", "action"), td.get("action"))
+        tensordict.set(self.teacher_action_key, td.get(keys.ACTION))
         if self.logits_key is not None:
-            tensordict.set(("teacher", "logits"), td.get(self.logits_key))
+            tensordict.set(self.teacher_logits_key, td.get(self.logits_key))
         tensordict.set(self.latent_key, td.get(self.latent_key))
         return tensordict
+
+
+def action_index(action: torch.Tensor) -> torch.Tensor:
+    """Discrete actions as class indices, whether one-hot [.., n] or categorical."""
+    if action.ndim >= 2 and action.shape[-1] > 1:
+        return action.argmax(-1)
+    return action.reshape(action.shape[0]).long()
 
 
 def _head_network(actor: TensorDictModuleBase) -> TensorDictModuleBase:
@@ -106,8 +121,8 @@ def _logits_key(actor: TensorDictModuleBase) -> NestedKey | None:
         if isinstance(m, QValueModule):
             return m.action_value_key
     if isinstance(actor, ProbabilisticTensorDictSequential):
-        keys = actor.module[-1].in_keys
-        return keys[0] if list(keys) in (["logits"], ["probs"]) else None
+        dist_keys = actor.module[-1].in_keys
+        return dist_keys[0] if list(dist_keys) in (["logits"], ["probs"]) else None
     return None
 
 
@@ -169,8 +184,10 @@ def wrap_teacher(
     *,
     env: EnvBase | None = None,
     action_spec: TensorSpec | None = None,
-    latent_key: NestedKey = "latent",
+    latent_key: NestedKey = keys.LATENT,
     latent_dim: int | None = None,
+    teacher_action_key: NestedKey = keys.TEACHER_ACTION,
+    teacher_logits_key: NestedKey = keys.TEACHER_LOGITS,
 ) -> Teacher:
     """Wrap a TorchRL actor as a :class:`Teacher` with a frozen encoder.
 
@@ -190,6 +207,9 @@ def wrap_teacher(
         action_spec: the teacher's action spec, if neither ``env`` nor the actor has one.
         latent_key: where the encoder writes the latent. Defaults to ``"latent"``.
         latent_dim: the latent's size, if it cannot be inferred.
+        teacher_action_key: where :meth:`Teacher.label` writes the label; set the loss's
+            ``teacher_action`` key to the same (``loss.set_keys(teacher_action=...)``).
+        teacher_logits_key: where it writes a discrete teacher's logits.
 
     Raises:
         TeacherSplitError: the actor cannot be split; the message names the options.
@@ -243,4 +263,6 @@ def wrap_teacher(
         latent_key=latent_key,
         latent_dim=int(latent_dim),
         logits_key=_logits_key(actor),
+        teacher_action_key=teacher_action_key,
+        teacher_logits_key=teacher_logits_key,
     )

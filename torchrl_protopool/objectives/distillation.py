@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -14,11 +15,15 @@ from tensordict.utils import NestedKey
 from torch import vmap
 from torchrl.objectives.common import LossModule
 
-from torchrl_protopool.data.teacher_dataset import LABEL_KEY, LOGITS_KEY, action_index
-from torchrl_protopool.modules.policy import PROTOPOOL_KEY, StudentPolicy
+from torchrl_protopool import keys
+from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
+from torchrl_protopool.modules.teacher import action_index
 
 __all__ = ["PrototypeDistillationLoss", "slot_orthogonality"]
+
+Distill = Literal["ce", "kl", "mse"]
+Reduction = Literal["mean", "sum", "none"]
 
 
 def slot_orthogonality(assignment: torch.Tensor) -> torch.Tensor:
@@ -78,11 +83,23 @@ class PrototypeDistillationLoss(LossModule):
         cluster_coeff: defaults to 0.008 (the paper's Pong setting; CarRacing used 0.08).
         separation_coeff: defaults to 0.0008.
         l1_coeff: defaults to 1e-5.
+        reduction: how the per-state terms (``loss_distill``, ``loss_cluster``,
+            ``loss_separation``) reduce over the batch: ``"mean"`` (default), ``"sum"``, or
+            ``"none"`` (one value per state; the assignment terms stay scalars).
 
     Examples:
-        >>> loss_fn = PrototypeDistillationLoss(student)
-        >>> losses = loss_fn(dataset.buffer.sample())
-        >>> sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_protopool import PrototypeDistillationLoss, SharedPWNet, make_env, wrap_teacher
+        >>> from torchrl_protopool.teachers import load_demo_teacher
+        >>> env = make_env("LunarLander-v3")
+        >>> teacher = wrap_teacher(load_demo_teacher(env), env=env)
+        >>> loss_fn = PrototypeDistillationLoss(SharedPWNet(teacher, 8, 2))
+        >>> batch = teacher.label(env.rollout(16, teacher.actor))  # latents and the teacher's labels
+        >>> losses = loss_fn(batch)
+        >>> sorted(losses.keys()) == sorted(loss_fn.out_keys)
+        True
+        >>> sum(losses.values()).backward()
     """
 
     @dataclass
@@ -98,30 +115,35 @@ class PrototypeDistillationLoss(LossModule):
             assignment: slot assignment. Defaults to ``("protopool", "assignment")``.
         """
 
-        teacher_action: NestedKey = LABEL_KEY
-        teacher_logits: NestedKey = LOGITS_KEY
-        output: NestedKey = "logits"
-        similarity: NestedKey = (PROTOPOOL_KEY, "similarity")
-        assignment: NestedKey = (PROTOPOOL_KEY, "assignment")
+        teacher_action: NestedKey = keys.TEACHER_ACTION
+        teacher_logits: NestedKey = keys.TEACHER_LOGITS
+        output: NestedKey = keys.LOGITS
+        similarity: NestedKey = keys.SIMILARITY
+        assignment: NestedKey = keys.ASSIGNMENT
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ("loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1")  # BC-MLP: the first
     student_network: TensorDictModule
     student_network_params: TensorDictParams
+    # LossModule's own getattr serves it as a detached view of the parameters (no copy is
+    # made: there is no target network); convert_to_functional asks that it be declared
     target_student_network_params: TensorDictParams
 
     def __init__(
         self,
         student: StudentPolicy | TensorDictModule | Sequence[StudentPolicy],
         *,
-        distill: str | None = None,
+        distill: Distill | None = None,
         orthogonality_coeff: float = 1.0,
         cluster_coeff: float = 0.008,
         separation_coeff: float = 0.0008,
         l1_coeff: float = 1e-5,
+        reduction: Reduction = "mean",
     ) -> None:
         super().__init__()
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+        self.reduction = reduction
         members = list(student) if isinstance(student, (list, tuple)) else None
         if members is not None:
             if not members:
@@ -146,11 +168,10 @@ class PrototypeDistillationLoss(LossModule):
         if members is None:
             self.convert_to_functional(network, "student_network")
         else:  # the members' parameters stacked along a leading dim, as TorchRL's ensembles
-            modules = [m.prototype_module for m in members]
+            # vmapped calls swap the stacked parameters in and out of the first module, which
+            # becomes the functional template: a copy, so that the members' own are left alone
+            modules = [copy.deepcopy(members[0].prototype_module)] + [m.prototype_module for m in members[1:]]
             self.convert_to_functional(modules, "student_network", expand_dim=len(members))
-            # vmapped calls swap the stacked parameters in and out of the template module:
-            # a copy, so that the members' own parameters are left as they are
-            self.__dict__["student_network"] = copy.deepcopy(modules[0])
         self.set_keys(output=network.out_keys[0])
         if self.has_prototypes:
             self.register_buffer("off_action", 1.0 - network.module.own_slots)
@@ -159,18 +180,43 @@ class PrototypeDistillationLoss(LossModule):
         pass
 
     @property
+    def out_keys(self) -> list[str]:
+        """The terms :meth:`forward` returns: ``loss_distill`` alone for a head without
+        prototypes (BC-MLP), all five otherwise."""
+        if not self.has_prototypes:
+            return ["loss_distill"]
+        return ["loss_distill", "loss_orthogonality", "loss_cluster", "loss_separation", "loss_l1"]
+
+    def _reduce(self, per_state: torch.Tensor) -> torch.Tensor:
+        if self.reduction == "mean":
+            return per_state.mean()
+        return per_state.sum() if self.reduction == "sum" else per_state
+
+    @property
     def in_keys(self) -> list[NestedKey]:
         keys = [*self.student_network.in_keys, self.tensor_keys.teacher_action]
         return keys + ([self.tensor_keys.teacher_logits] if self.distill == "kl" else [])
 
     def _distill(self, output: torch.Tensor, td: TensorDictBase) -> torch.Tensor:
+        """The distillation term; ``"mean"`` keeps torch's own batch reductions (batch-mean
+        MSE, cross-entropy, ``batchmean`` KL), the others reduce the per-state values."""
         target = td.get(self.tensor_keys.teacher_action)
+        mean = self.reduction == "mean"
         if self.distill == "mse":
-            return F.mse_loss(output, target.to(output.dtype))
-        if self.distill == "kl":
+            if mean:
+                return F.mse_loss(output, target.to(output.dtype))
+            per_state = F.mse_loss(output, target.to(output.dtype), reduction="none").mean(-1)
+        elif self.distill == "kl":
             teacher_logp = td.get(self.tensor_keys.teacher_logits).log_softmax(-1)
-            return F.kl_div(output.log_softmax(-1), teacher_logp, log_target=True, reduction="batchmean")
-        return F.cross_entropy(output, action_index(target))
+            student_logp = output.log_softmax(-1)
+            if mean:
+                return F.kl_div(student_logp, teacher_logp, log_target=True, reduction="batchmean")
+            per_state = F.kl_div(student_logp, teacher_logp, log_target=True, reduction="none").sum(-1)
+        else:
+            if mean:
+                return F.cross_entropy(output, action_index(target))
+            per_state = F.cross_entropy(output, action_index(target), reduction="none")
+        return self._reduce(per_state)
 
     def _state_actions(self, td: TensorDictBase) -> torch.Tensor:
         target = td.get(self.tensor_keys.teacher_action)
@@ -209,8 +255,8 @@ class PrototypeDistillationLoss(LossModule):
         assignment = assignment.reshape(-1, *assignment.shape[-3:])[0]  # the same for every state
         # prototypes present in any slot of each action: [N, M], soft while training
         present = assignment.sum(-1).clamp(max=1.0)[self._state_actions(td)]
-        cluster = -(sim * present).max(-1).values.mean()
-        separation = (sim * (1 - present)).max(-1).values.mean()
+        cluster = self._reduce(-(sim * present).max(-1).values)
+        separation = self._reduce((sim * (1 - present)).max(-1).values)
         weight = params["module", "weight"]
         c = self.coeffs
         return TensorDict(

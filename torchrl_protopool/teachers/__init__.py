@@ -93,7 +93,7 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
             )
     else:
         path = Path(name)
-    cfg = PPOConfig(**load_checkpoint(path, required=("config", "actor"), what="PPO teacher")["config"])
+    cfg = PPOConfig(**load_checkpoint(path, ("teacher", "ppo_trainer"), required=("actor",), what="PPO teacher").config)
     env_factory = functools.partial(make_env, cfg.env_name, **cfg.env_kwargs())
     env = env_factory()
     actor = load_ppo_teacher(path, env)

@@ -191,11 +191,11 @@ def load_ppo_teacher(path: str | Path, env: EnvBase | None = None) -> TensorDict
         path: a ``checkpoint.pt`` or a ``teacher.pt`` (actor weights + config only).
         env: the env the actor acts in; built from the stored config when omitted.
     """
-    ckpt = load_checkpoint(path, required=("config", "actor"), what="PPO teacher")
-    cfg = PPOConfig(**ckpt["config"])
+    ckpt = load_checkpoint(path, ("teacher", "ppo_trainer"), required=("actor",), what="PPO teacher")
+    cfg = PPOConfig(**ckpt.config)
     env = env if env is not None else cfg.make_env()
     actor, _ = build_actor_critic(env, cfg)
-    actor.load_state_dict(ckpt["actor"])
+    actor.load_state_dict(ckpt.state["actor"])
     return actor.eval()
 
 
@@ -254,8 +254,8 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     start_batch, wall = 0, 0.0
     resumed_returns: list[float] = []
     if ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path, required=("actor", "critic", "optim", "batch"), what="PPO checkpoint")
-        saved = ckpt.get("config", {})
+        ckpt = load_checkpoint(ckpt_path, "ppo_trainer", required=("actor", "critic", "optim", "batch"))
+        saved = ckpt.config
         changed = [
             k
             for k in ("env_name", "arch", "frame_skip", "num_envs", "train_protocol")
@@ -268,11 +268,12 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
                 + f", not {', '.join(f'{k}={getattr(cfg, k)!r}' for k in changed)}: "
                 "resume with the same settings, or train in another out_dir."
             )
-        actor.load_state_dict(ckpt["actor"])
-        critic.load_state_dict(ckpt["critic"])
-        optim.load_state_dict(ckpt["optim"])
-        start_batch, wall = ckpt["batch"], ckpt.get("wall_s", 0.0)
-        resumed_returns = ckpt.get("recent_returns", [])
+        state = ckpt.state
+        actor.load_state_dict(state["actor"])
+        critic.load_state_dict(state["critic"])
+        optim.load_state_dict(state["optim"])
+        start_batch, wall = state["batch"], state.get("wall_s", 0.0)
+        resumed_returns = state.get("recent_returns", [])
         torch.manual_seed(cfg.seed + start_batch)
     logger = CSVLogger(exp_name="ppo", log_dir=str(out_dir / "logs"))
     collecting = dict(
@@ -297,7 +298,6 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
 
     def save(batch: int) -> None:
         state = {
-            "config": asdict(cfg),
             "actor": actor.state_dict(),
             "critic": critic.state_dict(),
             "optim": _compact_optimizer_state(optim.state_dict()),
@@ -306,8 +306,8 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
             "frames": batch * cfg.frames_per_batch,
             "wall_s": wall + time.time() - t0,
         }
-        save_checkpoint(state, ckpt_path)
-        save_checkpoint({"config": asdict(cfg), "actor": actor.state_dict()}, out_dir / "teacher.pt")
+        save_checkpoint(ckpt_path, "ppo_trainer", asdict(cfg), state)
+        save_checkpoint(out_dir / "teacher.pt", "teacher", asdict(cfg), {"actor": actor.state_dict()})
 
     for i, data in enumerate(collector, start=start_batch):
         frac = 1.0 - i / n_batches

@@ -1,8 +1,10 @@
+"""Training: the distillation loop, online (DAgger) distillation, prototype init and push."""
+
 from torchrl_protopool.training.distiller import DistillConfig, Distiller, NonFiniteLossError
-from torchrl_protopool.training.init import action_groups, init_prototypes, kmeans_centroids
+from torchrl_protopool.training.init import align_assignment, init_prototypes, kmeans_centroids
 from torchrl_protopool.training.online import MixturePolicy, OnlineConfig, OnlineDistiller
-from torchrl_protopool.training.projection import nearest_states, project_prototypes
-from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSchedule
+from torchrl_protopool.training.push import nearest_states, project_prototypes, push_prototypes
+from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSchedule, PushSchedule
 
 __all__ = [
     "DistillConfig",
@@ -13,9 +15,11 @@ __all__ = [
     "OnlineConfig",
     "OnlineDistiller",
     "ProjectionSchedule",
-    "action_groups",
+    "PushSchedule",
+    "align_assignment",
     "init_prototypes",
     "kmeans_centroids",
     "nearest_states",
     "project_prototypes",
+    "push_prototypes",
 ]

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
+import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import InitVar, asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.distributed as dist
@@ -16,15 +19,16 @@ from torchrl.data import SamplerWithoutReplacement
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from tqdm.auto import tqdm
 
-from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.distributed import average_gradients, world
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
-from torchrl_protopool.objectives.distillation import PrototypeDistillationLoss
+from torchrl_protopool.objectives.distillation import Distill, PrototypeDistillationLoss
+from torchrl_protopool.seeding import isolated_rng
 from torchrl_protopool.training.init import align_assignment, init_prototypes
-from torchrl_protopool.training.projection import project_prototypes
-from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSchedule
+from torchrl_protopool.training.push import push_prototypes
+from torchrl_protopool.training.schedules import GumbelSchedule, PushSchedule
 
 __all__ = ["DistillConfig", "Distiller", "NonFiniteLossError"]
 
@@ -39,7 +43,9 @@ class DistillConfig:
 
     ``freeze_last`` epochs at the end train only the slot assignment and W (prototypes and
     φ frozen); the kept model is the lowest-train-loss epoch among the epochs after the last
-    projection and in that frozen phase (so its prototypes are real training states).
+    push and in that frozen phase (so its prototypes are real training states).
+    ``push`` is when prototypes are pushed onto real states (:class:`PushSchedule`; the
+    name ``projection`` is still read from older configs).
     """
 
     epochs: int = 100
@@ -48,14 +54,21 @@ class DistillConfig:
     weight_decay: float = 1e-8
     lr_gamma: float = 0.97
     freeze_last: int = 20
-    init: str = "kmeans"
+    init: Literal["kmeans", "random"] = "kmeans"
     # with k-means init, start each slot on the prototype made for it (see align_assignment;
     # the reference starts from random logits)
     align_assignment: bool = True
-    distill: str | None = None  # "ce" / "kl" (discrete), "mse" (continuous); None: ce / mse
+    distill: Distill | None = None  # "ce" / "kl" (discrete), "mse" (continuous); None: ce / mse
     seed: int = 0
     gumbel: GumbelSchedule = field(default_factory=GumbelSchedule)
-    projection: ProjectionSchedule = field(default_factory=ProjectionSchedule)
+    push: PushSchedule = field(default_factory=PushSchedule)
+    #: deprecated name of ``push`` (kept for one release)
+    projection: InitVar[PushSchedule | None] = None
+
+    def __post_init__(self, projection: PushSchedule | None) -> None:
+        if projection is not None:
+            warnings.warn("DistillConfig(projection=) is now DistillConfig(push=)", DeprecationWarning, stacklevel=3)
+            self.push = projection
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -64,7 +77,7 @@ class DistillConfig:
     def from_dict(cls, d: dict) -> DistillConfig:
         d = dict(d)
         d["gumbel"] = GumbelSchedule(**d.get("gumbel", {}))
-        d["projection"] = ProjectionSchedule(**d.get("projection", {}))
+        d["push"] = PushSchedule(**d.pop("projection", d.get("push", {})))
         return cls(**d)
 
 
@@ -84,11 +97,12 @@ class Distiller:
 
     Epochs of shuffled batches (``SamplerWithoutReplacement`` over the dataset's replay
     buffer storage) with Adam and an exponential LR decay; the Gumbel schedule sharpens
-    the slot assignment; prototypes are projected onto real states on the projection
-    schedule; the last ``freeze_last`` epochs train only the assignment and W. After each
-    epoch a checkpoint is written atomically to ``out_dir/checkpoint.pt``, so :meth:`fit`
+    the slot assignment; prototypes are pushed onto real states on the push schedule; the
+    last ``freeze_last`` epochs train only the assignment and W. After each epoch a
+    checkpoint is written atomically to ``out_dir/checkpoint.pt``, so :meth:`fit`
     resumes where an interrupted run stopped and ends with the same weights as an
-    uninterrupted one (each epoch is seeded from the seed and its number).
+    uninterrupted one (each epoch is seeded from the seed and its number, on a random
+    stream of its own: :meth:`fit` leaves the caller's ``torch`` random state as it was).
 
     With ``seeds``, one student per seed trains in the same process: independent
     initialisation, batches and Gumbel noise, but one vmapped forward/backward for all
@@ -165,10 +179,13 @@ class Distiller:
         # prototype machinery only where there are prototypes that move (not PW-Net, not BC-MLP)
         self.has_prototypes = isinstance(head, PrototypeHead)
         self.movable_prototypes = self.has_prototypes and head.train_prototypes
-        schedule = cfg.projection.epochs(cfg.epochs, cfg.freeze_last)
-        self.projection_epochs = set(schedule) if self.movable_prototypes else set()
-        last_projection = max(self.projection_epochs, default=-1)
-        self.best_from = max(last_projection + 1, cfg.epochs - cfg.freeze_last)
+        push = cfg.push
+        if getattr(student, "push_at_end_only", False):  # PW-Net*: defined by its one push, at the end
+            push = dataclasses.replace(push, final_only=True)
+        schedule = push.epochs(cfg.epochs, cfg.freeze_last)
+        self.push_epochs = set(schedule) if self.movable_prototypes else set()
+        last_push = max(self.push_epochs, default=-1)
+        self.best_from = max(last_push + 1, cfg.epochs - cfg.freeze_last)
         self._reset_state()
 
     def _use_dataset(self, dataset: TeacherDataset) -> None:
@@ -192,9 +209,9 @@ class Distiller:
         self._started = False
 
     @torch.no_grad()
-    def _push(self) -> None:
+    def _to_stacked(self) -> None:
         """Copy the students' parameters, buffers and trainable flags into the stacked
-        parameters the loss trains (after per-student work: init, projection, schedules)."""
+        parameters the loss trains (after per-student work: init, push, schedules)."""
         if not self.stacked:  # the loss holds the student's own parameters
             return
         stacked = self.loss_module.student_network_params
@@ -206,7 +223,7 @@ class Distiller:
                 stacked.get(key).requires_grad_(value.requires_grad)
 
     @torch.no_grad()
-    def _pull(self) -> None:
+    def _from_stacked(self) -> None:
         """Copy the trained stacked parameters back into each student."""
         if not self.stacked:
             return
@@ -223,24 +240,25 @@ class Distiller:
         else:
             self._reset_state()
             for student, seed in zip(self.students, self.seeds, strict=True):
-                torch.manual_seed(seed)
+                torch.manual_seed(seed)  # inside fit()'s isolated_rng: the caller's stream is left alone
                 student.head.reset_parameters()
                 if self.movable_prototypes:
                     init_prototypes(student.head, self.dataset, self.config.init, seed)
                     if self.config.init == "kmeans" and self.config.align_assignment:
                         align_assignment(student.head)
-        self._push()
+        self._to_stacked()
         self._started = True
 
     @property
     def checkpoint_path(self) -> Path | None:
         return self.out_dir / "checkpoint.pt" if self.out_dir is not None else None
 
+    def _config(self) -> dict:
+        """What the run's checkpoint records as its settings."""
+        return {"distill": self.config.to_dict(), "seeds": self.seeds, "student": self.student.student_config()}
+
     def _state(self) -> dict:
         return {
-            "config": self.config.to_dict(),
-            "seeds": self.seeds,
-            "student": self.student.student_config(),
             "heads": [s.head.state_dict() for s in self.students],
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
@@ -249,21 +267,24 @@ class Distiller:
             "best": self.best,
         }
 
+    def _save(self) -> None:
+        save_checkpoint(self.checkpoint_path, "distiller", self._config(), self._state())
+
     def _restore(self, path: Path) -> dict:
-        ckpt = load_checkpoint(
-            path, required=("heads", "optimizer", "scheduler", "epoch", "seeds"), what="distillation checkpoint"
-        )
-        if ckpt.get("student") != self.student.student_config() or ckpt["seeds"] != self.seeds:
-            raise ValueError(
-                f"checkpoint {path} is of a student {ckpt.get('student')} with seeds {ckpt['seeds']}, not "
+        ckpt = load_checkpoint(path, "distiller", required=("heads", "optimizer", "scheduler", "epoch"))
+        saved = ckpt.config
+        if saved.get("student") != self.student.student_config() or saved.get("seeds") != self.seeds:
+            raise CheckpointError(
+                f"checkpoint {path} is of a student {saved.get('student')} with seeds {saved.get('seeds')}, not "
                 f"{self.student.student_config()} with seeds {self.seeds}: use another out_dir or the same settings."
             )
-        for student, head in zip(self.students, ckpt["heads"], strict=True):
+        state = ckpt.state
+        for student, head in zip(self.students, state["heads"], strict=True):
             student.head.load_state_dict(head)
-        self.optimizer.load_state_dict(ckpt["optimizer"])
-        self.scheduler.load_state_dict(ckpt["scheduler"])
-        self.epoch, self.history, self.best = ckpt["epoch"], ckpt["history"], ckpt["best"]
-        return ckpt
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.epoch, self.history, self.best = state["epoch"], state["history"], state["best"]
+        return state
 
     def _epoch_indices(self, epoch: int) -> list[torch.Tensor]:
         """Per step, the [members, batch] dataset indices: each member's own shuffle,
@@ -339,60 +360,65 @@ class Distiller:
         Returns:
             One dict per epoch trained so far: the loss terms and ``loss`` (averaged over
             the members when several seeds train), ``member_loss`` (each member's total),
-            ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``projected``.
+            ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``pushed``.
         """
-        cfg = self.config
-        ckpt = self.checkpoint_path
-        if not (self._started and resume):  # a second fit() on this object just continues
-            self._start(resume)
-        end = cfg.epochs if until_epoch is None else min(until_epoch, cfg.epochs)
-        bar = tqdm(total=cfg.epochs, initial=self.epoch, desc="distill", unit="ep", disable=not self.progress)
-        for student in self.students:
-            student.train()
-        while self.epoch < end:
-            e = self.epoch
-            scale, tau = cfg.gumbel(e)
-            if self.has_prototypes:
-                for student in self.students:
-                    student.head.set_gumbel(scale, tau)
-                    student.head.freeze_representation(e >= cfg.epochs - cfg.freeze_last)
-                self._push()
-            lr = self.optimizer.param_groups[0]["lr"]
-            members = self._train_epoch(e)
-            self.scheduler.step()
-            self._pull()
-            projected = e in self.projection_epochs
-            if projected:
-                for student in self.students:
-                    project_prototypes(student.head, self.dataset)
-                self._push()
-            for i, (student, stats) in enumerate(zip(self.students, members, strict=True)):
-                best = self.best[i]
-                if e >= self.best_from and not projected and (best is None or stats["loss"] < best[0]):
-                    self.best[i] = (stats["loss"], {k: v.clone() for k, v in student.head.state_dict().items()})
-            stats = {k: sum(m[k] for m in members) / len(members) for k in members[0]}
-            stats.update(
-                member_loss=[m["loss"] for m in members],
-                epoch=e,
-                lr=lr,
-                gumbel_scale=scale,
-                gumbel_tau=tau,
-                projected=projected,
-            )
-            self.history.append(stats)
-            self.epoch += 1
-            if self.logger is not None:
-                for k, v in stats.items():
-                    if k.startswith("loss") or k in ("lr", "gumbel_scale", "gumbel_tau"):
-                        self.logger.log_scalar(f"distill/{k}", float(v), step=e)
-            if ckpt is not None and self.writer:
-                save_checkpoint(self._state(), ckpt)
-            bar.update(1)
-            bar.set_postfix(loss=f"{stats['loss']:.4f}")
-        bar.close()
-        if self.epoch >= cfg.epochs:
-            self._finish()
+        with isolated_rng():  # every epoch seeds itself: the caller's random stream is left alone
+            if not (self._started and resume):  # a second fit() on this object just continues
+                self._start(resume)
+            cfg = self.config
+            end = cfg.epochs if until_epoch is None else min(until_epoch, cfg.epochs)
+            bar = tqdm(total=cfg.epochs, initial=self.epoch, desc="distill", unit="ep", disable=not self.progress)
+            for student in self.students:
+                student.train()
+            while self.epoch < end:
+                stats = self._run_epoch(self.epoch)
+                bar.update(1)
+                bar.set_postfix(loss=f"{stats['loss']:.4f}")
+            bar.close()
+            if self.epoch >= cfg.epochs:
+                self._finish()
         return self.history
+
+    def _set_epoch_schedules(self, e: int) -> tuple[float, float]:
+        """The Gumbel scale and temperature of epoch ``e``, and the frozen phase."""
+        cfg = self.config
+        scale, tau = cfg.gumbel(e)
+        if self.has_prototypes:
+            for student in self.students:
+                student.head.set_gumbel(scale, tau)
+                student.head.freeze_representation(e >= cfg.epochs - cfg.freeze_last)
+            self._to_stacked()
+        return scale, tau
+
+    def _run_epoch(self, e: int) -> dict:
+        """Train epoch ``e``, push if scheduled, keep the best, log and checkpoint."""
+        scale, tau = self._set_epoch_schedules(e)
+        lr = self.optimizer.param_groups[0]["lr"]
+        members = self._train_epoch(e)
+        self.scheduler.step()
+        self._from_stacked()
+        pushed = e in self.push_epochs
+        if pushed:
+            for student in self.students:
+                push_prototypes(student.head, self.dataset)
+            self._to_stacked()
+        for i, (student, stats) in enumerate(zip(self.students, members, strict=True)):
+            best = self.best[i]
+            if e >= self.best_from and not pushed and (best is None or stats["loss"] < best[0]):
+                self.best[i] = (stats["loss"], {k: v.clone() for k, v in student.head.state_dict().items()})
+        stats = {k: sum(m[k] for m in members) / len(members) for k in members[0]}
+        stats.update(
+            member_loss=[m["loss"] for m in members], epoch=e, lr=lr, gumbel_scale=scale, gumbel_tau=tau, pushed=pushed
+        )
+        self.history.append(stats)
+        self.epoch += 1
+        if self.logger is not None:
+            for k, v in stats.items():
+                if k.startswith("loss") or k in ("lr", "gumbel_scale", "gumbel_tau"):
+                    self.logger.log_scalar(f"distill/{k}", float(v), step=e)
+        if self.checkpoint_path is not None and self.writer:
+            self._save()
+        return stats
 
     def _finish(self) -> None:
         for student, seed, best in zip(self.students, self.seeds, self.best, strict=True):
@@ -401,6 +427,6 @@ class Distiller:
             student.eval()
             if self.out_dir is not None and self.writer:
                 student.save(self.out_dir / ("student.pt" if not self.stacked else f"student_seed{seed}.pt"))
-        self._push()
+        self._to_stacked()
         if self.out_dir is not None and self.writer:
             (self.out_dir / "history.json").write_text(json.dumps(self.history, indent=2))

@@ -6,25 +6,10 @@ import numpy as np
 import torch
 from sklearn.cluster import KMeans
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.data import TeacherDataset, action_groups
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
-__all__ = ["action_groups", "align_assignment", "init_prototypes", "kmeans_centroids"]
-
-
-def action_groups(labels: torch.Tensor, discrete: bool, num_actions: int) -> list[torch.Tensor]:
-    """Dataset indices of the states that belong to each action.
-
-    Discrete: the states where the teacher chose that action. Continuous: per action
-    dimension, the states whose |action| exceeds that dimension's mean |action| over the
-    dataset (the paper's rule; the reference code takes the threshold from the last
-    transition only, which is a bug).
-    """
-    if discrete:
-        return [(labels == a).nonzero().reshape(-1) for a in range(num_actions)]
-    magnitude = labels.abs()
-    threshold = magnitude.mean(0)
-    return [(magnitude[:, n] > threshold[n]).nonzero().reshape(-1) for n in range(num_actions)]
+__all__ = ["align_assignment", "init_prototypes", "kmeans_centroids"]
 
 
 def kmeans_centroids(dataset: TeacherDataset, num_slots: int, seed: int = 0, max_states: int = 50_000) -> torch.Tensor:

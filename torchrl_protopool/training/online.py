@@ -11,10 +11,10 @@ few more epochs; prototypes are still projected onto stored (real) states only.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -22,13 +22,14 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
-from torchrl_protopool.checkpoint import save_checkpoint
-from torchrl_protopool.data.teacher_dataset import LABEL_KEY, TeacherDataset
-from torchrl_protopool.evaluation import run_episodes
+from torchrl_protopool import keys
+from torchrl_protopool.data import TeacherDataset
+from torchrl_protopool.data.episodes import run_episodes
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import Teacher
+from torchrl_protopool.seeding import isolated_rng
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
-from torchrl_protopool.training.projection import project_prototypes
+from torchrl_protopool.training.push import push_prototypes
 
 __all__ = ["MixturePolicy", "OnlineConfig", "OnlineDistiller"]
 
@@ -63,7 +64,7 @@ class OnlineConfig:
     beta_decay: float = 0.5
     epochs_per_round: int = 4
     eval_episodes: int = 10
-    keep: str = "retrain"
+    keep: Literal["retrain", "best", "last"] = "retrain"
 
     def beta_at(self, r: int) -> float:
         return self.beta * self.beta_decay**r
@@ -72,24 +73,24 @@ class OnlineConfig:
 class MixturePolicy(TensorDictModuleBase):
     """Label each state with the teacher (action, logits, latent), act with the student
     from that latent, and execute the teacher's action instead with probability ``beta``.
-    The student's own choice is kept under ``"student_action"``."""
+    The student's own choice is kept under :data:`keys.STUDENT_ACTION`."""
 
     def __init__(self, teacher: Teacher, student: StudentPolicy, beta: float) -> None:
         super().__init__()
         self.teacher, self.student, self.beta = teacher, student, beta
         self.in_keys = list(teacher.in_keys)
-        self.out_keys = ["action", "student_action", LABEL_KEY, teacher.latent_key]
+        self.out_keys = [keys.ACTION, keys.STUDENT_ACTION, teacher.teacher_action_key, teacher.latent_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         self.teacher.label(tensordict)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             self.student.act_from_latent(tensordict)
-        student_action = tensordict.get("action")
+        student_action = tensordict.get(keys.ACTION)
         batch = tensordict.batch_size
         take = (torch.rand(batch) < self.beta).reshape(*batch, *([1] * (student_action.ndim - len(batch))))
-        teacher_action = tensordict.get(LABEL_KEY).to(student_action.dtype)
-        tensordict.set("student_action", student_action)
-        tensordict.set("action", torch.where(take, teacher_action, student_action))
+        teacher_action = tensordict.get(self.teacher.teacher_action_key).to(student_action.dtype)
+        tensordict.set(keys.STUDENT_ACTION, student_action)
+        tensordict.set(keys.ACTION, torch.where(take, teacher_action, student_action))
         return tensordict
 
 
@@ -105,8 +106,10 @@ class OnlineDistiller(Distiller):
     Keyword Args:
         out_dir: as :class:`Distiller`; the grown dataset is snapshotted to
             ``out_dir/online`` after each round, with the checkpoint, so an interrupted run
-            resumes at the last finished round; ``online.json`` and ``online_returns.png``
-            report each round (student return and fidelity on its own states, dataset size).
+            resumes at the last finished round; ``online.json`` reports each round (student
+            return and fidelity on its own states, dataset size; plot it with
+            :func:`~torchrl_protopool.explain.plot_online_rounds`). Under ``torch.distributed``
+            only rank 0 writes.
         **kwargs: the other :class:`Distiller` keywords.
 
     Examples:
@@ -150,8 +153,11 @@ class OnlineDistiller(Distiller):
     def capacity(self) -> int:
         return self.offline_size + self.online.rounds * self.online.frames_per_round
 
+    def _config(self) -> dict:
+        return {**super()._config(), "online": asdict(self.online)}
+
     def _state(self) -> dict:
-        return {**super()._state(), "rounds": self.rounds, "online": asdict(self.online), "best_round": self.best_round}
+        return {**super()._state(), "rounds": self.rounds, "best_round": self.best_round}
 
     def _restore(self, path: Path) -> dict:
         ckpt = super()._restore(path)
@@ -169,21 +175,25 @@ class OnlineDistiller(Distiller):
         history = super().fit(resume, until_epoch)
         if self.epoch < self.config.epochs:
             return history
+        with isolated_rng():  # the rounds seed themselves: the caller's random stream is left alone
+            self._fit_rounds(resume, until_round)
+        return self.history
+
+    def _fit_rounds(self, resume: bool, until_round: int | None) -> None:
         if not self.rounds and len(self.dataset) == self.offline_size:
             self._use_dataset(self.dataset.grown(self.capacity))
         end = self.online.rounds if until_round is None else min(until_round, self.online.rounds)
         while len(self.rounds) < end:
             self._round(len(self.rounds))
         if len(self.rounds) < self.online.rounds:
-            return self.history
+            return
         if self.online.keep == "retrain":
             self._retrain(resume)
         elif self.online.keep == "best" and self.best_round is not None:
             self.student.head.load_state_dict(self.best_round[2])
             self.student.eval()
-            if self.out_dir is not None:
+            if self.out_dir is not None and self.writer:
                 self.student.save(self.out_dir / "student.pt")
-        return self.history
 
     def _retrain(self, resume: bool) -> None:
         """Train the student afresh on the aggregated dataset (its own checkpoint in
@@ -197,7 +207,7 @@ class OnlineDistiller(Distiller):
             progress=self.progress,
         )
         self.retrain_history = final.fit(resume=resume)
-        if self.out_dir is not None:
+        if self.out_dir is not None and self.writer:
             self.student.save(self.out_dir / "student.pt")
 
     @property
@@ -212,7 +222,10 @@ class OnlineDistiller(Distiller):
 
     def collect_round(self, r: int) -> TensorDictBase:
         """Collect round ``r``'s states with the β-mixture, labelled by the teacher."""
-        torch.manual_seed(self.config.seed * 1_000_003 + 500_000 + r)
+        with isolated_rng(self.config.seed * 1_000_003 + 500_000 + r):  # β's draws: the caller's stream stays
+            return self._collect_round(r)
+
+    def _collect_round(self, r: int) -> TensorDictBase:
         env = self.env_factory()
         env.set_seed(self.config.seed * 1_000 + 100_000 + r)
         self.student.eval()
@@ -227,10 +240,10 @@ class OnlineDistiller(Distiller):
         batch = next(iter(collector))
         collector.shutdown()
         done = batch["next", "done"].reshape(-1)
-        first = int(self.dataset.storage["episode"].max()) + 1
-        batch["episode"] = first + torch.cumsum(done.long(), 0) - done.long()
-        batch["step"] = batch["step_count"].reshape(-1)
-        batch["source"] = torch.full((len(batch),), r + 1, dtype=torch.long)
+        first = int(self.dataset.all_rows[keys.EPISODE].max()) + 1
+        batch[keys.EPISODE] = first + torch.cumsum(done.long(), 0) - done.long()
+        batch[keys.STEP] = batch["step_count"].reshape(-1)
+        batch[keys.SOURCE] = torch.full((len(batch),), r + 1, dtype=torch.long)
         return batch
 
     def _round(self, r: int) -> None:
@@ -247,7 +260,7 @@ class OnlineDistiller(Distiller):
                 head.freeze_representation(frozen)
             losses.append(self._train_epoch(base + i)[0]["loss"])
             if self.movable_prototypes and i == on.epochs_per_round - 1:
-                project_prototypes(head, self.dataset)
+                push_prototypes(head, self.dataset)
         self.student.eval()
         report = {"round": r, "beta": on.beta_at(r), "dataset_size": len(self.dataset), "loss": losses[-1]}
         if on.eval_episodes > 0:
@@ -262,28 +275,8 @@ class OnlineDistiller(Distiller):
         self.rounds.append(report)
         # the kept model is now the latest: the offline best epoch must not come back on resume
         self.best = [None] * len(self.seeds)
-        if self.out_dir is not None:
+        if self.out_dir is not None and self.writer:
             self.dataset.save(self.out_dir / "online")
-            save_checkpoint(self._state(), self.checkpoint_path)
+            self._save()
             self.student.save(self.out_dir / "student.pt")
             (self.out_dir / "online.json").write_text(json.dumps(self.rounds, indent=2))
-            if on.eval_episodes > 0:
-                _plot_rounds(self.rounds, self.out_dir / "online_returns.png")
-
-
-def _plot_rounds(rounds: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3))
-    x = [r["round"] for r in rounds]
-    y = [r["return_mean"] for r in rounds]
-    err = [r["return_se"] if r["return_se"] is not None and math.isfinite(r["return_se"]) else 0 for r in rounds]
-    ax.errorbar(x, y, yerr=err, marker="o", capsize=3)
-    ax.set_xlabel("DAgger round")
-    ax.set_ylabel("student return (± SE)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

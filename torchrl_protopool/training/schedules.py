@@ -1,11 +1,12 @@
-"""Per-epoch schedules of the distillation: Gumbel-softmax sharpening and projection."""
+"""Per-epoch schedules of the distillation: Gumbel-softmax sharpening and the push of
+prototypes onto real states."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-__all__ = ["GumbelSchedule", "ProjectionSchedule"]
+__all__ = ["GumbelSchedule", "ProjectionSchedule", "PushSchedule"]
 
 
 @dataclass(frozen=True)
@@ -55,14 +56,15 @@ class GumbelSchedule:
 
 
 @dataclass(frozen=True)
-class ProjectionSchedule:
-    """Epochs after which prototypes are projected onto their nearest training state.
+class PushSchedule:
+    """Epochs after which prototypes are pushed onto their nearest training state
+    (:func:`~torchrl_protopool.training.push_prototypes`; the paper calls it projection).
 
     Default as the reference: every 2 epochs from epoch 10 (10, 12, …, 78 for 100 epochs
     with the last 20 frozen), plus always once after the last epoch before the frozen
     phase (79), so that the prototypes the kept model uses are real training states (the
-    reference trains its prototypes one more epoch after its last projection). ``stop``
-    bounds the periodic part. ``final_only`` keeps only that last projection (PW-Net*).
+    reference trains its prototypes one more epoch after its last push). ``stop`` bounds
+    the periodic part. ``final_only`` keeps only that last push (PW-Net*).
     """
 
     start: int = 10
@@ -78,3 +80,7 @@ class ProjectionSchedule:
             return [last_free]
         stop = min(self.stop if self.stop is not None else last_free - 1, last_free)
         return sorted({*range(self.start, stop + 1, self.every), last_free})
+
+
+#: deprecated name of :class:`PushSchedule` (kept for one release)
+ProjectionSchedule = PushSchedule

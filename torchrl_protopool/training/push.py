@@ -1,15 +1,18 @@
-"""Prototype projection: move each prototype onto the real training state nearest to it."""
+"""The push (ProtoPNet's name for it): move each prototype onto the real training state
+nearest to it in φ space, so that every prototype *is* a state the teacher visited."""
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 import torch.distributed as dist
 
-from torchrl_protopool.data.teacher_dataset import TeacherDataset
+from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.distributed import world
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
-__all__ = ["nearest_states", "project_prototypes"]
+__all__ = ["nearest_states", "project_prototypes", "push_prototypes"]
 
 
 @torch.no_grad()
@@ -46,7 +49,7 @@ def nearest_states(
 
 
 @torch.no_grad()
-def project_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384) -> torch.Tensor:
+def push_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384) -> torch.Tensor:
     """Replace each prototype by the latent of its nearest training state (in φ space) and
     record that state's dataset index in ``head.prototype_index``; returns the indices."""
     index, _ = nearest_states(head, dataset, chunk_size)
@@ -54,3 +57,9 @@ def project_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size:
     head.prototypes.copy_(latents)
     head.prototype_index.copy_(index)
     return index
+
+
+def project_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384) -> torch.Tensor:
+    """Deprecated name of :func:`push_prototypes` (kept for one release)."""
+    warnings.warn("project_prototypes is now push_prototypes", DeprecationWarning, stacklevel=2)
+    return push_prototypes(head, dataset, chunk_size)

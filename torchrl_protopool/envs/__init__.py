@@ -7,33 +7,14 @@ collection and evaluation read episode returns and step indices the same way.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 
-import torch
-from torchrl.envs import EnvBase, GymEnv, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import EnvBase, GymEnv, TransformedEnv
 
-__all__ = ["ENV_FACTORIES", "keep_num_threads", "make_env", "make_lunarlander", "with_counters"]
+from torchrl_protopool.envs.carracing import make_carracing
+from torchrl_protopool.envs.counters import keep_num_threads, with_counters
 
-
-@contextmanager
-def keep_num_threads() -> Iterator[None]:
-    """Restore torch's thread count on exit. Closing a batched env (``SerialEnv``,
-    ``ParallelEnv``, e.g. by ``collector.shutdown()``) resets it to the count torchrl was
-    imported with: a worker that chose 1 thread would run on 2 from there on, and stall
-    beside other processes on a busy machine (measured: 3 ms vs 216 ms per Pong forward)."""
-    threads = torch.get_num_threads()
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
-
-
-def with_counters(env: EnvBase) -> TransformedEnv:
-    """Append the ``StepCounter`` and ``RewardSum`` every env of the project carries."""
-    env = TransformedEnv(env, StepCounter())
-    env.append_transform(RewardSum())
-    return env
+__all__ = ["ENV_FACTORIES", "keep_num_threads", "make_carracing", "make_env", "make_lunarlander", "with_counters"]
 
 
 def make_lunarlander(continuous: bool = False, from_pixels: bool = False, **kwargs) -> TransformedEnv:
@@ -54,14 +35,8 @@ def make_lunarlander(continuous: bool = False, from_pixels: bool = False, **kwar
     return with_counters(env)
 
 
-def _carracing(**kwargs) -> EnvBase:
-    from torchrl_protopool.teachers.carracing import make_carracing  # it builds on this module
-
-    return make_carracing(**kwargs)
-
-
 ENV_FACTORIES: dict[str, Callable[..., EnvBase]] = {
-    "CarRacing-v3": _carracing,
+    "CarRacing-v3": make_carracing,
     "LunarLander-v3": make_lunarlander,
     "LunarLanderContinuous-v3": lambda **kw: make_lunarlander(continuous=True, **kw),
 }
