@@ -133,3 +133,39 @@ def test_stacked_members_match_their_single_losses_and_gradients(teacher):
     assert not torch.allclose(grads[0], grads[1])
     with pytest.raises(ValueError, match=r"\[3, batch\] tensordict"):
         stacked(batch[0])
+
+
+def test_out_keys_follow_the_head_and_reduction(teacher):
+    from torchrl_protopool import BCMLP
+
+    batch = _batch(teacher)
+    loss_fn = PrototypeDistillationLoss(SharedPWNet(teacher, 6, 2))
+    assert sorted(loss_fn(batch).keys()) == sorted(loss_fn.out_keys) and len(loss_fn.out_keys) == 5
+    mlp_loss = PrototypeDistillationLoss(BCMLP(teacher))
+    assert mlp_loss.out_keys == ["loss_distill"] and list(mlp_loss(batch).keys()) == ["loss_distill"]
+    student = SharedPWNet(teacher, 6, 2)
+    student.eval()  # no Gumbel noise: the three reductions see the same assignment
+    mean, total, none = (
+        PrototypeDistillationLoss(student, reduction=r, distill="kl")(batch) for r in ("mean", "sum", "none")
+    )
+    assert none["loss_distill"].shape == (16,) and none["loss_cluster"].shape == (16,)
+    assert none["loss_orthogonality"].shape == ()  # a property of the assignment, not of a state
+    for key in ("loss_distill", "loss_cluster", "loss_separation"):
+        torch.testing.assert_close(none[key].mean(), mean[key])
+        torch.testing.assert_close(none[key].sum(), total[key])
+    with pytest.raises(ValueError, match="reduction"):
+        PrototypeDistillationLoss(student, reduction="max")
+
+
+def test_renamed_labels_on_both_sides(teacher, dataset):
+    """A teacher writing its labels elsewhere, and the loss reading them there."""
+    from torchrl_protopool import keys, wrap_teacher
+
+    label_key = ("expert", "action")
+    renamed = wrap_teacher(teacher.actor, action_spec=teacher.action_spec, latent_dim=64, teacher_action_key=label_key)
+    rows = dataset.rows(torch.arange(8), keys=["observation"]).clone()
+    labelled = renamed.label(rows)
+    assert label_key in labelled.keys(True) and keys.TEACHER_ACTION not in labelled.keys(True)
+    loss_fn = PrototypeDistillationLoss(SharedPWNet(teacher, 4, 1))
+    loss_fn.set_keys(teacher_action=label_key)
+    assert torch.isfinite(loss_fn(labelled)["loss_distill"])
