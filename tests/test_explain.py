@@ -8,6 +8,7 @@ import shutil
 
 import pytest
 import torch
+from matplotlib.image import imread
 
 from torchrl_protopool import (
     BCMLP,
@@ -18,11 +19,18 @@ from torchrl_protopool import (
     collect_teacher_dataset,
     explain_decisions,
     interpretability_metrics,
+    keys,
     make_env,
     write_report,
 )
 from torchrl_protopool.cli import main as cli
-from torchrl_protopool.explain import explanation_to_dict, plot_assignment, plot_gallery, plot_timeline
+from torchrl_protopool.explain import (
+    explanation_to_dict,
+    plot_assignment,
+    plot_gallery,
+    plot_online_rounds,
+    plot_timeline,
+)
 from torchrl_protopool.explain.report import ACTION_NAMES
 
 
@@ -52,9 +60,9 @@ def test_explanation_adds_up_and_points_to_real_states(framed_run, teacher):
     protos = expl["prototypes"]
     head = student.head
     assert torch.equal(protos["dataset_index"], head.prototype_index)
-    assert torch.equal(protos["frame"], dataset.all_rows["frame"][head.prototype_index].as_subclass(torch.Tensor))
+    assert torch.equal(protos["frame"], dataset.all_rows[keys.FRAME][head.prototype_index].as_subclass(torch.Tensor))
     assert torch.equal(
-        protos["step"], dataset.all_rows["step"][head.prototype_index].reshape(-1).as_subclass(torch.Tensor)
+        protos["step"], dataset.all_rows[keys.STEP][head.prototype_index].reshape(-1).as_subclass(torch.Tensor)
     )
     assert torch.equal(expl["slots", "prototype"], head.assigned_prototypes())
     one = explain_decisions(student, make_env("LunarLander-v3").reset())
@@ -76,6 +84,20 @@ def test_figures_show_what_the_model_holds(framed_run, tmp_path):
     assert plot_gallery(expl, tmp_path / "gallery") == student.head.num_prototypes  # one real frame each
     dominant = plot_timeline(expl, tmp_path / "timeline")
     assert torch.equal(dominant, expl["states", "decision_prototypes"][:, 0])
+
+
+def test_online_rounds_plot_writes_a_png(tmp_path):
+    # a round without a standard error (one episode: None, or NaN from a JSON round trip) draws no bar
+    rounds = [
+        {"round": 0, "return_mean": -120.0, "return_se": 15.0},
+        {"round": 1, "return_mean": 40.0, "return_se": None},
+        {"round": 2, "return_mean": 180.0, "return_se": float("nan")},
+    ]
+    path = tmp_path / "online.png"
+    plot_online_rounds(rounds, path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    image = imread(path)
+    assert image.shape[:2] == (330, 550)  # the 5 × 3 in figure at 110 dpi
 
 
 def test_interpretability_metrics_are_consistent(framed_run):

@@ -44,6 +44,46 @@ def _prototype_table(head: PrototypeHead, dataset: TeacherDataset | None) -> Ten
     return table
 
 
+def _head_outputs(
+    student: StudentPolicy, head: PrototypeHead, td: TensorDictBase
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The student's greedy action on a [B] batch, and its head's output, similarities and
+    slot similarities, in eval mode (no Gumbel noise); the training mode is restored after."""
+    td = td.copy()
+    was_training = student.training
+    student.eval()
+    if student.latent_key not in td.keys(include_nested=True):
+        td = student.encoder(td)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = student.act_from_latent(td)
+    student.train(was_training)
+    output, sim, _, slot_sim, _ = head.eval()(td.get(student.latent_key))
+    head.train(was_training)
+    return td.get(keys.ACTION), output, sim, slot_sim
+
+
+def _attributions(
+    head: PrototypeHead, output: torch.Tensor, slot_sim: torch.Tensor, discrete: bool, top: int
+) -> dict[str, torch.Tensor]:
+    """Each slot's and each prototype's part of every output, the ``top`` prototypes per output
+    by |part|, the decision, and the prototypes ranked behind it."""
+    contribution = slot_sim.flatten(1).unsqueeze(1) * head.weight.unsqueeze(0)  # [B, N, N·K]
+    holder = head.assigned_prototypes().reshape(-1)  # prototype held by each of the N·K slots
+    per_proto = torch.zeros(output.shape[0], head.num_actions, head.num_prototypes)
+    filled = holder >= 0  # an empty slot (-1) belongs to no prototype
+    per_proto.index_add_(2, holder[filled], contribution[..., filled])
+    order = per_proto.abs().topk(min(top, head.num_prototypes), dim=-1).indices
+    decision = output.argmax(-1) if discrete else output.abs().argmax(-1)
+    return {
+        "contribution": contribution,
+        "prototype_contribution": per_proto,
+        "top_prototypes": order,
+        "top_contributions": per_proto.gather(-1, order),
+        "decision": decision,
+        "decision_prototypes": order[torch.arange(output.shape[0]), decision],
+    }
+
+
 @torch.no_grad()
 def explain_decisions(
     student: StudentPolicy, tensordict: TensorDictBase, dataset: TeacherDataset | None = None, top: int = 3
@@ -73,48 +113,27 @@ def explain_decisions(
         the index each slot holds) and ``prototypes`` [M] (see above).
 
     Examples:
-        >>> rollout = env.rollout(200, student)
-        >>> expl = explain_decisions(student, rollout, dataset)
-        >>> expl["states", "decision_prototypes"][:5]  # the prototypes behind 5 decisions
+        >>> from torchrl_protopool import SharedPWNet, make_env, wrap_teacher
+        >>> from torchrl_protopool.teachers import load_demo_teacher
+        >>> env = make_env("LunarLander-v3")
+        >>> teacher = wrap_teacher(load_demo_teacher(env), env=env)
+        >>> student = SharedPWNet(teacher, num_prototypes=6, num_slots=2)  # untrained: shapes only
+        >>> expl = explain_decisions(student, env.rollout(10, student))
+        >>> expl["states", "decision_prototypes"].shape  # the 3 prototypes behind each of 10 decisions
+        torch.Size([10, 3])
+        >>> expl = explain_decisions(trained_student, rollout, dataset)  # doctest: +SKIP
+        >>> expl["prototypes", "episode"]  # doctest: +SKIP
     """
     head = prototype_head(student)
     single = tensordict.batch_dims == 0
     td = tensordict.unsqueeze(0) if single else tensordict.reshape(-1)
-    td = td.copy()
-    was_training = student.training
-    student.eval()
-    if student.latent_key not in td.keys(include_nested=True):
-        td = student.encoder(td)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = student.act_from_latent(td)
-    student.train(was_training)
-    output, sim, _, slot_sim, _ = head.eval()(td.get(student.latent_key))
-    head.train(was_training)
-    batch, n, k, m = output.shape[0], head.num_actions, head.num_slots, head.num_prototypes
-    contribution = slot_sim.flatten(1).unsqueeze(1) * head.weight.unsqueeze(0)  # [B, N, N·K]
-    holder = head.assigned_prototypes().reshape(-1)  # prototype held by each of the N·K slots
-    per_proto = torch.zeros(batch, n, m)
-    filled = holder >= 0
-    per_proto.index_add_(2, holder[filled], contribution[..., filled])
-    top = min(top, m)
-    order = per_proto.abs().topk(top, dim=-1).indices
-    decision = output.argmax(-1) if student.discrete else output.abs().argmax(-1)
+    action, output, sim, slot_sim = _head_outputs(student, head, td)
+    ranked = _attributions(head, output, slot_sim, student.discrete, top)
     states = TensorDict(
-        {
-            "action": td.get(keys.ACTION),
-            "output": output,
-            "similarity": sim,
-            "slot_similarity": slot_sim,
-            "contribution": contribution,
-            "prototype_contribution": per_proto,
-            "top_prototypes": order,
-            "top_contributions": per_proto.gather(-1, order),
-            "decision": decision,
-            "decision_prototypes": order[torch.arange(batch), decision],
-        },
-        [batch],
+        {"action": action, "output": output, "similarity": sim, "slot_similarity": slot_sim, **ranked},
+        [output.shape[0]],
     )
-    slots = TensorDict({"prototype": head.assigned_prototypes()}, [n, k])
+    slots = TensorDict({"prototype": head.assigned_prototypes()}, [head.num_actions, head.num_slots])
     out = TensorDict({"states": states, "slots": slots, "prototypes": _prototype_table(head, dataset)}, [])
     if single:
         out["states"] = states[0]

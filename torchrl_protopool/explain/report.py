@@ -13,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 from torchrl_protopool.data import TeacherDataset
@@ -60,7 +61,9 @@ def _fmt(value: object) -> str:
     return "–" if value is None else str(value)
 
 
-def _episode(student: StudentPolicy, env_factory: Callable[..., EnvBase], steps: int, seed: int):
+def _episode(
+    student: StudentPolicy, env_factory: Callable[..., EnvBase], steps: int, seed: int
+) -> tuple[TensorDictBase, torch.Tensor]:
     """One greedy episode of the student with rendered frames: the rollout and its frames."""
     env = env_factory()
     if "pixels" not in env.observation_spec.keys():
@@ -83,29 +86,15 @@ def _save_image(image: torch.Tensor, path: Path) -> None:
     plt.imsave(path, image.numpy())
 
 
-def write_report(
-    out_dir: str | Path,
+def _write_figures(
+    out: Path,
     student: StudentPolicy,
     dataset: TeacherDataset,
-    env_factory: Callable[..., EnvBase],
-    *,
-    run_metrics: dict | None = None,
-    action_names: Sequence[str] | None = None,
-    steps: int = 400,
-    decisions: int = 5,
-    seed: int = 20_000,
-) -> Path:
-    """Write ``out_dir/index.html`` with its images beside it: the assignment matrix, the
-    prototype gallery, the interpretability metrics, the run's reward/fidelity table
-    (``run_metrics``, e.g. ``metrics.json`` of ``protopool demo``), a timeline and a GIF of
-    one evaluation episode, and a few of its decisions explained. Returns the HTML path.
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    n = student.head.num_actions
-    names = list(action_names) if action_names is not None else [f"action {a}" for a in range(n)]
-    rollout, frames = _episode(student, env_factory, steps, seed)
-    expl = explain_decisions(student, rollout, dataset)
+    expl: TensorDictBase,
+    frames: torch.Tensor,
+    names: list[str],
+) -> dict:
+    """The explanation and metrics as JSON, and the page's figures; returns the metrics."""
     (out / "explanation.json").write_text(json.dumps(explanation_to_dict(expl)))
     plot_assignment(student, out / "assignment", names)
     plot_gallery(expl, out / "gallery", names)
@@ -113,48 +102,53 @@ def write_report(
     save_episode_video(frames, expl, out / "episode.gif")
     metrics = interpretability_metrics(student, dataset)
     (out / "interpretability.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
 
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>protopool report</title><style>{_STYLE}</style>"]
-    parts.append(f"</head><body><h1>Prototype student report: {html.escape(type(student).__name__)}</h1>")
-    if run_metrics:
-        rows = []
-        for name, res in run_metrics.items():
-            if isinstance(res, dict) and "return_mean" in res:
-                fid = res.get("fidelity", {})
-                rows.append(
-                    [name, _fmt(res["return_mean"]), _fmt(res.get("return_se")), res.get("episodes")]
-                    + [_fmt(fid.get(k)) for k in ("accuracy", "dataset_accuracy", "mse", "dataset_mse")]
-                )
-        header = ["policy", "return", "± SE", "episodes", "accuracy (own)", "accuracy (dataset)", "MSE (own)"]
-        parts += ["<h2>Reward and fidelity</h2>", _table([*header, "MSE (dataset)"], rows, "run-table")]
-    parts += ["<h2>Prototype assignment</h2>", '<img src="assignment.png" alt="assignment matrix">']
-    parts += ["<h2>Prototypes: the real training states they were projected onto</h2>"]
-    parts += ['<img src="gallery.png" alt="prototype gallery">']
+
+def _run_section(run_metrics: dict) -> list[str]:
+    """The reward/fidelity table: one row per policy entry that holds a ``return_mean``."""
+    rows = []
+    for name, res in run_metrics.items():
+        if isinstance(res, dict) and "return_mean" in res:
+            fid = res.get("fidelity", {})
+            rows.append(
+                [name, _fmt(res["return_mean"]), _fmt(res.get("return_se")), res.get("episodes")]
+                + [_fmt(fid.get(k)) for k in ("accuracy", "dataset_accuracy", "mse", "dataset_mse")]
+            )
+    header = ["policy", "return", "± SE", "episodes", "accuracy (own)", "accuracy (dataset)", "MSE (own)"]
+    return ["<h2>Reward and fidelity</h2>", _table([*header, "MSE (dataset)"], rows, "run-table")]
+
+
+def _metrics_section(metrics: dict, names: Sequence[str]) -> list[str]:
+    """Per-prototype usage, sharing and purity, and per-action slot orthogonality."""
     proto_rows = [
         [f"p{p}", _fmt(metrics["usage"][p]), metrics["sharing"][p], _fmt(metrics["purity"][p])]
         for p in range(len(metrics["usage"]))
     ]
-    parts += ["<h2>Interpretability metrics</h2>"]
-    parts.append(
+    summary = (
         f"<p>dead prototypes: {metrics['dead'] or 'none'}; shared between actions: {metrics['shared'] or 'none'}; "
         f"assignment sharpness: {metrics['sharpness']:.3f}</p>"
     )
-    parts.append(
-        _table(["prototype", "usage", "actions holding it", f"purity (k={metrics['purity_k']})"], proto_rows, "metrics")
-    )
-    parts.append(
-        _table(
-            ["action", "slot orthogonality (max cosine)"],
-            [[names[a], _fmt(v)] for a, v in enumerate(metrics["slot_orthogonality"])],
-            "orthogonality",
-        )
-    )
-    parts += [f"<h2>An evaluation episode ({len(rollout)} steps)</h2>", '<img src="timeline.png" alt="timeline">']
-    parts += ['<p><img src="episode.gif" alt="episode video"></p>', "<h2>Explained decisions</h2>"]
+    proto_header = ["prototype", "usage", "actions holding it", f"purity (k={metrics['purity_k']})"]
+    ortho_rows = [[names[a], _fmt(v)] for a, v in enumerate(metrics["slot_orthogonality"])]
+    return [
+        "<h2>Interpretability metrics</h2>",
+        summary,
+        _table(proto_header, proto_rows, "metrics"),
+        _table(["action", "slot orthogonality (max cosine)"], ortho_rows, "orthogonality"),
+    ]
+
+
+def _decisions_section(
+    out: Path, expl: TensorDictBase, frames: torch.Tensor, names: Sequence[str], decisions: int
+) -> list[str]:
+    """Up to ``decisions`` evenly spaced steps, each with its frame, the frame of the prototype
+    that drove it and its ranked prototypes, then all of them in one table."""
     images = prototype_images(expl)
     states = expl["states"]
-    rows = []
-    picks = torch.linspace(0, len(rollout) - 1, min(decisions, len(rollout))).round().long().tolist()
+    steps = states.batch_size[0]
+    parts, rows = [], []
+    picks = torch.linspace(0, steps - 1, min(decisions, steps)).round().long().tolist()
     for i, t in enumerate(dict.fromkeys(picks)):
         _save_image(frames[t], out / f"decision{i}.png")
         top = int(states["decision_prototypes"][t, 0])
@@ -175,6 +169,62 @@ def write_report(
         )
         rows.append([t, names[decision], ranked])
     parts.append(_table(["step", "decision", "top prototypes (contribution, similarity)"], rows, "decisions"))
+    return parts
+
+
+def write_report(
+    out_dir: str | Path,
+    student: StudentPolicy,
+    dataset: TeacherDataset,
+    env_factory: Callable[..., EnvBase],
+    *,
+    run_metrics: dict | None = None,
+    action_names: Sequence[str] | None = None,
+    steps: int = 400,
+    decisions: int = 5,
+    seed: int = 20_000,
+) -> Path:
+    """Write ``out_dir/index.html`` with its images beside it: the assignment matrix, the
+    prototype gallery, the interpretability metrics, the run's reward/fidelity table
+    (``run_metrics``, e.g. ``metrics.json`` of ``protopool demo``), a timeline and a GIF of
+    one evaluation episode, and a few of its decisions explained. Returns the HTML path.
+
+    Args:
+        out_dir: the folder to write the page, its images and ``explanation.json`` /
+            ``interpretability.json`` into (created if missing).
+        student: a prototype student (SharedPWNet, PWNet, PWNetStar).
+        dataset: the teacher dataset it was trained on (its prototypes' real states).
+        env_factory: builds the evaluation env; called with ``from_pixels=True`` when the
+            plain env renders no ``"pixels"``.
+        run_metrics: per policy, ``return_mean``, ``return_se``, ``episodes`` and ``fidelity``.
+        action_names: figure labels per action (e.g. :data:`ACTION_NAMES`).
+        steps: the most steps of the explained episode.
+        decisions: how many of its decisions to explain in full.
+        seed: the episode's reset seed.
+
+    Examples:
+        >>> page = write_report("runs/report", student, dataset,  # doctest: +SKIP
+        ...                     lambda **kw: make_env("LunarLander-v3", **kw), action_names=ACTION_NAMES["demo"])
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    n = student.head.num_actions
+    names = list(action_names) if action_names is not None else [f"action {a}" for a in range(n)]
+    rollout, frames = _episode(student, env_factory, steps, seed)
+    expl = explain_decisions(student, rollout, dataset)
+    metrics = _write_figures(out, student, dataset, expl, frames, names)
+    title = f"<title>protopool report</title><style>{_STYLE}</style>"
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'>{title}"]
+    parts.append(f"</head><body><h1>Prototype student report: {html.escape(type(student).__name__)}</h1>")
+    if run_metrics:
+        parts += _run_section(run_metrics)
+    parts += ["<h2>Prototype assignment</h2>", '<img src="assignment.png" alt="assignment matrix">']
+    parts += ["<h2>Prototypes: the real training states they were projected onto</h2>"]
+    parts += ['<img src="gallery.png" alt="prototype gallery">']
+    parts += _metrics_section(metrics, names)
+    parts += [f"<h2>An evaluation episode ({len(rollout)} steps)</h2>", '<img src="timeline.png" alt="timeline">']
+    parts += ['<p><img src="episode.gif" alt="episode video"></p>', "<h2>Explained decisions</h2>"]
+    parts += _decisions_section(out, expl, frames, names, decisions)
     parts.append("</body></html>")
     page = out / "index.html"
     page.write_text("\n".join(parts))
