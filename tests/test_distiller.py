@@ -80,7 +80,7 @@ def test_several_seeds_train_at_once_and_resume(dataset, teacher, tmp_path):
         for (name, x), y in zip(a.head.state_dict().items(), b.head.state_dict().values(), strict=True):
             assert torch.equal(x, y), name
     other_seeds = Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(6), seeds=[3, 4], out_dir=tmp_path / "b")
-    with pytest.raises(ValueError, match="seeds"):
+    with pytest.raises(CheckpointError, match="seeds"):
         other_seeds.fit()
 
 

@@ -50,7 +50,7 @@ def test_rounds_append_states_labelled_by_the_teacher(teacher, dataset, tmp_path
     head = d.student.head
     assert torch.equal(head.prototypes.detach(), latents[head.prototype_index])  # still real stored states
     assert [r["dataset_size"] for r in d.rounds] == [len(dataset) + 200, len(dataset) + 400]
-    assert "accuracy" in d.rounds[0]["fidelity"] and (tmp_path / "online_returns.png").exists()
+    assert "accuracy" in d.rounds[0]["fidelity"] and json.loads((tmp_path / "online.json").read_text()) == d.rounds
     assert json.loads((tmp_path / "online.json").read_text())[1]["beta"] == pytest.approx(0.25)
 
 

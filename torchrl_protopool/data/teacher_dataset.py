@@ -21,7 +21,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
-from tensordict import MemoryMappedTensor, TensorDictBase
+from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
@@ -29,7 +29,11 @@ from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl_protopool import keys
 from torchrl_protopool.modules.teacher import action_index
 
-__all__ = ["DatasetError", "RowReader", "TeacherDataset", "new_buffer"]
+__all__ = ["IN_MEMORY_BYTES", "DatasetError", "InMemoryRows", "RowReader", "TeacherDataset", "new_buffer"]
+
+#: the size up to which training loads the entries it reads into RAM (or onto the GPU) once
+#: instead of reading rows from the memory maps per batch (see ``TeacherDataset.batch_rows``)
+IN_MEMORY_BYTES = 4 * 2**30
 
 FORMAT = "torchrl_protopool.teacher_dataset/1"
 
@@ -95,6 +99,7 @@ class RowReader:
     ) -> None:
         source = dataset.buffer.storage._storage  # the whole storage: its leaves know their files
         self._source = source if keys is None else source.select(*keys)
+        self._keys = list(keys) if keys is not None else list(self._source.keys(True, True))
         self._len = len(dataset)
         leaves = list(self._source.values(True, True))
         self._row_bytes = [t[0].numel() * t.element_size() for t in leaves]
@@ -118,6 +123,53 @@ class RowReader:
             cost = [rows.numel() * max(b, _FAULT_AROUND) for b in self._row_bytes]
         self._resident += sum(min(c, f) for c, f in zip(cost, self._file_bytes, strict=True))
         return rows
+
+    def tensors(self, index: torch.Tensor) -> list[torch.Tensor]:
+        """The entries at ``index`` as plain tensors, in the order of the reader's keys."""
+        rows = self[index]
+        return [rows.get(k).as_subclass(torch.Tensor) for k in self._keys]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the entries read, over the whole dataset."""
+        return sum(b * self._len for b in self._row_bytes)
+
+
+class InMemoryRows:
+    """The dataset's ``keys`` loaded once into plain tensors on ``device`` (pinned first
+    when it is a GPU), read by indexing: what a training step needs when they fit in memory.
+
+    Reading a batch from the memory maps costs a row gather per entry and a TensorDict per
+    step; indexing a tensor in memory costs neither. Rows come back in the dataset's order,
+    so the same indices give the same batches as a :class:`RowReader`.
+
+    Examples:
+        >>> rows = InMemoryRows(dataset, ["latent", ("teacher", "action")])
+        >>> latent, label = rows.tensors(torch.arange(32))
+    """
+
+    def __init__(self, dataset: TeacherDataset, keys: Sequence[NestedKey], device: torch.device | str = "cpu") -> None:
+        self.keys = list(keys)
+        self.device = torch.device(device)
+        chunks = [chunk for _, chunk in dataset.iter_chunks(keys=self.keys)]
+        whole = torch.cat(chunks) if len(chunks) > 1 else chunks[0]
+        if self.device.type == "cuda":
+            whole = whole.pin_memory()
+        self._tensors = [whole.get(k).as_subclass(torch.Tensor).to(self.device) for k in self.keys]
+        self._len = len(dataset)
+
+    def __len__(self) -> int:
+        return self._len
+
+    def tensors(self, index: torch.Tensor) -> list[torch.Tensor]:
+        """The entries at ``index``, in the order of ``keys``."""
+        index = index.to(self.device)
+        return [t[index] for t in self._tensors]
+
+    def __getitem__(self, index: torch.Tensor) -> TensorDictBase:
+        """The rows at ``index`` as a TensorDict (for code that wants one)."""
+        values = self.tensors(index)
+        return TensorDict(dict(zip(self.keys, values, strict=True)), batch_size=index.shape, device=self.device)
 
 
 class TeacherDataset:
@@ -203,6 +255,18 @@ class TeacherDataset:
     def reader(self, keys: Sequence[NestedKey] | None = None, remap_bytes: int = 256 * 2**20) -> RowReader:
         """A :class:`RowReader` of ``keys`` (for many random reads, e.g. training batches)."""
         return RowReader(self, keys, remap_bytes)
+
+    def batch_rows(
+        self, keys: Sequence[NestedKey], device: torch.device | str = "cpu", in_memory: bool | None = None
+    ) -> InMemoryRows | RowReader:
+        """Where a training loop reads ``keys`` from: :class:`InMemoryRows` on ``device``
+        when ``in_memory`` (default: when those entries take at most :data:`IN_MEMORY_BYTES`),
+        else a :class:`RowReader` streaming them from the memory maps. Both give the same
+        rows for the same indices."""
+        reader = self.reader(keys)
+        if in_memory is None:
+            in_memory = reader.nbytes <= IN_MEMORY_BYTES
+        return InMemoryRows(self, keys, device) if in_memory else reader
 
     def rows(self, index: torch.Tensor | Sequence[int], keys: Sequence[NestedKey] | None = None) -> TensorDictBase:
         """The rows at ``index`` (an in-memory copy; only ``keys`` if given)."""

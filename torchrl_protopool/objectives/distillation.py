@@ -197,17 +197,16 @@ class PrototypeDistillationLoss(LossModule):
         keys = [*self.student_network.in_keys, self.tensor_keys.teacher_action]
         return keys + ([self.tensor_keys.teacher_logits] if self.distill == "kl" else [])
 
-    def _distill(self, output: torch.Tensor, td: TensorDictBase) -> torch.Tensor:
+    def _distill(self, output: torch.Tensor, target: torch.Tensor, teacher_logits: torch.Tensor | None) -> torch.Tensor:
         """The distillation term; ``"mean"`` keeps torch's own batch reductions (batch-mean
         MSE, cross-entropy, ``batchmean`` KL), the others reduce the per-state values."""
-        target = td.get(self.tensor_keys.teacher_action)
         mean = self.reduction == "mean"
         if self.distill == "mse":
             if mean:
                 return F.mse_loss(output, target.to(output.dtype))
             per_state = F.mse_loss(output, target.to(output.dtype), reduction="none").mean(-1)
         elif self.distill == "kl":
-            teacher_logp = td.get(self.tensor_keys.teacher_logits).log_softmax(-1)
+            teacher_logp = teacher_logits.log_softmax(-1)
             student_logp = output.log_softmax(-1)
             if mean:
                 return F.kl_div(student_logp, teacher_logp, log_target=True, reduction="batchmean")
@@ -218,8 +217,7 @@ class PrototypeDistillationLoss(LossModule):
             per_state = F.cross_entropy(output, action_index(target), reduction="none")
         return self._reduce(per_state)
 
-    def _state_actions(self, td: TensorDictBase) -> torch.Tensor:
-        target = td.get(self.tensor_keys.teacher_action)
+    def _state_actions(self, target: torch.Tensor) -> torch.Tensor:
         if self.discrete:
             return action_index(target)
         magnitude = target.abs()
@@ -228,7 +226,7 @@ class PrototypeDistillationLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.num_members is None:
-            return self._member_losses(tensordict, self.student_network_params)
+            return TensorDict(self.losses(*self._read(tensordict)), batch_size=[])
         if tensordict.batch_dims < 2 or tensordict.shape[0] != self.num_members:
             raise ValueError(
                 f"this loss trains {self.num_members} students at once: give it a [{self.num_members}, batch] "
@@ -237,35 +235,40 @@ class PrototypeDistillationLoss(LossModule):
         # one vmapped call for all members: each its own parameters, batch and Gumbel noise
         return vmap(self._member_losses, (0, 0), randomness="different")(tensordict, self.student_network_params)
 
+    def _read(self, td: TensorDictBase) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor | None]:
+        inputs = [td.get(key) for key in self.student_network.in_keys]
+        logits = td.get(self.tensor_keys.teacher_logits) if self.distill == "kl" else None
+        return inputs, td.get(self.tensor_keys.teacher_action), logits
+
     def _member_losses(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
-        td = tensordict.copy()
+        with params.to_module(self.student_network):  # this member's slice of the stacked parameters
+            return TensorDict(self.losses(*self._read(tensordict)), batch_size=[])
+
+    def losses(
+        self, inputs: list[torch.Tensor], target: torch.Tensor, teacher_logits: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """The terms from tensors: the head's inputs (e.g. ``[latent]``), the teacher's
+        action and, for ``distill="kl"``, its logits. :meth:`forward` reads them from a
+        tensordict; a training loop holding plain tensors calls this directly and builds no
+        tensordict per step (one student; the stacked members go through :meth:`forward`)."""
         net = self.student_network
-        # Call the head's nn.Module and set its outputs ourselves: TensorDictModule's writer
-        # passes each output through TensorDict.from_any, which runs importlib's
-        # find_spec("pandas") every time (0.3 ms per output when pandas is absent).
-        with params.to_module(net):
-            outputs = net.module(*(td.get(key) for key in net.in_keys))
-        for key, value in zip(net.out_keys, outputs if isinstance(outputs, tuple) else (outputs,), strict=True):
-            td.set(key, value)
-        output = td.get(self.tensor_keys.output)
+        # the head's nn.Module itself: TensorDictModule's writer passes each output through
+        # TensorDict.from_any, which runs importlib's find_spec("pandas") every time
+        outputs = net.module(*inputs)
+        outputs = dict(zip(net.out_keys, outputs if isinstance(outputs, tuple) else (outputs,), strict=True))
+        distill = self._distill(outputs[self.tensor_keys.output], target, teacher_logits)
         if not self.has_prototypes:
-            return TensorDict({"loss_distill": self._distill(output, td)}, batch_size=[])
-        sim = td.get(self.tensor_keys.similarity)
-        assignment = td.get(self.tensor_keys.assignment)
+            return {"loss_distill": distill}
+        sim = outputs[self.tensor_keys.similarity]
+        assignment = outputs[self.tensor_keys.assignment]
         assignment = assignment.reshape(-1, *assignment.shape[-3:])[0]  # the same for every state
         # prototypes present in any slot of each action: [N, M], soft while training
-        present = assignment.sum(-1).clamp(max=1.0)[self._state_actions(td)]
-        cluster = self._reduce(-(sim * present).max(-1).values)
-        separation = self._reduce((sim * (1 - present)).max(-1).values)
-        weight = params["module", "weight"]
+        present = assignment.sum(-1).clamp(max=1.0)[self._state_actions(target)]
         c = self.coeffs
-        return TensorDict(
-            {
-                "loss_distill": self._distill(output, td),
-                "loss_orthogonality": c["orthogonality"] * slot_orthogonality(assignment),
-                "loss_cluster": c["cluster"] * cluster,
-                "loss_separation": c["separation"] * separation,
-                "loss_l1": c["l1"] * (weight * self.off_action).abs().sum(),
-            },
-            batch_size=[],
-        )
+        return {
+            "loss_distill": distill,
+            "loss_orthogonality": c["orthogonality"] * slot_orthogonality(assignment),
+            "loss_cluster": c["cluster"] * self._reduce(-(sim * present).max(-1).values),
+            "loss_separation": c["separation"] * self._reduce((sim * (1 - present)).max(-1).values),
+            "loss_l1": c["l1"] * (net.module.weight * self.off_action).abs().sum(),
+        }

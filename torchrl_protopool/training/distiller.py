@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import InitVar, asdict, dataclass, field
@@ -15,7 +14,6 @@ from typing import Literal
 import torch
 import torch.distributed as dist
 from tensordict import TensorDict
-from torchrl.data import SamplerWithoutReplacement
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from tqdm.auto import tqdm
 
@@ -122,6 +120,13 @@ class Distiller:
             seeds: ``student_seed<s>.pt``) go.
         logger: ``"csv"`` (default), ``"tensorboard"``, a torchrl ``Logger``, or ``None``.
         progress: show a tqdm bar.
+        device: where the heads train (default: cuda when available, else cpu); at the end
+            they go back to the device of the student's (frozen) encoder, so the policy acts
+            where its teacher does.
+        in_memory: load the entries the loss reads into tensors on ``device`` once (default:
+            when they take at most :data:`~torchrl_protopool.data.teacher_dataset.IN_MEMORY_BYTES`),
+            or stream every batch from the dataset's memory maps (``False``). The batches are
+            the same either way.
 
     Examples:
         >>> distiller = Distiller(student, dataset, DistillConfig(epochs=30), out_dir="runs/s0")
@@ -142,6 +147,8 @@ class Distiller:
         out_dir: str | Path | None = None,
         logger: str | Logger | None = "csv",
         progress: bool = True,
+        device: torch.device | str | None = None,
+        in_memory: bool | None = None,
     ) -> None:
         self.dataset = dataset
         self.config = config or DistillConfig()
@@ -168,6 +175,12 @@ class Distiller:
                 f"the loss module trains {self.loss_module.num_members or 1} students, the distiller "
                 f"{len(self.seeds)} seeds: build it from the list of students."
             )
+        self.device = torch.device(device if device is not None else "cuda" if torch.cuda.is_available() else "cpu")
+        self.home = next(iter(student.encoder.parameters()), torch.empty(0)).device
+        for s in self.students:
+            s.head.to(self.device)
+        self.loss_module.to(self.device)
+        self.in_memory = in_memory
         self._use_dataset(dataset)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         # under torch.distributed every rank trains the same model; rank 0 alone writes
@@ -189,10 +202,14 @@ class Distiller:
         self._reset_state()
 
     def _use_dataset(self, dataset: TeacherDataset) -> None:
-        """Train on ``dataset``; per batch only the stored keys the loss reads are gathered
-        (not frames, not observations)."""
+        """Train on ``dataset``; only the stored keys the loss reads are gathered (not
+        frames, not observations), into memory once when they fit (see ``in_memory``)."""
         self.dataset = dataset
-        self._data = dataset.reader(self.loss_module.in_keys)
+        keys = self.loss_module.in_keys
+        if self.stacked:  # the vmapped loss takes a [members, batch] tensordict
+            self._data = dataset.reader(keys)
+        else:
+            self._data = dataset.batch_rows(keys, self.device, self.in_memory)
 
     @property
     def student(self) -> StudentPolicy:
@@ -201,7 +218,10 @@ class Distiller:
 
     def _reset_state(self) -> None:
         cfg = self.config
-        self.optimizer = torch.optim.Adam(self.loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        # foreach: one kernel per step for all the head's parameters (they are small and many)
+        self.optimizer = torch.optim.Adam(
+            self.loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True
+        )
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=cfg.lr_gamma)
         self.history: list[dict] = []
         self.best: list[tuple[float, dict] | None] = [None] * len(self.seeds)
@@ -287,16 +307,15 @@ class Distiller:
         return state
 
     def _epoch_indices(self, epoch: int) -> list[torch.Tensor]:
-        """Per step, the [members, batch] dataset indices: each member's own shuffle,
-        drawn by a fresh ``SamplerWithoutReplacement`` seeded from its seed and the epoch."""
-        storage = self.dataset.buffer.storage
-        steps = math.ceil(len(self.dataset) / self.config.batch_size)
+        """Per step, the [members, batch] dataset indices: each member's own shuffle of the
+        whole dataset, seeded from its seed and the epoch, in batches (the last one shorter):
+        the permutation and batches a fresh ``SamplerWithoutReplacement(drop_last=False)``
+        draws, without a sampler call per step."""
         per_member = []
         for seed in self.seeds:
             torch.manual_seed(seed * 1_000_003 + epoch)
-            sampler = SamplerWithoutReplacement(drop_last=False)
-            per_member.append([sampler.sample(storage, self.config.batch_size)[0] for _ in range(steps)])
-        return [torch.stack([torch.as_tensor(m[step]) for m in per_member]) for step in range(steps)]
+            per_member.append(torch.randperm(len(self.dataset)).split(self.config.batch_size))
+        return [torch.stack(step) for step in zip(*per_member, strict=True)]
 
     def _train_epoch(self, epoch: int) -> list[dict]:
         """One epoch; per member, its mean loss terms and ``loss`` (their sum).
@@ -312,7 +331,8 @@ class Distiller:
                 f"epoch {epoch}: this student has nothing left to train (its representation is frozen in the last "
                 f"freeze_last={self.config.freeze_last} epochs, and its assignment and W are fixed): set freeze_last=0."
             )
-        sums: dict[str, torch.Tensor] = {}
+        sums: torch.Tensor | float = 0.0  # [terms + total, members], weighted by the batch size
+        names: list[str] = []
         n = 0
         batches = self._epoch_indices(epoch)
         torch.manual_seed(self.seeds[0] * 1_000_003 + epoch + 1)  # the Gumbel noise
@@ -320,16 +340,9 @@ class Distiller:
         for index in batches:
             global_size = index.shape[-1]
             index = torch.tensor_split(index, size_world, dim=-1)[rank]  # this rank's slice
-            batch = self._data[index] if self.stacked else self._data[index[0]]
-            losses = self.loss_module(batch)
-            terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
+            terms = self._batch_losses(index)
             member_total = sum(terms.values())
-            if not torch.isfinite(member_total).all():
-                bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
-                raise NonFiniteLossError(
-                    f"epoch {self.epoch}: {bad} became non-finite; lower the learning rate "
-                    f"(lr={self.config.lr}) or check the dataset with TeacherDataset.check_finite()."
-                )
+            self._check_finite(terms, member_total)
             self.optimizer.zero_grad()
             size = index.shape[-1]
             # members share no parameter: each gets its own gradient
@@ -337,10 +350,32 @@ class Distiller:
             if size_world > 1:
                 average_gradients(self.loss_module.parameters())
             self.optimizer.step()
-            for k, v in (*terms.items(), ("loss", member_total)):
-                sums[k] = sums.get(k, 0.0) + v.detach() * size
+            names = [*terms, "loss"]
+            sums = sums + torch.stack([*terms.values(), member_total]).detach().reshape(len(names), -1) * size
             n += size
-        if size_world > 1:  # epoch means over the whole dataset, identical on every rank
+        return self._epoch_means(dict(zip(names, sums, strict=True)), n)
+
+    def _batch_losses(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The loss terms of one step: the stacked members through the vmapped forward; one
+        student from plain tensors (no tensordict per step)."""
+        if self.stacked:
+            return {k: v for k, v in self.loss_module(self._data[index]).items() if k.startswith("loss_")}
+        values = self._data.tensors(index[0])
+        n_inputs = len(self.loss_module.student_network.in_keys)
+        return self.loss_module.losses(values[:n_inputs], *values[n_inputs:])
+
+    def _check_finite(self, terms: dict[str, torch.Tensor], total: torch.Tensor) -> None:
+        if not torch.isfinite(total).all():
+            bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
+            raise NonFiniteLossError(
+                f"epoch {self.epoch}: {bad} became non-finite; lower the learning rate "
+                f"(lr={self.config.lr}) or check the dataset with TeacherDataset.check_finite()."
+            )
+
+    def _epoch_means(self, sums: dict[str, torch.Tensor], n: int) -> list[dict]:
+        """Per member, the epoch's mean of each term (over the whole dataset under
+        torch.distributed, identical on every rank)."""
+        if world()[1] > 1:
             keys = sorted(sums)
             flat = torch.stack([sums[k].reshape(-1) for k in keys] + [torch.full_like(sums[keys[0]].reshape(-1), n)])
             dist.all_reduce(flat)
@@ -424,6 +459,7 @@ class Distiller:
         for student, seed, best in zip(self.students, self.seeds, self.best, strict=True):
             if best is not None:
                 student.head.load_state_dict(best[1])
+            student.head.to(self.home)
             student.eval()
             if self.out_dir is not None and self.writer:
                 student.save(self.out_dir / ("student.pt" if not self.stacked else f"student_seed{seed}.pt"))

@@ -250,7 +250,7 @@ class OnlineDistiller(Distiller):
         cfg, on = self.config, self.online
         self.dataset.append(self.collect_round(r))
         self._use_dataset(self.dataset)
-        head = self.student.head
+        head = self.student.head.to(self.device)  # the offline phase left it on its encoder's device
         self.student.train()
         base = cfg.epochs + r * (on.epochs_per_round + 1)  # epoch numbers continue: distinct seeds
         losses = []
@@ -261,6 +261,7 @@ class OnlineDistiller(Distiller):
             losses.append(self._train_epoch(base + i)[0]["loss"])
             if self.movable_prototypes and i == on.epochs_per_round - 1:
                 push_prototypes(head, self.dataset)
+        head.to(self.home)
         self.student.eval()
         report = {"round": r, "beta": on.beta_at(r), "dataset_size": len(self.dataset), "loss": losses[-1]}
         if on.eval_episodes > 0:

@@ -30,8 +30,9 @@ def nearest_states(
     lo, hi = len(dataset) * rank // world_size, len(dataset) * (rank + 1) // world_size
     best = torch.full((head.num_prototypes,), float("inf"))
     index = torch.full((head.num_prototypes,), -1, dtype=torch.long)
+    device = head.prototypes.device
     for start, chunk in dataset.iter_chunks(chunk_size, keys=[dataset.latent_key], rows=(lo, hi)):
-        d = head.sq_distance(chunk.get(dataset.latent_key).float())
+        d = head.sq_distance(chunk.get(dataset.latent_key).float().to(device)).cpu()
         value, arg = d.min(0)
         better = value < best
         best[better], index[better] = value[better], arg[better] + start
