@@ -108,3 +108,23 @@ def test_nan_latents_stop_training_clearly(dataset, teacher, tmp_path):
     distiller = Distiller(SharedPWNet(teacher, 4, 2), bad, _config(2, init="random"), logger=None, progress=False)
     with pytest.raises(NonFiniteLossError, match="non-finite"):
         distiller.fit()
+
+
+def test_in_memory_and_streamed_batches_train_the_same_student(dataset, teacher):
+    """Loading the entries into RAM once or reading each batch from the memory maps gives
+    the same rows for the same indices, hence the same run."""
+    from torchrl_protopool.data import InMemoryRows, RowReader
+
+    keys = ["latent", ("teacher", "action")]
+    index = torch.randperm(len(dataset))[:40]
+    in_ram, streamed = dataset.batch_rows(keys, in_memory=True), dataset.batch_rows(keys, in_memory=False)
+    assert isinstance(in_ram, InMemoryRows) and isinstance(streamed, RowReader)
+    for a, b in zip(in_ram.tensors(index), streamed.tensors(index), strict=True):
+        assert torch.equal(a, b)
+    runs = []
+    for in_memory in (True, False):
+        student = SharedPWNet(teacher, 6, 2)
+        cfg = _config(4)
+        Distiller(student, dataset, cfg, logger=None, progress=False, device="cpu", in_memory=in_memory).fit()
+        runs.append(student.head.state_dict())
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])

@@ -2,10 +2,19 @@
 
 from torchrl_protopool.data.collect import collect_teacher_dataset
 from torchrl_protopool.data.states import action_groups, select_pwnet_prototypes
-from torchrl_protopool.data.teacher_dataset import DatasetError, RowReader, TeacherDataset, new_buffer
+from torchrl_protopool.data.teacher_dataset import (
+    IN_MEMORY_BYTES,
+    DatasetError,
+    InMemoryRows,
+    RowReader,
+    TeacherDataset,
+    new_buffer,
+)
 
 __all__ = [
+    "IN_MEMORY_BYTES",
     "DatasetError",
+    "InMemoryRows",
     "RowReader",
     "TeacherDataset",
     "action_groups",
