@@ -47,5 +47,6 @@ def test_demo_pipeline_tiny(tmp_path):
     assert (
         metrics["report"] == str(tmp_path / "report" / "index.html") and (tmp_path / "report" / "gallery.png").exists()
     )
-    assert json.loads((tmp_path / "run.json").read_text())["teacher"] == "demo"
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run == {"teacher": "demo", "weights": None, "data": "data", "student": "student/student.pt"}
     assert TeacherDataset.load(tmp_path / "data").all_rows["frame"].shape[1:] == (80, 120, 3)

@@ -1,4 +1,8 @@
-"""``protopool``: train a teacher, collect its dataset, distil, evaluate, or run the demo."""
+"""``protopool``: train a teacher, collect its dataset, distil, evaluate, explain, or run the demo.
+
+Every command writes a ``run.json`` in its ``--out`` that the next one reads, so the chain
+``protopool collect``, ``protopool distill``, ``protopool evaluate``, ``protopool explain runs/distill``
+needs no path flags."""
 
 from __future__ import annotations
 
@@ -6,30 +10,53 @@ import argparse
 import functools
 import json
 import sys
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import torch
+from torchrl.envs import ExplorationType
 
-from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.checkpoint import CheckpointError
+from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
+from torchrl_protopool.explain import plot_online_rounds
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
-from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.policy import SpecMismatchError, StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
-from torchrl_protopool.modules.teacher import wrap_teacher
+from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, wrap_teacher
 from torchrl_protopool.pipeline import DemoConfig, format_table, run_demo, write_metrics
+from torchrl_protopool.runs import RUN_FILE, find_data, read_run, require, teacher_of, write_run
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
 from torchrl_protopool.teachers.ppo import PPOConfig, carracing_config, ppo_teacher_encoder, train_ppo_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 from torchrl_protopool.training.online import OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.schedules import PushSchedule
 
+__all__ = ["build_parser", "main"]
+
 TEACHER_HELP = (
     "'demo' (the bundled LunarLander teacher), 'carracing-ppo' (the project's CarRacing PPO), a "
-    "third-party teacher (lunarlander-ac, lunarlander-td3, pong-dqn; see --weights), or the teacher.pt "
-    "written by train-teacher"
+    "third-party teacher (lunarlander-ac, lunarlander-td3, pong-dqn; see --weights), the teacher.pt "
+    "written by train-teacher, or train-teacher's --out folder"
 )
+WEIGHTS_HELP = (
+    "a third-party teacher's state dict (default: ../shared/teachers), or a teacher.pt for carracing-ppo "
+    "(default: the shipped one)"
+)
+#: the errors a user can fix from the command line: printed as one line (``--debug``: traceback)
+USER_ERRORS = (CheckpointError, DatasetError, TeacherSplitError, SpecMismatchError, FileNotFoundError, ValueError)
+EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
+
+
+def _teacher_spec(spec: str) -> str:
+    """``--teacher`` for :func:`load_named_teacher`: a folder of train-teacher stands for its teacher."""
+    folder = Path(spec)
+    if folder.is_dir() and (folder / RUN_FILE).is_file():
+        return teacher_of(read_run(folder, "train-teacher"), folder, "train-teacher")[0]
+    return spec
 
 
 def _train_teacher(args: argparse.Namespace) -> dict:
@@ -41,6 +68,7 @@ def _train_teacher(args: argparse.Namespace) -> dict:
     else:
         cfg = PPOConfig(env_name=args.env, **{"total_frames": 1_500_000, **overrides})
     actor, summary = train_ppo_teacher(cfg, args.out)
+    write_run(args.out, teacher=Path(args.out) / "teacher.pt", weights=None)
     res = run_episodes(cfg.make_env, actor, args.eval_episodes, seed=args.seed + 10_000)
     teacher = wrap_teacher(actor, ppo_teacher_encoder(actor, cfg), env=cfg.make_env())
     metrics = {"teacher": res, "train": summary, "latent_dim": teacher.latent_dim, "config": asdict(cfg)}
@@ -48,35 +76,69 @@ def _train_teacher(args: argparse.Namespace) -> dict:
     return metrics
 
 
+def _exploration(value: str) -> tuple[str, float | None]:
+    """``--exploration``: a mode, or (for one more release) ``sample`` or an epsilon."""
+    if value in EXPLORATION_TYPES:
+        return value, None
+    if value == "sample":
+        print("warning: --exploration sample is deprecated: use --exploration random", file=sys.stderr)
+        return "random", None
+    try:
+        epsilon = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected deterministic or random, got {value!r}") from None
+    print(f"warning: --exploration {value} is deprecated: use --epsilon {value}", file=sys.stderr)
+    return "deterministic", epsilon
+
+
+def _exploration_kwargs(args: argparse.Namespace) -> dict:
+    """``collect_teacher_dataset``'s exploration keywords from ``--exploration``/``--epsilon``."""
+    mode, old_epsilon = args.exploration
+    if old_epsilon is not None and args.epsilon is not None:
+        raise ValueError("--exploration EPSILON and --epsilon both given: keep only --epsilon.")
+    epsilon = args.epsilon if args.epsilon is not None else old_epsilon
+    # epsilon only when asked for: the library's default means no epsilon-greedy
+    return {"exploration_type": EXPLORATION_TYPES[mode], **({"epsilon": epsilon} if epsilon is not None else {})}
+
+
 def _collect(args: argparse.Namespace) -> dict:
-    teacher, env_factory = load_named_teacher(args.teacher, args.weights)
+    spec = _teacher_spec(args.teacher)
+    teacher, env_factory = load_named_teacher(spec, args.weights)
     env_kwargs = {"from_pixels": True} if args.frame_size is not None else {}
     remote = args.workers > 1 or args.ray_address is not None
     env = functools.partial(env_factory, **env_kwargs) if remote else env_factory(**env_kwargs)
-    exploration = args.exploration if args.exploration in ("deterministic", "sample") else float(args.exploration)
     size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
     data = collect_teacher_dataset(
         env,
         teacher,
         args.episodes,
         Path(args.out) / "data",
-        exploration=exploration,
+        **_exploration_kwargs(args),
         frame_size=size,
         seed=args.seed,
         workers=args.workers,
         ray_address=args.ray_address,
         overwrite=args.overwrite,
     )
+    write_run(args.out, teacher=spec, weights=args.weights, data=Path(args.out) / "data")
     mean, se = mean_se(data.meta["teacher_returns"])
     print(f"{len(data)} states from {data.meta['episodes']} episodes, teacher return {mean:.2f}")
     return {"teacher": {"return_mean": mean, "return_se": se, "episodes": data.meta["episodes"]}, "states": len(data)}
 
 
-def _distill(args: argparse.Namespace) -> dict | None:
-    # under torchrun (WORLD_SIZE > 1) every rank trains on its slice of each batch
-    distributed = init_from_env()
-    teacher, env_factory = load_named_teacher(args.teacher, args.weights)
-    dataset = TeacherDataset.load(args.data, batch_size=args.batch_size)
+def _distill_inputs(args: argparse.Namespace) -> tuple[str, str | Path | None, Path]:
+    """``(teacher, weights, data folder)``: ``--teacher`` or the data's run.json, else ``demo``."""
+    data, run, folder = find_data(args.data)
+    if args.teacher is not None:
+        return _teacher_spec(args.teacher), args.weights, data
+    if folder is None:
+        print(f"no {RUN_FILE} beside {data}: distilling the 'demo' teacher (pass --teacher)", file=sys.stderr)
+        return "demo", args.weights, data
+    teacher, weights = teacher_of(run, folder, "collect")
+    return teacher, args.weights if args.weights is not None else weights, data
+
+
+def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset: TeacherDataset) -> Distiller:
     cfg = DistillConfig(
         epochs=args.epochs,
         batch_size=args.batch_size,
@@ -89,31 +151,50 @@ def _distill(args: argparse.Namespace) -> dict | None:
     )
     student = SharedPWNet(teacher, args.prototypes, args.slots)
     student.check_env(env_factory())
-    if args.online:
-        online = OnlineConfig(rounds=args.online, frames_per_round=args.online_frames, beta=args.beta, keep=args.keep)
-        distiller: Distiller = OnlineDistiller(
-            student,
-            dataset,
-            cfg,
-            teacher=teacher,
-            env_factory=env_factory,
-            online=online,
-            out_dir=args.out,
-            logger=args.logger,
-        )
-    else:
-        distiller = Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger)
+    if not args.online:
+        return Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger)
+    online = OnlineConfig(
+        rounds=args.online,
+        frames_per_round=args.online_frames,
+        beta=args.beta,
+        keep=args.keep,
+        eval_episodes=args.online_eval_episodes,
+    )
+    return OnlineDistiller(
+        student,
+        dataset,
+        cfg,
+        teacher=teacher,
+        env_factory=env_factory,
+        online=online,
+        out_dir=args.out,
+        logger=args.logger,
+    )
+
+
+def _distill(args: argparse.Namespace) -> dict | None:
+    # under torchrun (WORLD_SIZE > 1) every rank trains on its slice of each batch
+    distributed = init_from_env()
+    teacher_spec, weights, data = _distill_inputs(args)
+    teacher, env_factory = load_named_teacher(teacher_spec, weights)
+    dataset = TeacherDataset.load(data, batch_size=args.batch_size)
+    distiller = _distiller(args, teacher, env_factory, dataset)
     history = distiller.fit(resume=not args.restart)
     if distributed and world()[0] != 0:
         return None  # rank 0 evaluates and writes
+    out = Path(args.out)
+    write_run(out, teacher=teacher_spec, weights=weights, data=data, student=out / "student.pt")
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
     if args.online:
         metrics["online"] = distiller.rounds
         # which student the metrics are of: a round's, or the one retrained on the aggregate
         retrained = len(distiller.retrain_history)
         metrics["online_kept"] = {"keep": args.keep, "round": distiller.kept_round, "retrain_epochs": retrained}
+        if any("return_mean" in r for r in distiller.rounds):  # the rounds ran evaluation episodes
+            plot_online_rounds(distiller.rounds, out / "online_returns.png")
+            print(f"online rounds: {out / 'online_returns.png'}")
     if args.eval_episodes > 0:
-        metrics.update(_evaluate_pair(teacher, env_factory, student, args, dataset))
+        metrics.update(_evaluate_pair(teacher, env_factory, distiller.student, args, dataset))
     return metrics
 
 
@@ -130,11 +211,37 @@ def _evaluate_pair(teacher, env_factory, student, args: argparse.Namespace, data
     return results
 
 
+def _run_inputs(args: argparse.Namespace, folder: Path, need_data: bool) -> tuple[str, Any, Path, Path | None]:
+    """``(teacher, weights, student, data)``: the flags given, the rest from ``folder``'s run.json
+    (read only when a flag is missing, or to find the data when it is there)."""
+    missing = args.teacher is None or args.student is None or (need_data and args.data is None)
+    run = read_run(folder, "distill") if missing or (folder / RUN_FILE).is_file() else {}
+    if args.teacher is not None:
+        teacher, weights = _teacher_spec(args.teacher), args.weights
+    else:
+        teacher, weights = teacher_of(run, folder, "distill")
+        weights = args.weights if args.weights is not None else weights
+    student = Path(args.student) if args.student is not None else require(run, "student", folder, "distill")
+    if args.data is not None:
+        data: Path | None = find_data(args.data)[0]
+    else:
+        data = require(run, "data", folder, "collect") if need_data or run.get("data") else None
+    return teacher, weights, student, data
+
+
 def _evaluate(args: argparse.Namespace) -> dict:
-    teacher, env_factory = load_named_teacher(args.teacher, args.weights)
-    student = StudentPolicy.load(args.student, teacher)
-    dataset = TeacherDataset.load(args.data) if args.data else None
-    return _evaluate_pair(teacher, env_factory, student, args, dataset)
+    folder = args.run
+    if folder is None:  # the student's own run folder, when it has one
+        beside = Path(args.student).parent if args.student else None
+        folder = beside if beside is not None and (beside / RUN_FILE).is_file() else "runs/distill"
+    teacher_spec, weights, student_path, data = _run_inputs(args, Path(folder), need_data=False)
+    teacher, env_factory = load_named_teacher(teacher_spec, weights)
+    student = StudentPolicy.load(student_path, teacher)
+    dataset = TeacherDataset.load(data) if data is not None else None
+    results = _evaluate_pair(teacher, env_factory, student, args, dataset)
+    # what was evaluated: explain and evaluate --run read it like distill's
+    write_run(args.out, teacher=teacher_spec, weights=weights, data=data, student=student_path)
+    return results
 
 
 def _demo(args: argparse.Namespace) -> None:
@@ -149,12 +256,10 @@ def _demo(args: argparse.Namespace) -> None:
 
 def _explain(args: argparse.Namespace) -> None:
     run_dir = Path(args.run_dir)
-    run = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
-    teacher_name = args.teacher or run.get("teacher", "demo")
-    teacher, env_factory = load_named_teacher(teacher_name, args.weights)
-    student_path = Path(args.student) if args.student else run_dir / run.get("student", "student/student.pt")
+    teacher_spec, weights, student_path, data = _run_inputs(args, run_dir, need_data=True)
+    teacher, env_factory = load_named_teacher(teacher_spec, weights)
     student = StudentPolicy.load(student_path, teacher)
-    dataset = TeacherDataset.load(Path(args.data) if args.data else run_dir / run.get("data", "data"))
+    dataset = TeacherDataset.load(data)
     metrics_file = run_dir / "metrics.json"
     run_metrics = json.loads(metrics_file.read_text()) if metrics_file.exists() else None
     page = write_report(
@@ -163,27 +268,27 @@ def _explain(args: argparse.Namespace) -> None:
         dataset,
         env_factory,
         run_metrics=run_metrics,
-        action_names=ACTION_NAMES.get(teacher_name),
+        action_names=ACTION_NAMES.get(teacher_spec),
         steps=args.steps,
     )
     print(f"report: {page.resolve()}")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="protopool", description=__doc__)
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny nets run fastest on 1)")
-    sub = parser.add_subparsers(dest="command", required=True)
+# ---- the parser: one function per command adds its flags -----------------------------------------------------------
 
-    def command(name: str, fn, help_: str, out: str) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help_, description=help_)
-        p.set_defaults(fn=fn)
-        p.add_argument("--out", default=out, help=f"output folder (default: {out})")
-        p.add_argument("--seed", type=int, default=0)
-        return p
 
-    p = command(
-        "train-teacher", _train_teacher, "train a PPO teacher with TorchRL (resumes from --out)", "runs/teacher"
-    )
+def _out_seed(p: argparse.ArgumentParser, out: str) -> None:
+    p.add_argument("--out", default=out, help=f"output folder, where its {RUN_FILE} is written (default: {out})")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _teacher_flags(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
+    p.add_argument("--teacher", default=default, help=f"{TEACHER_HELP} (default: {default_help})")
+    p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
+
+
+def _train_teacher_flags(p: argparse.ArgumentParser) -> None:
+    _out_seed(p, "runs/teacher")
     p.add_argument("--env", default=DEMO_TEACHER_ENV)
     p.add_argument(
         "--frames",
@@ -195,78 +300,135 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-envs", type=int, default=None, help="default: 8 (CarRacing-v3: 4, in worker processes)")
     p.add_argument("--eval-episodes", type=int, default=20)
 
-    for name, fn, help_, out in (
-        ("collect", _collect, "collect a teacher dataset into a replay buffer on disk", "runs/collect"),
-        ("distill", _distill, "distil a teacher dataset into Shared-PW-Net (resumes from --out)", "runs/distill"),
-        ("evaluate", _evaluate, "evaluate a distilled student against its teacher", "runs/evaluate"),
-    ):
-        p = command(name, fn, help_, out)
-        p.add_argument("--teacher", default="demo", help=TEACHER_HELP)
-        p.add_argument(
-            "--weights",
-            default=None,
-            help="a third-party teacher's state dict (default: ../shared/teachers), or a teacher.pt for carracing-ppo "
-            "(default: the shipped one)",
-        )
-        if name == "collect":
-            p.add_argument("--episodes", type=int, default=30)
-            p.add_argument("--exploration", default="deterministic", help="deterministic, sample, or an epsilon")
-            p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
-            p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
-            p.add_argument("--workers", type=int, default=1, help="env worker processes (MultiSyncCollector)")
-            p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
-        if name in ("distill", "evaluate"):
-            p.add_argument("--data", default=None if name == "evaluate" else "runs/collect/data")
-            p.add_argument("--eval-episodes", type=int, default=30)
-        if name == "evaluate":
-            p.add_argument("--student", default="runs/distill/student.pt")
-        if name == "distill":
-            p.add_argument("--prototypes", type=int, default=8)
-            p.add_argument("--slots", type=int, default=2)
-            p.add_argument("--init", choices=("kmeans", "random"), default="kmeans")
-            p.add_argument("--distill", choices=("ce", "kl", "mse"), default=None, help="default: ce / mse")
-            p.add_argument("--epochs", type=int, default=100)
-            p.add_argument("--batch-size", type=int, default=32)
-            p.add_argument("--lr", type=float, default=0.01)
-            p.add_argument("--freeze-last", type=int, default=20)
-            # --projection-*: the names of earlier releases, kept for one more
-            p.add_argument("--push-start", "--projection-start", type=int, default=10, help="first push epoch")
-            p.add_argument("--push-every", "--projection-every", type=int, default=2, help="epochs between pushes")
-            p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
-            p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
-            p.add_argument("--online", type=int, default=0, help="DAgger rounds after the offline epochs (0: none)")
-            p.add_argument("--online-frames", type=int, default=2000, help="states collected per round")
-            p.add_argument(
-                "--beta", type=float, default=0.5, help="round 0's chance of the teacher's action (×0.5 per round)"
-            )
-            p.add_argument(
-                "--keep",
-                choices=("best", "last", "retrain"),
-                default="retrain",
-                help="the student left after the rounds: the round agreeing most on its own states, the last, "
-                "or a fresh one trained on the aggregated dataset",
-            )
 
-    p = sub.add_parser("explain", help="write the HTML explanation report of a run folder")
-    p.set_defaults(fn=_explain)
-    p.add_argument("run_dir", help="a run folder, e.g. runs/demo (reads its run.json)")
-    p.add_argument("--teacher", default=None, help=TEACHER_HELP + " (default: run.json's)")
-    p.add_argument("--weights", default=None)
-    p.add_argument("--student", default=None, help="default: RUN_DIR/student/student.pt")
-    p.add_argument("--data", default=None, help="default: RUN_DIR/data")
+def _collect_flags(p: argparse.ArgumentParser) -> None:
+    _out_seed(p, "runs/collect")
+    _teacher_flags(p, "demo", "demo")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument(
+        "--exploration",
+        type=_exploration,
+        default="deterministic",
+        metavar="{deterministic,random}",
+        help="how the teacher acts: its mode / greedy action, or a draw from its distribution "
+        "(the stored label is always its deterministic answer; 'sample' and an epsilon are still accepted)",
+    )
+    p.add_argument("--epsilon", type=float, default=None, help="epsilon-greedy on top (discrete teachers)")
+    p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
+    p.add_argument("--workers", type=int, default=1, help="env worker processes (MultiSyncCollector)")
+    p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
+
+
+def _distill_flags(p: argparse.ArgumentParser) -> None:
+    _out_seed(p, "runs/distill")
+    _teacher_flags(p, None, "the teacher in the run.json of --data or of its parent, else demo")
+    p.add_argument("--data", default="runs/collect", help="a run folder of collect, or its data folder")
+    p.add_argument("--eval-episodes", type=int, default=30)
+    p.add_argument("--prototypes", type=int, default=8)
+    p.add_argument("--slots", type=int, default=2)
+    p.add_argument("--init", choices=("kmeans", "random"), default="kmeans")
+    p.add_argument("--distill", choices=("ce", "kl", "mse"), default=None, help="default: ce / mse")
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=0.01)
+    p.add_argument("--freeze-last", type=int, default=20)
+    # --projection-*: the names of earlier releases, kept for one more
+    p.add_argument("--push-start", "--projection-start", type=int, default=10, help="first push epoch")
+    p.add_argument("--push-every", "--projection-every", type=int, default=2, help="epochs between pushes")
+    p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
+    p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+    _online_flags(p)
+
+
+def _online_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--online", type=int, default=0, help="DAgger rounds after the offline epochs (0: none)")
+    p.add_argument("--online-frames", type=int, default=2000, help="states collected per round")
+    p.add_argument(
+        "--online-eval-episodes", type=int, default=10, help="student episodes after each round (0: none, no plot)"
+    )
+    p.add_argument("--beta", type=float, default=0.5, help="round 0's chance of the teacher's action (×0.5 per round)")
+    p.add_argument(
+        "--keep",
+        choices=("best", "last", "retrain"),
+        default="retrain",
+        help="the student left after the rounds: the round agreeing most on its own states, the last, "
+        "or a fresh one trained on the aggregated dataset",
+    )
+
+
+def _evaluate_flags(p: argparse.ArgumentParser) -> None:
+    _out_seed(p, "runs/evaluate")
+    p.add_argument(
+        "--run",
+        default=None,
+        help=f"the run folder of distill whose {RUN_FILE} names the teacher, student and data not given as flags "
+        "(default: the folder of --student when it has one, else runs/distill)",
+    )
+    _teacher_flags(p, None, "the run's")
+    p.add_argument("--student", default=None, help="a student.pt (default: the run's)")
+    p.add_argument("--data", default=None, help="teacher dataset for fidelity on its states (default: the run's)")
+    p.add_argument("--eval-episodes", type=int, default=30)
+
+
+def _explain_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", help=f"a run folder of distill or demo, e.g. runs/distill (reads its {RUN_FILE})")
+    _teacher_flags(p, None, f"{RUN_FILE}'s")
+    p.add_argument("--student", default=None, help=f"default: {RUN_FILE}'s")
+    p.add_argument("--data", default=None, help=f"default: {RUN_FILE}'s")
     p.add_argument("--out", default=None, help="default: RUN_DIR/report")
     p.add_argument("--steps", type=int, default=400, help="steps of the explained evaluation episode")
 
-    p = command("demo", _demo, "bundled teacher → 30 episodes → Shared-PW-Net → evaluation", "runs/demo")
+
+def _demo_flags(p: argparse.ArgumentParser) -> None:
+    _out_seed(p, "runs/demo")
     p.add_argument("--epochs", type=int, default=None, help="distillation epochs (default 100)")
+
+
+class Command(NamedTuple):
+    name: str
+    run: Callable[[argparse.Namespace], dict | None]
+    help: str
+    flags: Callable[[argparse.ArgumentParser], None]
+
+
+COMMANDS = (
+    Command(
+        "train-teacher", _train_teacher, "train a PPO teacher with TorchRL (resumes from --out)", _train_teacher_flags
+    ),
+    Command("collect", _collect, "collect a teacher dataset into a replay buffer on disk", _collect_flags),
+    Command("distill", _distill, "distil a teacher dataset into Shared-PW-Net (resumes from --out)", _distill_flags),
+    Command("evaluate", _evaluate, "evaluate a distilled student against its teacher", _evaluate_flags),
+    Command("explain", _explain, "write the HTML explanation report of a run folder", _explain_flags),
+    Command("demo", _demo, "bundled teacher → 30 episodes → Shared-PW-Net → evaluation", _demo_flags),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``protopool`` argument parser: one sub-command per entry of :data:`COMMANDS`."""
+    parser = argparse.ArgumentParser(prog="protopool", description=__doc__)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny nets run fastest on 1)")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error, not one line")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for command in COMMANDS:
+        p = sub.add_parser(command.name, help=command.help, description=command.help)
+        p.set_defaults(fn=command.run)
+        command.flags(p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``protopool`` with ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    metrics = args.fn(args)
-    if metrics is not None:  # the demo writes its own; other torchrun ranks write nothing
+    try:
+        metrics = args.fn(args)
+    except USER_ERRORS as err:
+        if args.debug:
+            raise
+        print(f"error: {' '.join(str(err).split())}", file=sys.stderr)  # one line, whatever the message
+        return 1
+    if metrics is not None:  # demo and explain write their own; other torchrun ranks write nothing
         write_metrics(Path(args.out), metrics)
         print(f"metrics: {Path(args.out) / 'metrics.json'}")
     return 0

@@ -11,6 +11,7 @@ from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
+from torchrl_protopool.runs import write_run
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
 
@@ -92,8 +93,8 @@ def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool 
     metrics: dict = dict(results)
     metrics["dataset"] = {"states": len(dataset), "episodes": dataset.meta["episodes"]}
     metrics["distill"] = {"epochs": len(history), "final_loss": history[-1]["loss"]}
-    run = {"teacher": cfg.teacher, "student": "student/student.pt", "data": "data"}
-    (out_dir / "run.json").write_text(json.dumps(run, indent=2))
+    # the run folder explain and evaluate --run read (the layout the demo always had)
+    write_run(out_dir, teacher=cfg.teacher, weights=None, data=data_dir, student=out_dir / "student" / "student.pt")
     if cfg.report:
         page = write_report(
             out_dir / "report",

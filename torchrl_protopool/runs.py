@@ -1,0 +1,141 @@
+"""Run folders: the ``run.json`` every ``protopool`` command writes in its ``--out`` and the
+next command reads, so ``collect → distill → evaluate → explain`` chain without path flags.
+
+A ``run.json`` names the run's ``teacher`` (a teacher name such as ``demo``, or the path of a
+``train-teacher`` checkpoint), its ``weights`` (a path, or ``null``), its ``data`` (a teacher
+dataset folder) and its ``student`` (a ``student.pt``); a command writes the ones it knows.
+Paths are stored so that they resolve from the folder: relative to it when they lie inside
+it (the folder can be moved), absolute otherwise.
+
+Examples:
+    >>> write_run("runs/collect", teacher="demo", weights=None, data="runs/collect/data")  # doctest: +SKIP
+    >>> read_run("runs/collect")["data"]  # doctest: +SKIP
+    PosixPath('/home/me/runs/collect/data')
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from torchrl_protopool.teachers import BUNDLED_TEACHERS, TEACHER_LOADERS
+
+__all__ = ["PATH_FIELDS", "RUN_FILE", "RunError", "find_data", "read_run", "require", "teacher_of", "write_run"]
+
+RUN_FILE = "run.json"
+#: the fields that hold paths (``teacher`` too, when it is not a teacher name)
+PATH_FIELDS = ("weights", "data", "student")
+#: which command writes a run folder's ``run.json``, for the error messages
+_WRITERS = "protopool collect, distill, demo or train-teacher"
+
+
+class RunError(FileNotFoundError):
+    """A run folder lacks its ``run.json``, or the ``run.json`` names a file that is gone."""
+
+
+def _is_teacher_name(teacher: str) -> bool:
+    return teacher in BUNDLED_TEACHERS or teacher in TEACHER_LOADERS
+
+
+def _store(folder: Path, path: str | Path) -> str:
+    """``path`` relative to ``folder`` when inside it (so the folder can move), else absolute."""
+    absolute = Path(path).resolve()
+    try:
+        return absolute.relative_to(folder.resolve()).as_posix()
+    except ValueError:
+        return str(absolute)
+
+
+def write_run(folder: str | Path, **fields: Any) -> Path:
+    """Write ``folder/run.json`` with ``fields`` (``teacher``, ``weights``, ``data``,
+    ``student``, or any other JSON value); the paths among them may be given relative to the
+    working directory or absolute, and are stored so that they resolve from ``folder``.
+    Returns the path of the ``run.json``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    record = dict(fields)
+    for key in PATH_FIELDS:
+        if record.get(key) is not None:
+            record[key] = _store(folder, record[key])
+    teacher = record.get("teacher")
+    if teacher is not None and not _is_teacher_name(str(teacher)):
+        record["teacher"] = _store(folder, teacher)
+    path = folder / RUN_FILE
+    path.write_text(json.dumps(record, indent=2) + "\n")
+    return path
+
+
+def read_run(folder: str | Path, writer: str | None = None) -> dict[str, Any]:
+    """Read ``folder/run.json``, with ``weights``/``data``/``student`` as absolute
+    :class:`~pathlib.Path` s and ``teacher`` as a teacher name or an absolute path string.
+
+    Raises :class:`RunError` when there is no ``run.json``; ``writer`` (e.g. ``"distill"``)
+    names the command the message suggests."""
+    folder = Path(folder)
+    path = folder / RUN_FILE
+    if not path.is_file():
+        how = f"`protopool {writer} --out {folder}`" if writer else f"{_WRITERS} (--out {folder})"
+        raise RunError(f"{path} not found: {folder} is not a run folder; {how} writes one.")
+    try:
+        record = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise RunError(f"{path} is not valid JSON ({err}): rerun the command that wrote it.") from err
+    base = folder.resolve()
+    for key in PATH_FIELDS:
+        if record.get(key) is not None:
+            record[key] = base / record[key]  # an absolute stored path stays as it is
+    teacher = record.get("teacher")
+    if teacher is not None and not _is_teacher_name(str(teacher)):
+        record["teacher"] = str(base / teacher)
+    return record
+
+
+def require(run: dict[str, Any], key: str, folder: str | Path, writer: str) -> Path:
+    """The path ``run[key]`` of the ``run.json`` in ``folder``, checked to exist; a
+    :class:`RunError` that names ``writer`` (the command that makes it) otherwise."""
+    value = run.get(key)
+    if value is None:
+        raise RunError(
+            f"{Path(folder) / RUN_FILE} names no {key}: `protopool {writer} --out {folder}` writes a run with one."
+        )
+    path = Path(value)
+    if not path.exists():
+        raise RunError(
+            f"{Path(folder) / RUN_FILE} names {key} {path}, which does not exist: "
+            f"rerun `protopool {writer}` for it, or pass --{key}."
+        )
+    return path
+
+
+def teacher_of(run: dict[str, Any], folder: str | Path, writer: str) -> tuple[str, Path | None]:
+    """The ``(teacher, weights)`` of a run read from ``folder``, for
+    :func:`~torchrl_protopool.teachers.load_named_teacher`; a teacher or weights path that
+    is gone raises a :class:`RunError` naming ``writer``."""
+    teacher = run.get("teacher")
+    if teacher is None:
+        raise RunError(f"{Path(folder) / RUN_FILE} names no teacher: pass --teacher.")
+    if not _is_teacher_name(str(teacher)):
+        require(run, "teacher", folder, writer)
+    weights = require(run, "weights", folder, writer) if run.get("weights") is not None else None
+    return str(teacher), weights
+
+
+def find_data(path: str | Path) -> tuple[Path, dict[str, Any], Path | None]:
+    """Resolve a ``--data`` argument: a teacher dataset folder (``meta.json``) or a run
+    folder (``run.json`` naming its ``data``). Returns the dataset folder, the run record that
+    goes with it and that record's folder: the run folder's, else that of the dataset
+    folder's parent (as ``protopool collect --out DIR`` lays out ``DIR/data``), else ``{}``
+    and ``None``."""
+    path = Path(path)
+    if (path / "meta.json").is_file():
+        if (path.parent / RUN_FILE).is_file():
+            return path, read_run(path.parent), path.parent
+        return path, {}, None
+    if (path / RUN_FILE).is_file():
+        run = read_run(path)
+        return require(run, "data", path, "collect"), run, path
+    raise RunError(
+        f"{path} is neither a teacher dataset (meta.json) nor a run folder (run.json): "
+        f"`protopool collect --out {path}` writes one."
+    )
