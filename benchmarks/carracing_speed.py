@@ -4,7 +4,7 @@
 
 1. env: agent steps per second of one ``make_carracing`` env (random actions) at action
    repeat 4 and 8, which draws only the last frame of each repeat
-   (:class:`~torchrl_protopool.teachers.carracing.RenderLastFrameRepeat`), against
+   (:class:`~torchrl_protopool.envs.carracing.RenderLastFrameRepeat`), against
    ``GymEnv(frame_skip=8)``, which draws all 8;
 2. PPO update: samples per second of ``ClipPPOLoss`` forward + backward + Adam step on
    minibatches of 128 states, with the critic recomputing the conv trunk (a full critic) and
@@ -26,12 +26,8 @@ import torch
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_protopool.teachers.carracing import (
-    CarRacingGray,
-    build_carracing_actor_critic,
-    carracing_loss_networks,
-    make_carracing,
-)
+from torchrl_protopool.envs.carracing import CarRacingGray, make_carracing
+from torchrl_protopool.teachers.carracing import build_carracing_actor_critic, carracing_loss_networks
 
 
 def env_steps_per_s(frame_skip: int, steps: int, every_frame_drawn: bool = False) -> float:

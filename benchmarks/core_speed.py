@@ -26,12 +26,13 @@ from torchrl_protopool import (
     DistillConfig,
     Distiller,
     SharedPWNet,
+    Teacher,
     TeacherDataset,
     collect_teacher_dataset,
     make_env,
-    mean_se,
     wrap_teacher,
 )
+from torchrl_protopool.evaluation import mean_se
 from torchrl_protopool.teachers import load_demo_teacher
 
 matplotlib.use("Agg")
@@ -83,27 +84,9 @@ def epoch_times(distiller: Distiller, epochs: int) -> tuple[float, float | None]
     return mean_se(times)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", default="runs/demo/data", help="the demo's dataset (collected if missing)")
-    parser.add_argument("--out", default="benchmarks/results/core")
-    parser.add_argument("--epochs", type=int, default=5)
-    parser.add_argument("--collect-episodes", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=300)
-    parser.add_argument("--members", type=int, default=15, help="seeds trained together in one vmapped run")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-
-    env = make_env("LunarLander-v3")
-    teacher = wrap_teacher(load_demo_teacher(env), env=env)
-    if (Path(args.data) / "meta.json").exists():
-        dataset = TeacherDataset.load(args.data)
-    else:
-        dataset = collect_teacher_dataset(env, teacher, 30, args.data)
-
-    # 1. distillation epochs (each timed separately; no projection, no logging)
+def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset) -> dict:
+    """The three measurements, in this process (results as written to ``core_speed.json``)."""
+    # 1. distillation epochs (each timed separately; no push, no logging)
     student = SharedPWNet(teacher, 8, 2)
     cfg = DistillConfig(epochs=args.epochs, freeze_last=0, batch_size=32)
     epoch_mean, epoch_se = epoch_times(Distiller(student, dataset, cfg, logger=None, progress=False), args.epochs)
@@ -126,7 +109,7 @@ def main() -> None:
     collect_fps = len(collected) / (time.perf_counter() - t0)
     gym_fps = plain_gym_fps(teacher.actor.module[0].module, len(collected), seed=7)
 
-    results = {
+    return {
         "dataset_states": len(dataset),
         "distill_epoch_s": {"mean": epoch_mean, "se": epoch_se, "epochs": args.epochs, "batch_size": 32},
         "stacked_epoch_s": {
@@ -144,25 +127,51 @@ def main() -> None:
         },
         "torch_threads": torch.get_num_threads(),
     }
-    (out / "core_speed.json").write_text(json.dumps(results, indent=2))
 
+
+def plot(results: dict, path: Path) -> None:
+    """The ratios as bars, against 1 (equal speed)."""
     fig, ax = plt.subplots(figsize=(7.5, 3.2))
     labels = [
         "student/teacher\nforward, batch 1",
         "student/teacher\nforward, batch 256",
         "collector/plain gym\nframes/s",
-        f"{args.members} seeds vmapped\nvs one by one",
+        f"{results['stacked_epoch_s']['members']} seeds vmapped\nvs one by one",
     ]
-    speedup = results["stacked_epoch_s"]["speedup"]
+    forward, speedup = results["forward"], results["stacked_epoch_s"]["speedup"]
     values = [forward[0]["ratio"], forward[1]["ratio"], results["collection"]["ratio"], speedup]
     ax.bar(labels, values, color=["tab:blue", "tab:blue", "tab:orange", "tab:green"])
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     for i, v in enumerate(values):
         ax.text(i, v, f"{v:.2f}", ha="center", va="bottom")
     ax.set_ylabel("ratio (same process)")
-    ax.set_title(f"distillation: {epoch_mean:.2f} s/epoch on {len(dataset)} states")
+    epoch_s = results["distill_epoch_s"]["mean"]
+    ax.set_title(f"distillation: {epoch_s:.2f} s/epoch on {results['dataset_states']} states")
     fig.tight_layout()
-    fig.savefig(out / "core_speed.png", dpi=120)
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", default="runs/demo/data", help="the demo's dataset (collected if missing)")
+    parser.add_argument("--out", default="benchmarks/results/core")
+    parser.add_argument("--epochs", type=int, default=5)
+    parser.add_argument("--collect-episodes", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--members", type=int, default=15, help="seeds trained together in one vmapped run")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env("LunarLander-v3")
+    teacher = wrap_teacher(load_demo_teacher(env), env=env)
+    if (Path(args.data) / "meta.json").exists():
+        dataset = TeacherDataset.load(args.data)
+    else:
+        dataset = collect_teacher_dataset(env, teacher, 30, args.data)
+    results = measure(args, teacher, dataset)
+    (out / "core_speed.json").write_text(json.dumps(results, indent=2))
+    plot(results, out / "core_speed.png")
     print(json.dumps(results, indent=2))
 
 

@@ -1,8 +1,11 @@
-"""The paper's evaluation protocol, shared by ``benchmarks/table1.py`` and ``table2.py``.
+"""The paper's evaluation protocol, shared by ``table1.py``, ``table2.py`` and ``online.py``.
 
 One teacher dataset; for each model and seed an independently trained student, evaluated
 over its own episodes (the teacher on the same episodes); per-seed results written to disk
 as they finish, so an interrupted sweep resumes; mean ± standard error over seeds.
+
+It lives beside the scripts, not in the package: run them as ``python benchmarks/table1.py``
+(their folder is then on ``sys.path``, so they ``import harness``).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import multiprocessing as mp
 import textwrap
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -23,21 +26,28 @@ from tqdm.auto import tqdm
 
 from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset, select_pwnet_prototypes
 from torchrl_protopool.evaluation import evaluate, mean_se
-from torchrl_protopool.modules.baselines import BCMLP, PWNet, PWNetStar
-from torchrl_protopool.modules.policy import StudentPolicy
-from torchrl_protopool.modules.shared_pwnet import SharedPWNet
-from torchrl_protopool.modules.teacher import Teacher
+from torchrl_protopool.modules import BCMLP, PWNet, PWNetStar, SharedPWNet, StudentPolicy, Teacher
 from torchrl_protopool.teachers import load_named_teacher
-from torchrl_protopool.training.distiller import DistillConfig, Distiller
+from torchrl_protopool.training import DistillConfig, Distiller
 
 __all__ = [
+    "ACTING",
     "PROTOCOLS",
+    "Job",
     "ModelSpec",
     "Protocol",
     "add_protocol_arguments",
     "aggregate",
+    "collect_exploration",
+    "ensure_dataset",
+    "paper_models",
+    "parse_key_value",
+    "plan_jobs",
+    "run_job",
+    "run_jobs",
     "run_protocol",
     "run_table",
+    "seed_file",
     "write_table",
 ]
 
@@ -47,7 +57,8 @@ class ModelSpec:
     """A student family and its training settings.
 
     ``kind``: ``shared`` (Shared-PW-Net, ``prototypes`` × ``slots``, ``init``), ``pwnet``,
-    ``pwnet_star`` (``slots`` per action; ``final_projection`` for PW-Net*), ``bc_mlp``.
+    ``pwnet_star`` (``slots`` per action; ``final_push``: PW-Net*, its prototypes pushed onto
+    real states once, at the end; otherwise PW-Net**, pushed on the distiller's schedule), ``bc_mlp``.
     """
 
     name: str
@@ -55,8 +66,16 @@ class ModelSpec:
     prototypes: int = 8
     slots: int = 2
     init: str = "kmeans"
-    final_projection: bool = False
+    final_push: bool = False
     config: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelSpec:
+        """A spec from its fields (``final_projection``, the older name of ``final_push``, is read too)."""
+        d = dict(d)
+        if "final_projection" in d:
+            d.setdefault("final_push", d.pop("final_projection"))
+        return cls(**d)
 
     def build(self, teacher: Teacher, dataset: TeacherDataset) -> tuple[StudentPolicy, DistillConfig]:
         cfg = dict(self.config)
@@ -66,7 +85,7 @@ class ModelSpec:
             indices, w_prime = select_pwnet_prototypes(dataset)
             student = PWNet(teacher, indices, w_prime, prototype_latents=dataset.latents(indices))
         elif self.kind == "pwnet_star":
-            build = PWNetStar.pwnet_star if self.final_projection else PWNetStar.pwnet_star_star
+            build = PWNetStar.pwnet_star if self.final_push else PWNetStar.pwnet_star_star
             student = build(teacher, self.slots)
         elif self.kind == "bc_mlp":
             student = BCMLP(teacher)
@@ -87,7 +106,7 @@ def paper_models(prototypes: int, slots: int, discrete: bool) -> list[ModelSpec]
     return [
         ModelSpec(f"Shared-PW-Net P{prototypes}-S{slots} kmeans", "shared", prototypes, slots),
         ModelSpec("PW-Net", "pwnet", config=pw_config),
-        ModelSpec("PW-Net*", "pwnet_star", slots=star_slots, final_projection=True),
+        ModelSpec("PW-Net*", "pwnet_star", slots=star_slots, final_push=True),
         ModelSpec("PW-Net**", "pwnet_star", slots=star_slots),
         ModelSpec("BC-MLP", "bc_mlp", config={"freeze_last": 0}),
     ]
@@ -133,42 +152,156 @@ PROTOCOLS: dict[str, Protocol] = {
 }
 
 
-def _job(args: tuple) -> list[dict]:
-    """Train the students of one model, one per seed, in one vmapped run, then evaluate
-    each on its seed's episodes (``spec_dict`` None: evaluate the teacher on them); runs
-    in a worker process and writes each seed's row as soon as it is evaluated."""
-    teacher_name, weights, data_path, spec_dict, seeds, episodes, out_files, sample, eval_epsilon, eval_env = args
+#: the command line's ``--acting`` words, as the ExplorationType every policy acts with
+ACTING: dict[str, ExplorationType] = {
+    "deterministic": ExplorationType.DETERMINISTIC,
+    "sample": ExplorationType.RANDOM,
+}
+
+
+def collect_exploration(collect: str | float) -> dict:
+    """:attr:`Protocol.collect` as :func:`collect_teacher_dataset`'s ``exploration_type`` and
+    ``epsilon`` keywords: a float is epsilon-greedy around the teacher's greedy action."""
+    if isinstance(collect, float):
+        return {"exploration_type": ExplorationType.DETERMINISTIC, "epsilon": collect}
+    if collect not in ACTING:
+        raise ValueError(f"collect must be 'deterministic', 'sample' or a float epsilon, got {collect!r}.")
+    return {"exploration_type": ACTING[collect], "epsilon": 0.0}
+
+
+@dataclass(frozen=True)
+class Job:
+    """The missing seeds of one model (``spec`` None: the teacher), as one worker process
+    trains and evaluates them; plain data, so that it pickles into a spawn Pool."""
+
+    teacher_name: str
+    weights: str | Path | None
+    data_path: Path
+    episodes: int
+    exploration_type: ExplorationType
+    eval_epsilon: float
+    eval_env: dict
+    spec: ModelSpec | None = None
+    seeds: tuple[int, ...] = ()
+    out_files: tuple[Path, ...] = ()
+
+
+def _train(job: Job, teacher: Teacher, dataset: TeacherDataset) -> tuple[str, list]:
+    """The policies of ``job``'s seeds: its model's students, trained together, or the teacher."""
+    if job.spec is None:
+        return "teacher", [teacher.actor] * len(job.seeds)
+    template, cfg = job.spec.build(teacher, dataset)
+    if job.exploration_type is ExplorationType.RANDOM and teacher.discrete and job.spec.kind != "pwnet":
+        cfg.distill = "kl"  # match the sampling teacher's distribution, then sample from it
+    distiller = Distiller(template, dataset, cfg, seeds=list(job.seeds), logger=None, progress=False)
+    distiller.fit(resume=False)
+    return job.spec.name, distiller.students
+
+
+def run_job(job: Job) -> list[dict]:
+    """Train ``job``'s students, then evaluate each on its seed's episodes (the teacher on
+    the same ones); runs in a worker process and writes each seed's row once evaluated."""
     torch.set_num_threads(1)
-    teacher, env_factory = load_named_teacher(teacher_name, weights)
-    eval_factory = functools.partial(env_factory, **eval_env)
-    dataset = TeacherDataset.load(data_path)
-    if spec_dict is None:
-        name, policies = "teacher", [teacher.actor] * len(seeds)
-    else:
-        spec = ModelSpec(**spec_dict)
-        template, cfg = spec.build(teacher, dataset)
-        if sample and teacher.discrete and spec.kind != "pwnet":
-            cfg.distill = "kl"  # match the sampling teacher's distribution, then sample from it
-        distiller = Distiller(template, dataset, cfg, seeds=seeds, logger=None, progress=False)
-        distiller.fit(resume=False)
-        name, policies = spec.name, distiller.students
+    teacher, env_factory = load_named_teacher(job.teacher_name, job.weights)
+    eval_factory = functools.partial(env_factory, **job.eval_env)
+    dataset = TeacherDataset.load(job.data_path)
+    name, policies = _train(job, teacher, dataset)
     rows = []
-    for seed, policy, out_file in zip(seeds, policies, out_files, strict=True):
+    for seed, policy, out_file in zip(job.seeds, policies, job.out_files, strict=True):
         res = evaluate(
             eval_factory,
             {name: policy},
-            episodes,
+            job.episodes,
             seed=10_000 + 1_000 * seed,
             teacher=teacher,
             dataset=dataset,
-            exploration_type=ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC,
-            epsilon=eval_epsilon,
+            exploration_type=job.exploration_type,
+            epsilon=job.eval_epsilon,
             progress=False,
         )
-        row = {"model": name, "seed": seed, "eval_env": eval_env, **res[name]}
+        row = {"model": name, "seed": seed, "eval_env": job.eval_env, **res[name]}
         Path(out_file).parent.mkdir(parents=True, exist_ok=True)
         Path(out_file).write_text(json.dumps(row))
         rows.append(row)
+    return rows
+
+
+def seed_file(out_dir: Path, model: str, seed: int) -> Path:
+    """Where one (model, seed) row is kept: ``out_dir/runs/<model>/seed<s>.json``."""
+    return out_dir / "runs" / model.replace("*", "star").replace(" ", "_") / f"seed{seed}.json"
+
+
+def ensure_dataset(
+    teacher_name: str,
+    weights: str | Path | None,
+    data_path: Path,
+    episodes: int,
+    protocol: Protocol,
+    exploration_type: ExplorationType,
+) -> None:
+    """Collect the teacher dataset at ``data_path`` unless it is already there; a sampling
+    protocol (``RANDOM``) collects sampling, whatever ``protocol.collect`` says."""
+    if (data_path / "meta.json").exists():
+        return
+    teacher, env_factory = load_named_teacher(teacher_name, weights)
+    collect = "sample" if exploration_type is ExplorationType.RANDOM else protocol.collect
+    collect_teacher_dataset(
+        env_factory(), teacher, episodes, data_path, frame_size=protocol.frame_size, **collect_exploration(collect)
+    )
+
+
+def _load_row(out_file: Path, episodes: int, eval_env: dict) -> dict:
+    """A finished seed's row, if it was evaluated under the same protocol."""
+    row = json.loads(out_file.read_text())
+    if row["episodes"] != episodes or row.get("eval_env", {}) != eval_env:
+        raise ValueError(
+            f"{out_file} was evaluated over {row['episodes']} episodes in env {row.get('eval_env', {})}, "
+            f"not {episodes} in {eval_env}: use another --out for a different protocol, or the same "
+            "--episodes and --eval-env to resume."
+        )
+    return row
+
+
+def plan_jobs(
+    base: Job, models: list[ModelSpec], seeds: int, out_dir: Path, batch_size: int
+) -> tuple[list[Job], list[dict]]:
+    """The jobs of the (model, seed) pairs not yet on disk (the teacher first), and the rows
+    of those that are; ``batch_size`` is the prototype students' (PW-Net keeps its own)."""
+    jobs, rows = [], []
+    for spec in [None, *models]:
+        name = "teacher" if spec is None else spec.name
+        missing = []
+        for seed in range(seeds):
+            out_file = seed_file(out_dir, name, seed)
+            if out_file.exists():
+                rows.append(_load_row(out_file, base.episodes, base.eval_env))
+            else:
+                missing.append((seed, out_file))
+        if not missing:
+            continue
+        if spec is not None and spec.kind != "pwnet":
+            spec = replace(spec, config={"batch_size": batch_size, **spec.config})
+        todo, files = zip(*missing, strict=True)
+        jobs.append(replace(base, spec=spec, seeds=todo, out_files=files))
+    return jobs, rows
+
+
+def run_jobs(jobs: list[Job], workers: int, desc: str) -> list[dict]:
+    """Every job's rows: in a spawn Pool of ``workers`` processes when there are several
+    jobs (fork would copy this process's torch threads), otherwise here."""
+    rows: list[dict] = []
+    bar = tqdm(total=sum(len(job.seeds) for job in jobs), desc=desc, unit="run")
+    if workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for done in pool.imap_unordered(run_job, jobs):
+                rows += done
+                bar.update(len(done))
+    else:
+        for job in jobs:
+            done = run_job(job)
+            rows += done
+            bar.update(len(done))
+    bar.close()
     return rows
 
 
@@ -182,7 +315,7 @@ def run_protocol(
     weights: str | Path | None = None,
     dataset_episodes: int = 30,
     workers: int = 2,
-    acting: str = "deterministic",
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     protocol: Protocol | None = None,
     collect_only: bool = False,
     data_dir: Path | None = None,
@@ -195,10 +328,11 @@ def run_protocol(
     The seeds of one model train together (:class:`Distiller` with ``seeds``); the models
     and the teacher's evaluation are spread over ``workers`` processes.
 
-    ``acting="sample"``: the teacher collects and is evaluated sampling its actions, the
-    discrete prototype students are distilled with KL to its logits and sample too
-    (PW-Net's fixed W' keeps cross-entropy). Accuracy stays agreement with the teacher's
-    greedy action; ``dataset_executed_accuracy`` is agreement with the sampled one.
+    ``exploration_type=ExplorationType.RANDOM``: the teacher collects and is evaluated
+    sampling its actions, the discrete prototype students are distilled with KL to its
+    logits and sample too (PW-Net's fixed W' keeps cross-entropy). Accuracy stays agreement
+    with the teacher's greedy action; ``dataset_executed_accuracy`` is agreement with the
+    sampled one. ``DETERMINISTIC`` (the default): everyone acts on its mode / argmax.
 
     ``protocol`` defaults to :data:`PROTOCOLS` of the teacher (e.g. Pong's epsilons).
     ``data_dir``: the teacher dataset (default ``out_dir/data``), e.g. one dataset shared by
@@ -206,69 +340,18 @@ def run_protocol(
     the evaluation only (e.g. ``{"protocol": "paper"}`` for CarRacing's clipped rewards); the
     dataset is collected in the teacher's own env.
     """
-    if acting not in ("deterministic", "sample"):
-        raise ValueError(f"acting must be 'deterministic' or 'sample', got {acting!r}.")
+    if exploration_type not in ACTING.values():
+        raise ValueError(f"exploration_type must be DETERMINISTIC or RANDOM, got {exploration_type!r}.")
     protocol = protocol or PROTOCOLS.get(teacher_name, Protocol())
-    teacher, env_factory = load_named_teacher(teacher_name, weights)
+    out_dir = Path(out_dir)
     data_path = Path(data_dir) if data_dir is not None else out_dir / "data"
-    eval_env = dict(eval_env or {})
-    if not (data_path / "meta.json").exists():
-        exploration = acting if acting == "sample" else protocol.collect
-        env = env_factory()
-        collect_teacher_dataset(
-            env, teacher, dataset_episodes, data_path, exploration=exploration, frame_size=protocol.frame_size
-        )
+    ensure_dataset(teacher_name, weights, data_path, dataset_episodes, protocol, exploration_type)
     if collect_only:
         return []
-    jobs, rows = [], []
-    for spec in [None, *models]:
-        name = "teacher" if spec is None else spec.name
-        missing, out_files = [], []
-        for seed in range(seeds):
-            out_file = out_dir / "runs" / name.replace("*", "star").replace(" ", "_") / f"seed{seed}.json"
-            if out_file.exists():
-                row = json.loads(out_file.read_text())
-                if row["episodes"] != episodes or row.get("eval_env", {}) != eval_env:
-                    raise ValueError(
-                        f"{out_file} was evaluated over {row['episodes']} episodes in env {row.get('eval_env', {})}, "
-                        f"not {episodes} in {eval_env}: use another --out for a different protocol, or the same "
-                        "--episodes and --eval-env to resume."
-                    )
-                rows.append(row)
-            else:
-                missing.append(seed)
-                out_files.append(out_file)
-        if missing:
-            spec_dict = None if spec is None else asdict(spec)
-            if spec_dict is not None and spec.kind != "pwnet":
-                spec_dict["config"] = {"batch_size": protocol.batch_size, **spec.config}
-            sample = acting == "sample"
-            jobs.append(
-                (
-                    teacher_name,
-                    weights,
-                    data_path,
-                    spec_dict,
-                    missing,
-                    episodes,
-                    out_files,
-                    sample,
-                    protocol.eval_epsilon,
-                    eval_env,
-                )
-            )
-    bar = tqdm(total=sum(len(job[4]) for job in jobs), desc=f"{teacher_name}: students", unit="run")
-    if workers > 1 and len(jobs) > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for done in pool.imap_unordered(_job, jobs):
-                rows += done
-                bar.update(len(done))
-    else:
-        for job in jobs:
-            done = _job(job)
-            rows += done
-            bar.update(len(done))
-    bar.close()
+    eval_env = dict(eval_env or {})
+    base = Job(teacher_name, weights, data_path, episodes, exploration_type, protocol.eval_epsilon, eval_env)
+    jobs, rows = plan_jobs(base, models, seeds, out_dir, protocol.batch_size)
+    rows += run_jobs(jobs, workers, f"{teacher_name}: students")
     order = {name: i for i, name in enumerate(["teacher", *(m.name for m in models)])}
     return sorted(rows, key=lambda r: (order[r["model"]], r["seed"]))  # table rows in model order
 
@@ -347,7 +430,7 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
         "--acting",
-        choices=("deterministic", "sample"),
+        choices=tuple(ACTING),
         default="deterministic",
         help="how teacher and students act (sample: KL distillation, sampled actions)",
     )
@@ -363,7 +446,7 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _key_value(item: str) -> tuple[str, object]:
+def parse_key_value(item: str) -> tuple[str, object]:
     """``KEY=VALUE`` → (key, value), the value read as JSON where it is (numbers, booleans)."""
     key, sep, value = item.partition("=")
     if not sep or not key:
@@ -393,10 +476,10 @@ def run_table(
         out,
         weights=args.weights,
         workers=args.workers,
-        acting=args.acting,
+        exploration_type=ACTING[args.acting],  # the command line's word, mapped once here
         collect_only=args.collect_only,
         data_dir=args.data,
-        eval_env=dict(_key_value(item) for item in args.eval_env),
+        eval_env=dict(parse_key_value(item) for item in args.eval_env),
     )
     if args.collect_only:
         print(f"dataset in {out / 'data'} ({time.time() - t0:.0f} s)")

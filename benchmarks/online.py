@@ -22,26 +22,41 @@ import argparse
 import json
 import multiprocessing as mp
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from harness import PROTOCOLS, Protocol, aggregate, collect_exploration, write_table
 from tqdm.auto import tqdm
 
 from torchrl_protopool import SharedPWNet, TeacherDataset, collect_teacher_dataset
-from torchrl_protopool.benchmark import PROTOCOLS, Protocol, aggregate, write_table
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import DistillConfig, Distiller, OnlineConfig, OnlineDistiller
 
 
-def run_one(job: tuple) -> dict:
+@dataclass(frozen=True)
+class OnlineJob:
+    """One (mode, seed) run; plain data, so that it pickles into the spawn Pool."""
+
+    teacher_name: str
+    weights: str | None
+    mode: str  # "teacher", "offline" or "online"
+    seed: int
+    episodes: int
+    rounds: int
+    keep: str
+    path: Path
+
+
+def run_one(job: OnlineJob) -> dict:
     """Train (mode "offline" / "online") or take the teacher, evaluate, write OUT/runs/<mode>/seed<s>.json."""
-    teacher_name, weights, mode, seed, episodes, rounds, keep, path = job
+    mode, seed = job.mode, job.seed
     torch.set_num_threads(1)
-    teacher, env_factory = load_named_teacher(teacher_name, weights)
-    protocol = PROTOCOLS.get(teacher_name, Protocol())
+    teacher, env_factory = load_named_teacher(job.teacher_name, job.weights)
+    protocol = PROTOCOLS.get(job.teacher_name, Protocol())
     p, s = protocol.shared or (2 * teacher.num_actions, 2)
-    full = TeacherDataset.load(f"benchmarks/results/{teacher_name}/data")
+    full = TeacherDataset.load(f"benchmarks/results/{job.teacher_name}/data")
     half = full.first_episodes(full.meta["episodes"] // 2)
     cfg = DistillConfig(seed=seed)
     history: list[dict] = []
@@ -50,8 +65,8 @@ def run_one(job: tuple) -> dict:
     if mode == "offline":
         Distiller(policy, full, cfg, logger=None, progress=False).fit(resume=False)
     elif mode == "online":
-        frames = (len(full) - len(half)) // rounds
-        online = OnlineConfig(rounds=rounds, frames_per_round=frames, eval_episodes=5, keep=keep)
+        frames = (len(full) - len(half)) // job.rounds
+        online = OnlineConfig(rounds=job.rounds, frames_per_round=frames, eval_episodes=5, keep=job.keep)
         kwargs = {"teacher": teacher, "env_factory": env_factory, "online": online}
         distiller = OnlineDistiller(policy, half, cfg, logger=None, progress=False, **kwargs)
         distiller.fit(resume=False)
@@ -59,7 +74,7 @@ def run_one(job: tuple) -> dict:
     res = evaluate(
         env_factory,
         {mode: policy},
-        episodes,
+        job.episodes,
         seed=10_000 + 1_000 * seed,
         teacher=None if mode == "teacher" else teacher,
         epsilon=protocol.eval_epsilon,
@@ -72,11 +87,11 @@ def run_one(job: tuple) -> dict:
         "labels": len(full),
         "rounds": history,
         "kept_round": kept,
-        "keep": keep if mode == "online" else None,
+        "keep": job.keep if mode == "online" else None,
         **res,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(row))
+    job.path.parent.mkdir(parents=True, exist_ok=True)
+    job.path.write_text(json.dumps(row))
     return row
 
 
@@ -117,6 +132,39 @@ def plot_rounds(rows: list[dict], path: Path, discrete: bool) -> None:
     plt.close(fig)
 
 
+def ensure_dataset(teacher_name: str, weights: str | None) -> Path:
+    """Table 1's dataset of the teacher (``benchmarks/results/<teacher>/data``), collected if missing."""
+    data_dir = Path(f"benchmarks/results/{teacher_name}/data")
+    if not (data_dir / "meta.json").exists():
+        teacher, env_factory = load_named_teacher(teacher_name, weights)
+        collect = PROTOCOLS.get(teacher_name, Protocol()).collect
+        collect_teacher_dataset(env_factory(), teacher, 30, data_dir, **collect_exploration(collect))
+    return data_dir
+
+
+def plan_runs(args: argparse.Namespace, out: Path, student: str) -> tuple[list[OnlineJob], list[dict]]:
+    """The (mode, seed) runs not yet in OUT/runs, and the rows of those that are (checked to
+    be of the same student and ``--keep``)."""
+    jobs, rows = [], []
+    for mode in ("teacher", "offline", "online"):
+        for seed in range(args.seeds):
+            path = out / "runs" / mode / f"seed{seed}.json"
+            if not path.exists():
+                jobs.append(
+                    OnlineJob(args.teacher, args.weights, mode, seed, args.episodes, args.rounds, args.keep, path)
+                )
+                continue
+            row = json.loads(path.read_text())
+            if mode != "teacher" and row.get("student", student) != student:
+                raise SystemExit(f"{path} is of a {row['student']} student, not {student}: use another --out.")
+            if mode == "online" and row.get("keep", "best") != args.keep:
+                raise SystemExit(
+                    f"{path} kept the {row.get('keep', 'best')} student, not {args.keep}: use another --out."
+                )
+            rows.append(row)
+    return jobs, rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--teacher", default="lunarlander-ac")
@@ -134,30 +182,12 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="default: benchmarks/results/online/<teacher>")
     args = parser.parse_args()
     out = Path(args.out or f"benchmarks/results/online/{args.teacher}")
-    teacher, env_factory = load_named_teacher(args.teacher, args.weights)
-    data_dir = Path(f"benchmarks/results/{args.teacher}/data")
-    if not (data_dir / "meta.json").exists():
-        protocol = PROTOCOLS.get(args.teacher, Protocol())
-        collect_teacher_dataset(env_factory(), teacher, 30, data_dir, exploration=protocol.collect)
-    labels = len(TeacherDataset.load(data_dir))
+    teacher, _ = load_named_teacher(args.teacher, args.weights)
+    labels = len(TeacherDataset.load(ensure_dataset(args.teacher, args.weights)))
     p, s = PROTOCOLS.get(args.teacher, Protocol()).shared or (2 * teacher.num_actions, 2)
     student = f"P{p}-S{s}"
     t0 = time.time()
-    rows, jobs = [], []
-    for mode in ("teacher", "offline", "online"):
-        for seed in range(args.seeds):
-            path = out / "runs" / mode / f"seed{seed}.json"
-            if path.exists():
-                row = json.loads(path.read_text())
-                if mode != "teacher" and row.get("student", student) != student:
-                    raise SystemExit(f"{path} is of a {row['student']} student, not {student}: use another --out.")
-                if mode == "online" and row.get("keep", "best") != args.keep:
-                    raise SystemExit(
-                        f"{path} kept the {row.get('keep', 'best')} student, not {args.keep}: use another --out."
-                    )
-                rows.append(row)
-            else:
-                jobs.append((args.teacher, args.weights, mode, seed, args.episodes, args.rounds, args.keep, path))
+    jobs, rows = plan_runs(args, out, student)
     with mp.get_context("spawn").Pool(args.workers) as pool:
         for row in tqdm(pool.imap_unordered(run_one, jobs), total=len(jobs), desc="runs"):
             rows.append(row)

@@ -13,7 +13,8 @@ done (tables in OUT/scale.md, plot OUT/scale.png) (a second run skips the parts 
 - ``ddp``: distillation samples/s for 1 and 2 ``torchrun`` processes (gloo), same global batch.
 - ``memory``: synthetic datasets of 1536-d latents (Pong's latent size) at each --sizes; in a
   fresh process: load (which checks every row for NaN), one epoch of Shared-PW-Net, one
-  projection; their times and the process's peak RSS after each.
+  push of its prototypes onto their nearest states; their times and the process's peak RSS
+  after each (stored as ``projection_s`` / ``rss_projection_mib``, the keys of earlier results).
 
 The synthetic datasets are written under --scratch (outside the repository) and deleted
 after their measurement unless --keep.
@@ -46,12 +47,12 @@ from torchrl_protopool import (
     TeacherDataset,
     collect_teacher_dataset,
     make_env,
-    project_prototypes,
     wrap_teacher,
 )
-from torchrl_protopool.data.teacher_dataset import _new_buffer
+from torchrl_protopool.data import new_buffer
 from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.teachers import build_ppo_actor, load_named_teacher
+from torchrl_protopool.training import push_prototypes
 
 LATENT_DIM = 1536
 CHUNK = 16384
@@ -76,7 +77,7 @@ def write_synthetic(path: Path, size: int) -> None:
     rows = template.rows(torch.arange(CHUNK) % len(template)).exclude("index")
     head = torch.randn(LATENT_DIM, teacher.num_actions, generator=torch.Generator().manual_seed(1)) / LATENT_DIM**0.5
     # the buffer's storage lives where the dataset is saved: dumps() then copies nothing
-    buffer = _new_buffer(size, path / "buffer" / "storage", 32)
+    buffer = new_buffer(size, path / "buffer" / "storage", 32)
     gen = torch.Generator().manual_seed(0)
     for start in range(0, size, CHUNK):
         n = min(CHUNK, size - start)
@@ -95,8 +96,8 @@ def write_synthetic(path: Path, size: int) -> None:
 
 
 def measure_memory(path: Path) -> dict:
-    """Load, one epoch (batch 32, random init) and its projection, a second projection
-    timed alone: times and peak RSS (epoch time = the fit's time − the projection's)."""
+    """Load, one epoch (batch 32, random init) and its push, a second push timed alone:
+    times and peak RSS (epoch time = the fit's time − the push's)."""
     torch.set_num_threads(1)
     teacher = wide_teacher()
     out = {"rss_start_mib": peak_rss_mib()}
@@ -109,7 +110,8 @@ def measure_memory(path: Path) -> dict:
     Distiller(student, dataset, cfg, logger=None, progress=False).fit(resume=False)
     out.update(fit_s=time.perf_counter() - t0, rss_fit_mib=peak_rss_mib())
     t0 = time.perf_counter()
-    project_prototypes(student.head, dataset)
+    push_prototypes(student.head, dataset)
+    # the keys keep the push's older name, so that committed results still plot
     out.update(projection_s=time.perf_counter() - t0, rss_projection_mib=peak_rss_mib())
     out["epoch_s"] = out["fit_s"] - out["projection_s"]
     out["disk_mib"] = sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 2**20
@@ -245,7 +247,7 @@ def plot(results: dict, path: Path) -> None:
         rows = sorted(results["memory"], key=lambda r: r["states"])
         n = [r["states"] for r in rows]
         ax = axes[2]
-        for key, label in (("load_s", "load + NaN check"), ("epoch_s", "one epoch"), ("projection_s", "projection")):
+        for key, label in (("load_s", "load + NaN check"), ("epoch_s", "one epoch"), ("projection_s", "push")):
             ax.loglog(n, [r[key] for r in rows], "o-", label=label)
         ax.set_xlabel("states (1536-d latents)")
         ax.set_ylabel("seconds")
@@ -275,7 +277,7 @@ def markdown(results: dict) -> str:
         lines.append("")
     if "memory" in results:
         lines += [
-            "| states | on disk | load + NaN check | one epoch | projection | peak RSS (at start, imports only) |",
+            "| states | on disk | load + NaN check | one epoch | push | peak RSS (at start, imports only) |",
             "|---|---|---|---|---|---|",
         ]
         for r in sorted(results["memory"], key=lambda r: r["states"]):

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 
-from torchrl_protopool.benchmark import PROTOCOLS, Protocol, add_protocol_arguments, paper_models, run_table
+from harness import PROTOCOLS, ModelSpec, Protocol, add_protocol_arguments, paper_models, run_table
+
+from torchrl_protopool import Teacher
 
 
 def main() -> None:
@@ -25,7 +27,7 @@ def main() -> None:
     )
     args = parser.parse_args()
 
-    def models(teacher):
+    def models(teacher: Teacher) -> list[ModelSpec]:
         p, s = PROTOCOLS.get(args.teacher, Protocol()).shared or (2 * teacher.num_actions, 2)
         return paper_models(args.prototypes or p, args.slots or s, teacher.discrete)
 

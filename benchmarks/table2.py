@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 
-from torchrl_protopool.benchmark import PROTOCOLS, ModelSpec, Protocol, add_protocol_arguments, run_table
+from harness import PROTOCOLS, ModelSpec, Protocol, add_protocol_arguments, run_table
+
+from torchrl_protopool import Teacher
 
 
 def grid_models(grid: str) -> list[ModelSpec]:
@@ -31,7 +33,7 @@ def main() -> None:
     )
     args = parser.parse_args()
 
-    def models(teacher):
+    def models(teacher: Teacher) -> list[ModelSpec]:
         n = teacher.num_actions
         grid = args.grid or PROTOCOLS.get(args.teacher, Protocol()).grid
         return grid_models(grid or f"{n}x1,{2 * n}x2,{2 * n}x3,{3 * n}x3")

@@ -3,11 +3,26 @@
 from __future__ import annotations
 
 import json
+import pickle
 import re
+from pathlib import Path
 
 import pytest
+from harness import (
+    ACTING,
+    Job,
+    ModelSpec,
+    aggregate,
+    collect_exploration,
+    parse_key_value,
+    plan_jobs,
+    run_protocol,
+    seed_file,
+    write_table,
+)
+from torchrl.envs import ExplorationType
 
-from torchrl_protopool.benchmark import ModelSpec, _key_value, aggregate, run_protocol, write_table
+from torchrl_protopool import TeacherDataset
 
 
 def test_harness_tiny_run(tmp_path):
@@ -15,7 +30,7 @@ def test_harness_tiny_run(tmp_path):
     models = [
         ModelSpec("Shared-PW-Net P8-S2 kmeans", "shared", 8, 2, config=quick),
         ModelSpec("PW-Net", "pwnet", config=quick),
-        ModelSpec("PW-Net*", "pwnet_star", slots=1, final_projection=True, config=quick),
+        ModelSpec("PW-Net*", "pwnet_star", slots=1, final_push=True, config=quick),
         ModelSpec("BC-MLP", "bc_mlp", config=quick),
     ]
     rows = run_protocol("demo", models, seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1)
@@ -44,19 +59,19 @@ def test_harness_tiny_run(tmp_path):
     assert all(r["returns"] != returns[r["model"]] for r in skipped)  # same episode seeds, another env
     with pytest.raises(ValueError, match=re.escape("in env {'frame_skip': 2}, not 2 in {}")):
         run_protocol("demo", models[:1], seeds=1, episodes=2, **{**kwargs, "eval_env": None})
-    assert _key_value("protocol=paper") == ("protocol", "paper") and _key_value("frame_skip=2") == ("frame_skip", 2)
+    assert parse_key_value("protocol=paper") == ("protocol", "paper")
+    assert parse_key_value("frame_skip=2") == ("frame_skip", 2)
     with pytest.raises(ValueError, match="KEY=VALUE"):
-        _key_value("paper")
+        parse_key_value("paper")
 
 
 def test_harness_sampling_protocol(tmp_path):
     spec = ModelSpec("Shared-PW-Net P8-S2 kmeans", "shared", 8, 2, config={"epochs": 1, "freeze_last": 0})
-    kwargs = {"dataset_episodes": 2, "workers": 1, "acting": "sample"}
+    kwargs = {"dataset_episodes": 2, "workers": 1, "exploration_type": ACTING["sample"]}
     assert run_protocol("demo", [spec], seeds=1, episodes=2, out_dir=tmp_path, collect_only=True, **kwargs) == []
     assert (tmp_path / "data" / "meta.json").exists() and not (tmp_path / "runs").exists()
     rows = run_protocol("demo", [spec], seeds=1, episodes=2, out_dir=tmp_path, **kwargs)
-    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
-    assert meta["exploration"] == "sample"
+    assert TeacherDataset.load(tmp_path / "data").explored  # the teacher sampled while collecting
     student = next(r for r in rows if r["model"] == spec.name)
     assert 0.0 <= student["fidelity"]["dataset_executed_accuracy"] <= 1.0
     table = aggregate(rows, discrete=True)
@@ -77,3 +92,34 @@ def test_continuous_table_reports_the_papers_per_episode_mse(tmp_path):
     write_table(table, tmp_path, "table1", "tiny", discrete=False)
     assert "mse (own states, summed per episode)" in (tmp_path / "table1.md").read_text()
     assert "| 2.1250 |" in (tmp_path / "table1.md").read_text()
+
+
+def test_protocol_collect_maps_to_exploration_type_and_epsilon():
+    assert collect_exploration("deterministic") == {"exploration_type": ExplorationType.DETERMINISTIC, "epsilon": 0.0}
+    assert collect_exploration("sample") == {"exploration_type": ExplorationType.RANDOM, "epsilon": 0.0}
+    # Pong's epsilon-greedy teacher: greedy, with random actions at the epsilon
+    assert collect_exploration(0.0495) == {"exploration_type": ExplorationType.DETERMINISTIC, "epsilon": 0.0495}
+    with pytest.raises(ValueError, match="float epsilon"):
+        collect_exploration("greedy")
+    with pytest.raises(ValueError, match="DETERMINISTIC or RANDOM"):
+        run_protocol("demo", [], seeds=1, episodes=1, out_dir=Path("unused"), exploration_type=ExplorationType.MEAN)
+
+
+def test_model_spec_reads_the_older_final_projection_name():
+    spec = ModelSpec.from_dict({"name": "PW-Net*", "kind": "pwnet_star", "slots": 1, "final_projection": True})
+    assert spec == ModelSpec("PW-Net*", "pwnet_star", slots=1, final_push=True)
+
+
+def test_jobs_cover_only_the_missing_seeds_and_pickle(tmp_path):
+    spec = ModelSpec("Shared-PW-Net P8-S2 kmeans", "shared", 8, 2, config={"epochs": 1})
+    done = seed_file(tmp_path, spec.name, 1)
+    assert done == tmp_path / "runs" / "Shared-PW-Net_P8-S2_kmeans" / "seed1.json"  # the committed layout
+    done.parent.mkdir(parents=True)
+    done.write_text(json.dumps({"model": spec.name, "seed": 1, "episodes": 2, "eval_env": {}}))
+    base = Job("demo", None, tmp_path / "data", 2, ExplorationType.DETERMINISTIC, 0.0, {})
+    jobs, rows = plan_jobs(base, [spec], seeds=2, out_dir=tmp_path, batch_size=64)
+    assert [r["seed"] for r in rows] == [1]
+    assert [(j.spec and j.spec.name, j.seeds) for j in jobs] == [(None, (0, 1)), (spec.name, (0,))]
+    assert jobs[1].spec.config == {"batch_size": 64, "epochs": 1}  # the protocol's batch, under the spec's own
+    assert jobs[1].out_files == (seed_file(tmp_path, spec.name, 0),)
+    assert pickle.loads(pickle.dumps(jobs[1])) == jobs[1]  # what a spawn Pool sends its workers
