@@ -21,7 +21,7 @@ def test_discrete_student_keys_and_action_encoding(categorical):
     td = student(env.reset())
     assert td["logits"].shape == (4,)
     assert td["protopool", "similarity"].shape == (6,)
-    assert td["protopool", "distance"].shape == (6,)
+    assert td["protopool", "sq_distance"].shape == (6,)
     assert td["protopool", "slot_similarity"].shape == (4, 3)
     assert td["protopool", "assignment"].shape == (4, 6, 3)
     assert env.action_spec.is_in(td["action"])
@@ -112,3 +112,32 @@ def test_discrete_student_samples_only_when_exploring(teacher):
         with set_exploration_type(ExplorationType.RANDOM):
             sampled = {int(student(td.clone())["action"].argmax()) for _ in range(200)}
     assert len(greedy) == 1 and sampled == {0, 1, 2, 3}
+
+
+def test_acting_student_follows_changes_of_its_prototypes(teacher, dataset):
+    """Eval mode caches φ(prototypes) and the hard assignment: a push, a loaded state or a
+    training step must still show in the next action."""
+    from torchrl_protopool.training import push_prototypes
+
+    student = SharedPWNet(teacher, 6, 2).eval()
+    latent = dataset.latents(torch.arange(16))
+
+    def sq_distance():
+        with torch.no_grad():
+            return student.head(latent)[2]
+
+    before = sq_distance()
+    assert torch.equal(before, sq_distance())  # served from the cache
+    push_prototypes(student.head, dataset)
+    pushed = sq_distance()
+    assert not torch.equal(before, pushed) and torch.equal(pushed, student.head.train().eval().sq_distance(latent))
+    state = SharedPWNet(teacher, 6, 2).head.state_dict()
+    student.head.load_state_dict(state)
+    reference = SharedPWNet(teacher, 6, 2)
+    reference.head.load_state_dict(state)
+    with torch.no_grad():
+        assert torch.equal(sq_distance(), reference.head.eval()(latent)[2])
+        held = student.head.assigned_prototypes()
+        logits = student.head.assignment_logits
+        logits.copy_(-logits)  # every slot now prefers another prototype
+        assert not torch.equal(student.head.assignment().argmax(1), held)

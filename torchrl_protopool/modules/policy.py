@@ -30,6 +30,24 @@ class SpecMismatchError(ValueError):
     """The student's action spec is not the env's."""
 
 
+class _TensorOut(TensorDictModule):
+    """A TensorDictModule that sets its plain-tensor outputs as they are.
+
+    TensorDictModule's writer passes every output through ``TensorDict.from_any``, which
+    runs importlib's ``find_spec("pandas")`` each time: measured 0.11 ms per output, i.e.
+    most of a student's forward at batch 1 (it writes five)."""
+
+    def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None) -> TensorDictBase:
+        out_keys = self.out_keys_source if out_keys is None else out_keys
+        if tensordict_out is not None or self.inplace is not True or len(tensors) != len(out_keys):
+            return super()._write_to_tensordict(tensordict, tensors, tensordict_out, out_keys)
+        for key, tensor in zip(out_keys, tensors, strict=True):
+            if not isinstance(tensor, torch.Tensor):
+                return super()._write_to_tensordict(tensordict, tensors, tensordict_out, out_keys)
+            tensordict.set(key, tensor)
+        return tensordict
+
+
 class _ClampToSpec(nn.Module):
     """Keep continuous actions inside the spec's bounds (the head's output is unclamped)."""
 
@@ -69,7 +87,7 @@ class StudentPolicy(TensorDictSequential):
     def __init__(self, teacher: Teacher, head: nn.Module, config: dict, logits_key: NestedKey = keys.LOGITS) -> None:
         output_key = logits_key if teacher.discrete else keys.OUTPUT
         extra = PROTOTYPE_OUT_KEYS if isinstance(head, PrototypeHead) else []
-        head_module = TensorDictModule(head, in_keys=[teacher.latent_key], out_keys=[output_key, *extra])
+        head_module = _TensorOut(head, in_keys=[teacher.latent_key], out_keys=[output_key, *extra])
         spec = teacher.action_spec
         if teacher.discrete:
             # a distribution over the logits, like a TorchRL ProbabilisticActor: argmax under
@@ -80,7 +98,7 @@ class StudentPolicy(TensorDictSequential):
                 in_keys={"logits": output_key}, out_keys=[keys.ACTION], distribution_class=dist
             )
         else:
-            to_action = TensorDictModule(
+            to_action = _TensorOut(
                 _ClampToSpec(spec.space.low, spec.space.high), in_keys=[output_key], out_keys=[keys.ACTION]
             )
         super().__init__(teacher.encoder, head_module, to_action)

@@ -227,11 +227,18 @@ class PrototypeHead(nn.Module):
         an empty slot of a fixed assignment)."""
         if self.assignment_logits is None:
             return self.fixed_assignment
+        version = (self.assignment_logits._version, id(self.assignment_logits))
+        cache = self.__dict__.get("_assign_cache")
+        if not self.training and cache is not None and cache[0] == version and not torch.is_grad_enabled():
+            return cache[1]
         if self.training:
             # F.gumbel_softmax's arithmetic, with a tensor temperature so that it runs under vmap
             gumbels = -torch.empty_like(self.assignment_logits).exponential_().log()
             return ((self.assignment_logits * self.gumbel_scale + gumbels) / self.gumbel_tau).softmax(1)
-        return F.one_hot(self.assignment_logits.argmax(1), self.num_prototypes).transpose(1, 2).float()
+        hard = F.one_hot(self.assignment_logits.argmax(1), self.num_prototypes).transpose(1, 2).float()
+        if not torch.is_grad_enabled():  # acting: the hard assignment stays until the logits change
+            self.__dict__["_assign_cache"] = (version, hard)
+        return hard
 
     def assigned_prototypes(self) -> torch.Tensor:
         """[N, K] index of the prototype each slot holds at evaluation (-1: empty slot)."""
@@ -244,7 +251,34 @@ class PrototypeHead(nn.Module):
         """[B, M] squared L2 distances in φ space between states and prototypes."""
         if isinstance(self.projection, PerPrototypeProjection):
             return self.projection.sq_distance(latent, self.prototypes)
-        return pairwise_sq_distance(self.projection(latent), self.projection(self.prototypes))
+        return pairwise_sq_distance(self.projection(latent), self._projected_prototypes())
+
+    def train(self, mode: bool = True) -> PrototypeHead:
+        # a mode switch drops what eval mode cached (see _projected_prototypes)
+        self.__dict__.pop("_proto_cache", None)
+        self.__dict__.pop("_assign_cache", None)
+        return super().train(mode)
+
+    def _frozen_version(self) -> tuple | None:
+        """A key of everything the eval-mode prototypes and assignment depend on, when no
+        gradient is wanted (acting, evaluating), else ``None``: then they are computed anew."""
+        if self.training or torch.is_grad_enabled():
+            return None
+        return tuple((id(t), t._version) for t in (self.prototypes, *self.projection.parameters()))
+
+    def _projected_prototypes(self) -> torch.Tensor:
+        """φ(prototypes); cached while acting: a policy step then runs φ on the states only
+        (half of the head's layers at batch 1). Any in-place change of the prototypes or of
+        φ (training, a push, ``load_state_dict``) bumps a tensor version and renews it, as
+        does a mode switch; an edit through ``.data`` bumps no version: call ``eval()`` after it."""
+        version = self._frozen_version()
+        cache = self.__dict__.get("_proto_cache")
+        if version is not None and cache is not None and cache[0] == version:
+            return cache[1]
+        projected = self.projection(self.prototypes)
+        if version is not None:
+            self.__dict__["_proto_cache"] = (version, projected)
+        return projected
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, ...]:
         if latent.shape[-1] != self.latent_dim:
@@ -257,9 +291,12 @@ class PrototypeHead(nn.Module):
         sq_dist = self.sq_distance(flat)
         sim = log_similarity(sq_dist)
         assign = self.assignment()
-        slot_sim = torch.einsum("bm,nmk->bnk", sim, assign)
+        n, m, k = assign.shape
+        # einsum("bm,nmk->bnk") as one matmul: einsum's own dispatch costs more than the product
+        slot_sim = (sim @ assign.transpose(0, 1).reshape(m, n * k)).reshape(-1, n, k)
         out = slot_sim.flatten(1) @ self.weight.T
-        out = torch.stack([ACTIVATIONS[a](out[:, i]) for i, a in enumerate(self.activations)], -1)
+        if any(a != "identity" for a in self.activations):  # logits need no per-dimension pass
+            out = torch.stack([ACTIVATIONS[a](out[:, i]) for i, a in enumerate(self.activations)], -1)
         return (
             out.reshape(*batch, self.num_actions),
             sim.reshape(*batch, -1),
