@@ -1,6 +1,8 @@
 """Speed of the core pieces, as ratios measured in one process on one machine.
 
-1. Distillation seconds per epoch on the demo's dataset (Shared-PW-Net M=8, K=2).
+1. Distillation seconds per epoch on the demo's dataset (Shared-PW-Net M=8, K=2), against a
+   minimal plain-PyTorch loop of the same model and loss written below (tensors in RAM, the
+   same batch size, Adam): the physical limit of this machine for that arithmetic.
 2. Forward time of the student vs the teacher, batches of 1 and 256 (ratio student/teacher).
 3. Dataset collection frames/s (TorchRL Collector + labelling + memmap buffer) vs a plain
    gymnasium loop running the same teacher network (ratio).
@@ -74,6 +76,38 @@ def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def plain_epoch_times(teacher: Teacher, dataset: TeacherDataset, epochs: int, batch: int) -> tuple[float, float | None]:
+    """Epoch times of the same head and loss terms in a bare loop: the latents and labels
+    as tensors, ``randperm`` batches, ``head(latent)``, the five terms written out, Adam."""
+    torch.manual_seed(0)
+    head = SharedPWNet(teacher, 8, 2).head.train()
+    latents = dataset.latents(torch.arange(len(dataset)))
+    labels = dataset.labels()
+    off_action = 1.0 - head.own_slots
+    opt = torch.optim.Adam(head.parameters(), lr=0.01, weight_decay=1e-8, foreach=True)
+    times = []
+    for _ in range(epochs):
+        t0 = time.perf_counter()
+        for idx in torch.randperm(len(dataset)).split(batch):
+            out, sim, _, _, assign = head(latents[idx])
+            assign = assign[0]
+            present = assign.sum(-1).clamp(max=1.0)[labels[idx]]
+            unit = torch.nn.functional.normalize(assign, dim=1)
+            cos = torch.einsum("nmk,nml->nkl", unit, unit)
+            loss = (
+                torch.nn.functional.cross_entropy(out, labels[idx])
+                + (cos.sum() - cos.diagonal(dim1=1, dim2=2).sum()) / 8
+                - 0.008 * (sim * present).max(-1).values.mean()
+                + 0.0008 * (sim * (1 - present)).max(-1).values.mean()
+                + 1e-5 * (head.weight * off_action).abs().sum()
+            )
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        times.append(time.perf_counter() - t0)
+    return mean_se(times)
+
+
 def epoch_times(distiller: Distiller, epochs: int) -> tuple[float, float | None]:
     """Mean ± SE of the wall time of each of ``epochs`` epochs, timed one by one."""
     times = []
@@ -90,6 +124,7 @@ def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset)
     student = SharedPWNet(teacher, 8, 2)
     cfg = DistillConfig(epochs=args.epochs, freeze_last=0, batch_size=32)
     epoch_mean, epoch_se = epoch_times(Distiller(student, dataset, cfg, logger=None, progress=False), args.epochs)
+    plain_mean, plain_se = plain_epoch_times(teacher, dataset, args.epochs, 32)
 
     # 1b. several seeds in one vmapped run (how the table harness trains its 15 seeds)
     stacked = Distiller(
@@ -112,6 +147,7 @@ def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset)
     return {
         "dataset_states": len(dataset),
         "distill_epoch_s": {"mean": epoch_mean, "se": epoch_se, "epochs": args.epochs, "batch_size": 32},
+        "plain_loop_epoch_s": {"mean": plain_mean, "se": plain_se, "ratio": epoch_mean / plain_mean},
         "stacked_epoch_s": {
             "members": args.members,
             "mean": stacked_mean,
@@ -133,14 +169,16 @@ def plot(results: dict, path: Path) -> None:
     """The ratios as bars, against 1 (equal speed)."""
     fig, ax = plt.subplots(figsize=(7.5, 3.2))
     labels = [
+        "ours/plain loop\nepoch time",
         "student/teacher\nforward, batch 1",
         "student/teacher\nforward, batch 256",
         "collector/plain gym\nframes/s",
         f"{results['stacked_epoch_s']['members']} seeds vmapped\nvs one by one",
     ]
     forward, speedup = results["forward"], results["stacked_epoch_s"]["speedup"]
-    values = [forward[0]["ratio"], forward[1]["ratio"], results["collection"]["ratio"], speedup]
-    ax.bar(labels, values, color=["tab:blue", "tab:blue", "tab:orange", "tab:green"])
+    values = [results["plain_loop_epoch_s"]["ratio"], forward[0]["ratio"], forward[1]["ratio"]]
+    values += [results["collection"]["ratio"], speedup]
+    ax.bar(labels, values, color=["tab:purple", "tab:blue", "tab:blue", "tab:orange", "tab:green"])
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     for i, v in enumerate(values):
         ax.text(i, v, f"{v:.2f}", ha="center", va="bottom")
