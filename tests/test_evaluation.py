@@ -51,10 +51,11 @@ def test_bundled_teacher_is_good(teacher):
 
 
 def test_dataset_fidelity_against_executed_actions(teacher, tmp_path):
-    from torchrl_protopool import collect_teacher_dataset, dataset_fidelity
+    from torchrl_protopool import collect_teacher_dataset
+    from torchrl_protopool.evaluation import dataset_fidelity
 
     data = collect_teacher_dataset(
-        make_env("LunarLander-v3"), teacher, 1, tmp_path / "eps", exploration=0.5, seed=4, progress=False
+        make_env("LunarLander-v3"), teacher, 1, tmp_path / "eps", epsilon=0.5, seed=4, progress=False
     )
     fid = dataset_fidelity(teacher.actor, teacher, data)  # the teacher against itself
     assert fid["dataset_accuracy"] == 1.0  # its greedy labels

@@ -18,7 +18,7 @@ from torchrl_protopool.data.episodes import (  # re-exported: part of the evalua
     run_episodes,
     run_seeded_episodes,
 )
-from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.policy import StudentPolicy, module_device
 from torchrl_protopool.modules.teacher import Teacher
 
 __all__ = ["EpsilonRandomAction", "dataset_fidelity", "evaluate", "mean_se", "run_episodes", "run_seeded_episodes"]
@@ -40,9 +40,10 @@ def dataset_fidelity(policy: TensorDictModuleBase, teacher: Teacher, dataset: Te
     label = dataset.label_key
     read = [*inputs, label] + ([keys.ACTION] if explored else [])
     with set_exploration_type(ExplorationType.DETERMINISTIC):
+        device = module_device(policy)
         for _, chunk in dataset.iter_chunks(4096, keys=read):
-            state = chunk.select(*inputs).copy()
-            actions = (policy.act_from_latent(state) if from_latent else policy(state)).get(keys.ACTION)
+            state = chunk.select(*inputs).copy().to(device)
+            actions = (policy.act_from_latent(state) if from_latent else policy(state)).get(keys.ACTION).cpu()
             a, c = agreement(teacher, chunk.get(label), actions)
             agree, count = agree + a, count + c
             if explored:

@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
 from torchrl_protopool.envs import keep_num_threads
-from torchrl_protopool.modules.policy import check_action_spec
+from torchrl_protopool.modules.policy import check_action_spec, module_device
 from torchrl_protopool.modules.teacher import Teacher, action_index
 from torchrl_protopool.seeding import isolated_rng
 
@@ -78,8 +78,8 @@ class EpsilonRandomAction(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(self.action_key)
         batch = action.shape[: action.ndim - len(self.spec.shape)]
-        random = self.spec.rand(batch).to(action.dtype)
-        pick = (torch.rand(batch) < self.epsilon).reshape(*batch, *([1] * len(self.spec.shape)))
+        random = self.spec.rand(batch).to(device=action.device, dtype=action.dtype)
+        pick = (torch.rand(batch, device=action.device) < self.epsilon).reshape(*batch, *([1] * len(self.spec.shape)))
         tensordict.set(self.greedy_key, action)
         tensordict.set(self.action_key, torch.where(pick, random, action))
         return tensordict
@@ -98,6 +98,7 @@ def run_episodes(
     epsilon: float = 0.0,
     progress: bool = False,
     desc: str = "eval",
+    device: torch.device | str | None = None,
 ) -> dict:
     """Run ``episodes`` complete episodes of ``policy`` on ``num_envs`` envs stepping together.
 
@@ -107,6 +108,8 @@ def run_episodes(
     state the policy visits in the kept episodes (fidelity on the policy's own states).
     ``epsilon`` > 0 replaces that fraction of the actions by random ones
     (:class:`EpsilonRandomAction`); fidelity is then measured on the policy's own choices.
+    The envs run on the CPU and the policy on ``device`` (default: where its parameters
+    are); the teacher labels on its own device.
 
     Returns:
         ``{"returns": [...], "return_mean", "return_se", "episodes", "steps"}`` plus
@@ -134,6 +137,9 @@ def run_episodes(
             total_frames=-1,
             exploration_type=exploration_type,
             auto_register_policy_transforms=False,
+            policy_device=device if device is not None else module_device(policy),
+            env_device="cpu",
+            storing_device="cpu",
         )
         for batch in collector:
             bar.n = tally.add(batch)
@@ -171,7 +177,8 @@ class _EpisodeTally:
         self.steps += int(kept.sum())
         if self.teacher is not None and kept.any():
             rows = batch[kept]
-            labels = self.teacher.label(rows.copy()).get(self.teacher.teacher_action_key)
+            on_teacher = rows.copy().to(module_device(self.teacher.actor))
+            labels = self.teacher.label(on_teacher).get(self.teacher.teacher_action_key).cpu()
             a, c = agreement(self.teacher, labels, rows.get(self.chosen_key))
             self.agree, self.count = self.agree + a, self.count + c
         ends = batch["next", "episode_reward"][..., 0]

@@ -4,7 +4,13 @@ Modules know no datasets and no training: they map tensordicts to tensordicts.
 """
 
 from torchrl_protopool.modules.baselines import BCMLP, MLPHead, PWNet, PWNetStar, slots_from_weight
-from torchrl_protopool.modules.policy import SpecMismatchError, StudentPolicy, check_action_spec, default_activations
+from torchrl_protopool.modules.policy import (
+    SpecMismatchError,
+    StudentPolicy,
+    check_action_spec,
+    default_activations,
+    module_device,
+)
 from torchrl_protopool.modules.prototype_head import (
     ACTIVATIONS,
     PerPrototypeProjection,
@@ -33,6 +39,7 @@ __all__ = [
     "default_activations",
     "default_projection",
     "log_similarity",
+    "module_device",
     "slots_from_weight",
     "wrap_teacher",
 ]

@@ -20,10 +20,17 @@ from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import Teacher
 
-__all__ = ["SpecMismatchError", "StudentPolicy", "check_action_spec", "default_activations"]
+__all__ = ["SpecMismatchError", "StudentPolicy", "check_action_spec", "default_activations", "module_device"]
 
 #: what a :class:`PrototypeHead` writes besides its output, in the order it returns them
 PROTOTYPE_OUT_KEYS = [keys.SIMILARITY, keys.SQ_DISTANCE, keys.SLOT_SIMILARITY, keys.ASSIGNMENT]
+
+
+def module_device(module: nn.Module) -> torch.device:
+    """The device of a module's first parameter or buffer (CPU for a module without any)."""
+    for tensor in (*module.parameters(), *module.buffers()):
+        return tensor.device
+    return torch.device("cpu")
 
 
 class SpecMismatchError(ValueError):
