@@ -152,7 +152,7 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
     student = SharedPWNet(teacher, args.prototypes, args.slots)
     student.check_env(env_factory())
     if not args.online:
-        return Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger)
+        return Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger, device=args.device)
     online = OnlineConfig(
         rounds=args.online,
         frames_per_round=args.online_frames,
@@ -169,6 +169,7 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
         online=online,
         out_dir=args.out,
         logger=args.logger,
+        device=args.device,
     )
 
 
@@ -177,7 +178,7 @@ def _distill(args: argparse.Namespace) -> dict | None:
     distributed = init_from_env()
     teacher_spec, weights, data = _distill_inputs(args)
     teacher, env_factory = load_named_teacher(teacher_spec, weights)
-    dataset = TeacherDataset.load(data, batch_size=args.batch_size)
+    dataset = TeacherDataset.load(data)
     distiller = _distiller(args, teacher, env_factory, dataset)
     history = distiller.fit(resume=not args.restart)
     if distributed and world()[0] != 0:
@@ -248,9 +249,10 @@ def _demo(args: argparse.Namespace) -> None:
     cfg = DemoConfig(seed=args.seed)
     if args.epochs is not None:
         cfg.distill.epochs = args.epochs
-    metrics = run_demo(args.out, cfg)
+    metrics = run_demo(args.out, cfg, device=args.device)
     print(format_table({k: metrics[k] for k in ("teacher", "student")}))
-    print(f"wall time {metrics['wall_s']:.0f} s; results in {Path(args.out).resolve()}")
+    stages = ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in metrics["stages"].items())
+    print(f"wall time {metrics['wall_s']:.0f} s ({stages}); results in {Path(args.out).resolve()}")
     print(f"explanations: {Path(metrics['report']).resolve()}")
 
 
@@ -409,6 +411,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="protopool", description=__doc__)
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny nets run fastest on 1)")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error, not one line")
+    parser.add_argument(
+        "--device", default=None, help="where students train, e.g. cpu, cuda, cuda:1 (default: cuda when available)"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for command in COMMANDS:
         p = sub.add_parser(command.name, help=command.help, description=command.help)

@@ -58,29 +58,24 @@ class DemoConfig:
     distill: DistillConfig = field(default_factory=DistillConfig)
 
 
-def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool = True) -> dict:
+def run_demo(
+    out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool = True, device: str | None = None
+) -> dict:
     """Run the whole job and write ``out_dir/{data,student,metrics.json,run.json}`` and the
-    HTML report ``out_dir/report/index.html`` (``metrics["report"]``); returns metrics."""
+    HTML report ``out_dir/report/index.html`` (``metrics["report"]``); returns metrics, with
+    the seconds of each stage under ``"stages"``. ``device``: where the student trains."""
     cfg = cfg or DemoConfig()
     out_dir = Path(out_dir)
     t0 = time.time()
+    stages: dict[str, float] = {}
     teacher, env_factory = load_named_teacher(cfg.teacher)
     data_dir = out_dir / "data"
-    if (data_dir / "meta.json").exists():
-        dataset = TeacherDataset.load(data_dir, batch_size=cfg.distill.batch_size)
-    else:
-        dataset = collect_teacher_dataset(
-            env_factory(from_pixels=True),
-            teacher,
-            cfg.episodes,
-            data_dir,
-            seed=cfg.seed,
-            frame_size=cfg.frame_size,
-            progress=progress,
-        )
+    dataset = _demo_dataset(cfg, teacher, env_factory, data_dir, progress)
+    stages["collect_s"] = time.time() - t0
     student = SharedPWNet(teacher, cfg.num_prototypes, cfg.num_slots)
-    distiller = Distiller(student, dataset, cfg.distill, out_dir=out_dir / "student", progress=progress)
+    distiller = Distiller(student, dataset, cfg.distill, out_dir=out_dir / "student", progress=progress, device=device)
     history = distiller.fit()
+    stages["distill_s"] = time.time() - t0 - sum(stages.values())
     results = evaluate(
         env_factory,
         {"teacher": teacher.actor, "student": student},
@@ -90,6 +85,7 @@ def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool 
         dataset=dataset,
         progress=progress,
     )
+    stages["evaluate_s"] = time.time() - t0 - sum(stages.values())
     metrics: dict = dict(results)
     metrics["dataset"] = {"states": len(dataset), "episodes": dataset.meta["episodes"]}
     metrics["distill"] = {"epochs": len(history), "final_loss": history[-1]["loss"]}
@@ -105,6 +101,23 @@ def run_demo(out_dir: str | Path, cfg: DemoConfig | None = None, progress: bool 
             action_names=ACTION_NAMES.get(cfg.teacher),
         )
         metrics["report"] = str(page)
+        stages["report_s"] = time.time() - t0 - sum(stages.values())
     metrics["wall_s"] = time.time() - t0
+    metrics["stages"] = stages
     write_metrics(out_dir, metrics)
     return metrics
+
+
+def _demo_dataset(cfg: DemoConfig, teacher, env_factory, data_dir: Path, progress: bool) -> TeacherDataset:
+    """The demo's dataset: loaded when a previous run left it, else collected with frames."""
+    if (data_dir / "meta.json").exists():
+        return TeacherDataset.load(data_dir)
+    return collect_teacher_dataset(
+        env_factory(from_pixels=True),
+        teacher,
+        cfg.episodes,
+        data_dir,
+        seed=cfg.seed,
+        frame_size=cfg.frame_size,
+        progress=progress,
+    )
