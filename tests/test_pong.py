@@ -20,11 +20,13 @@ from torchrl_protopool import (  # noqa: E402
     explain_decisions,
 )
 from torchrl_protopool.explain.figures import plot_gallery, prototype_images  # noqa: E402
-from torchrl_protopool.teachers import DEFAULT_WEIGHTS, load_named_teacher  # noqa: E402
+from torchrl_protopool.teachers import default_weights, load_named_teacher  # noqa: E402
 from torchrl_protopool.teachers.pong import DuelCNN, PongFrame, load_pong_dqn, make_pong  # noqa: E402
 
-WEIGHTS = DEFAULT_WEIGHTS["pong-dqn"]
-needs_weights = pytest.mark.skipif(not WEIGHTS.is_file(), reason="../shared/teachers/pong_dqn is absent")
+WEIGHTS = default_weights("pong-dqn")  # under $PROTOPOOL_TEACHERS_DIR (tests/conftest.py: ../shared/teachers)
+needs_weights = pytest.mark.skipif(
+    WEIGHTS is None or not WEIGHTS.is_file(), reason="pong_dqn/pong-cnn-900.pkl is not under $PROTOPOOL_TEACHERS_DIR"
+)
 
 
 def test_frame_transform_is_the_reference_arithmetic():

@@ -1,21 +1,55 @@
-"""Loaders of the third-party teachers in ../shared/teachers (skipped when absent)."""
+"""Third-party teachers: resolving their weights, and their loaders on the real weights
+under $PROTOPOOL_TEACHERS_DIR (tests/conftest.py: ../shared/teachers; skipped when absent)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs import ExplorationType
 
 from torchrl_protopool import CheckpointError
 from torchrl_protopool.evaluation import mean_se, run_seeded_episodes
+from torchrl_protopool.teachers import WEIGHT_FILES, default_weights, load_named_teacher
 from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "teachers"
-AC = SHARED / "lunarlander_ac" / "LunarLander_TWO.pth"
-TD3 = SHARED / "lunarlandercont_td3" / "TD3_LunarLanderContinuous-v2_0_solved_actor.pth"
-needs_teachers = pytest.mark.skipif(not AC.exists() or not TD3.exists(), reason="../shared/teachers is absent")
+AC, TD3 = default_weights("lunarlander-ac"), default_weights("lunarlander-td3")
+needs_teachers = pytest.mark.skipif(
+    not all(path is not None and path.is_file() for path in (AC, TD3)),
+    reason="the LunarLander teachers' weights are not under $PROTOPOOL_TEACHERS_DIR",
+)
+
+
+def test_weights_come_from_the_argument_or_the_teachers_dir(monkeypatch, tmp_path):
+    monkeypatch.delenv("PROTOPOOL_TEACHERS_DIR", raising=False)
+    assert default_weights("pong-dqn") is None
+    unset = r"PROTOPOOL_TEACHERS_DIR is unset.*--weights.*folder holding pong_dqn/pong-cnn-900\.pkl"
+    with pytest.raises(FileNotFoundError, match=unset):
+        load_named_teacher("pong-dqn")
+    monkeypatch.setenv("PROTOPOOL_TEACHERS_DIR", str(tmp_path))
+    assert default_weights("lunarlander-ac") == tmp_path / "lunarlander_ac" / "LunarLander_TWO.pth"
+    with pytest.raises(FileNotFoundError, match=r"LunarLander_TWO\.pth \(from PROTOPOOL_TEACHERS_DIR\) does not"):
+        load_named_teacher("lunarlander-ac")
+    with pytest.raises(FileNotFoundError, match=r"missing\.pth does not exist.*--weights"):
+        load_named_teacher("lunarlander-ac", tmp_path / "missing.pth")
+
+
+def test_an_unknown_teacher_lists_the_valid_names():
+    with pytest.raises(ValueError, match=r"unknown teacher 'nosuch'.*demo.*lunarlander-ac.*pong-dqn.*teacher\.pt"):
+        load_named_teacher("nosuch")
+
+
+@needs_teachers
+def test_named_teacher_found_under_the_teachers_dir(monkeypatch, tmp_path):
+    target = tmp_path / WEIGHT_FILES["lunarlander-ac"]
+    target.parent.mkdir(parents=True)
+    target.symlink_to(AC)
+    monkeypatch.setenv("PROTOPOOL_TEACHERS_DIR", str(tmp_path))
+    teacher, _ = load_named_teacher("lunarlander-ac")
+    state = torch.load(AC, map_location="cpu", weights_only=True)
+    obs = TensorDict({"observation": torch.randn(3, 8)}, [3])
+    latent = torch.relu(obs["observation"] @ state["affine.weight"].T + state["affine.bias"])
+    torch.testing.assert_close(teacher.encoder(obs)["latent"], latent)
 
 
 @needs_teachers

@@ -5,8 +5,15 @@ from __future__ import annotations
 import torch
 
 from torchrl_protopool import make_env, wrap_teacher
-from torchrl_protopool.checkpoint import load_checkpoint
-from torchrl_protopool.teachers import PPOConfig, load_ppo_teacher, train_ppo_teacher
+from torchrl_protopool.checkpoint import VERSION, load_checkpoint
+from torchrl_protopool.teachers import (
+    BUNDLED_TEACHERS,
+    PPOConfig,
+    bundled_teacher_path,
+    load_ppo_teacher,
+    train_ppo_teacher,
+)
+from torchrl_protopool.teachers.ppo import _linear_lr_decay
 
 
 def test_ppo_trains_checkpoints_and_resumes(tmp_path):
@@ -32,3 +39,36 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path):
     teacher = wrap_teacher(loaded, env=make_env("LunarLander-v3"))
     assert teacher.latent_dim == cfg.hidden
     assert any((tmp_path / "logs").rglob("*.csv"))
+
+
+def test_learning_rate_decays_linearly_and_resumes_from_the_batch_index():
+    lr, n_batches = 3e-4, 123
+    for start in (0, 1, 60):
+        param = torch.nn.Parameter(torch.zeros(1))
+        optim = torch.optim.Adam([param], lr=lr)
+        optim.param_groups[0]["lr"] = 1.0  # what a restored optimizer state may hold
+        scheduler = _linear_lr_decay(optim, lr, n_batches, start)
+        rates = []
+        for _ in range(start, n_batches):
+            rates.append(optim.param_groups[0]["lr"])
+            param.grad = torch.ones(1)
+            optim.step()
+            scheduler.step()
+        assert rates == [lr * (1.0 - i / n_batches) for i in range(start, n_batches)]  # bit for bit
+
+
+def test_training_is_seeded_and_leaves_the_callers_random_stream_alone(tmp_path):
+    cfg = PPOConfig(total_frames=64, num_envs=1, frames_per_batch=32, ppo_epochs=1, minibatch_size=32)
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    first, _ = train_ppo_teacher(cfg, tmp_path / "a", progress=False)
+    assert torch.equal(torch.rand(3), expected)
+    again, _ = train_ppo_teacher(cfg, tmp_path / "b", progress=False)
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in first.state_dict().items())
+
+
+def test_shipped_teachers_are_in_the_versioned_format():
+    for name in BUNDLED_TEACHERS:
+        ckpt = load_checkpoint(bundled_teacher_path(name), "teacher", required=("actor",))
+        assert ckpt.version == VERSION and PPOConfig(**ckpt.config).env_name in ("LunarLander-v3", "CarRacing-v3")

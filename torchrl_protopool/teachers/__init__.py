@@ -4,6 +4,7 @@ all resolved by :func:`load_named_teacher` to a wrapped teacher and its env fact
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
@@ -27,12 +28,14 @@ from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lun
 
 __all__ = [
     "BUNDLED_TEACHERS",
-    "DEFAULT_WEIGHTS",
     "DEMO_TEACHER_ENV",
+    "TEACHERS_DIR_ENV",
     "TEACHER_LOADERS",
+    "WEIGHT_FILES",
     "PPOConfig",
     "build_ppo_actor",
     "carracing_config",
+    "default_weights",
     "demo_teacher_path",
     "load_demo_teacher",
     "load_named_teacher",
@@ -41,12 +44,13 @@ __all__ = [
 ]
 
 DEMO_TEACHER_ENV = "LunarLander-v3"
-_SHARED = Path(__file__).resolve().parents[3] / "shared" / "teachers"
-#: where the third-party weights lie in this project's layout (``../shared/teachers``)
-DEFAULT_WEIGHTS = {
-    "lunarlander-ac": _SHARED / "lunarlander_ac" / "LunarLander_TWO.pth",
-    "lunarlander-td3": _SHARED / "lunarlandercont_td3" / "TD3_LunarLanderContinuous-v2_0_solved_actor.pth",
-    "pong-dqn": _SHARED / "pong_dqn" / "pong-cnn-900.pkl",
+#: the environment variable naming a folder that holds the third-party teachers' weights
+TEACHERS_DIR_ENV = "PROTOPOOL_TEACHERS_DIR"
+#: each third-party teacher's weights file, relative to the folder of :data:`TEACHERS_DIR_ENV`
+WEIGHT_FILES: dict[str, str] = {
+    "lunarlander-ac": "lunarlander_ac/LunarLander_TWO.pth",
+    "lunarlander-td3": "lunarlandercont_td3/TD3_LunarLanderContinuous-v2_0_solved_actor.pth",
+    "pong-dqn": "pong_dqn/pong-cnn-900.pkl",
 }
 #: third-party teachers by name: ``loader(weights_path) -> (Teacher, env_factory)``
 TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., EnvBase]]]] = {
@@ -73,17 +77,61 @@ def load_demo_teacher(env: EnvBase | None = None) -> ProbabilisticActor:
     return load_ppo_teacher(demo_teacher_path(), env)
 
 
+def default_weights(name: str) -> Path | None:
+    """Where third-party teacher ``name``'s weights lie under ``$PROTOPOOL_TEACHERS_DIR``
+    (:data:`WEIGHT_FILES`), or ``None`` when the variable is unset; the file may be absent.
+
+    Examples:
+        >>> import os
+        >>> from unittest import mock
+        >>> from torchrl_protopool.teachers import default_weights
+        >>> with mock.patch.dict(os.environ, {"PROTOPOOL_TEACHERS_DIR": "/data/teachers"}):
+        ...     print(default_weights("pong-dqn").as_posix())
+        /data/teachers/pong_dqn/pong-cnn-900.pkl
+    """
+    if name not in WEIGHT_FILES:
+        raise ValueError(f"no third-party teacher named {name!r}: one of {sorted(WEIGHT_FILES)}.")
+    root = os.environ.get(TEACHERS_DIR_ENV)
+    return Path(root).expanduser() / WEIGHT_FILES[name] if root else None
+
+
+def _third_party_weights(name: str, weights: str | Path | None) -> Path:
+    """The weights file of third-party teacher ``name``: ``weights``, else its default."""
+    path = Path(weights) if weights is not None else default_weights(name)
+    if path is not None and path.is_file():
+        return path
+    if path is None:
+        where = f"no weights were given and {TEACHERS_DIR_ENV} is unset"
+    else:
+        where = f"{path}{f' (from {TEACHERS_DIR_ENV})' if weights is None else ''} does not exist"
+    raise FileNotFoundError(
+        f"cannot load the {name!r} teacher: {where}. Its weights ({Path(WEIGHT_FILES[name]).name}) are not shipped: "
+        f"pass their path as weights (--weights PATH), or set {TEACHERS_DIR_ENV} to a folder holding "
+        f"{WEIGHT_FILES[name]}."
+    )
+
+
+def _known_names() -> str:
+    return ", ".join(sorted([*TEACHER_LOADERS, *BUNDLED_TEACHERS]))
+
+
 def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Resolve a teacher by name: a third-party loader name (``lunarlander-ac``,
-    ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to :data:`DEFAULT_WEIGHTS`), a
-    project-trained one (``demo``, ``carracing-ppo``: :data:`BUNDLED_TEACHERS`, or the
-    ``train-teacher`` checkpoint ``weights``), or the path of a ``train-teacher`` checkpoint.
+    ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to :func:`default_weights`, under
+    ``$PROTOPOOL_TEACHERS_DIR``), a project-trained one (``demo``, ``carracing-ppo``:
+    :data:`BUNDLED_TEACHERS`, or the ``train-teacher`` checkpoint ``weights``), or the path
+    of a ``train-teacher`` checkpoint (``teacher.pt``).
 
     Returns the wrapped teacher and a factory of its env (keyword arguments such as
-    ``from_pixels=True`` or CarRacing's ``protocol="paper"`` go to the env)."""
+    ``from_pixels=True`` or CarRacing's ``protocol="paper"`` go to the env).
+
+    Raises:
+        FileNotFoundError: a teacher's weights are neither given nor found.
+        ValueError: ``spec`` is neither a known name nor an existing file.
+    """
     name = str(spec)
     if name in TEACHER_LOADERS:
-        return TEACHER_LOADERS[name](weights or DEFAULT_WEIGHTS[name])
+        return TEACHER_LOADERS[name](_third_party_weights(name, weights))
     if name in BUNDLED_TEACHERS:
         path = Path(weights) if weights is not None else bundled_teacher_path(name)
         if not path.exists():
@@ -91,8 +139,13 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
                 f"{path} does not exist: pass the teacher.pt that `protopool train-teacher ... --out DIR` wrote "
                 f"(DIR/teacher.pt) as the weights (--weights), or leave them out for the shipped {name!r} teacher."
             )
-    else:
+    elif Path(name).is_file():
         path = Path(name)
+    else:
+        raise ValueError(
+            f"unknown teacher {name!r}, and no file of that name exists: use one of {_known_names()}, or the path "
+            "of a teacher.pt written by `protopool train-teacher`."
+        )
     cfg = PPOConfig(**load_checkpoint(path, ("teacher", "ppo_trainer"), required=("actor",), what="PPO teacher").config)
     env_factory = functools.partial(make_env, cfg.env_name, **cfg.env_kwargs())
     env = env_factory()

@@ -19,6 +19,7 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
+from torchrl_protopool import keys
 from torchrl_protopool.envs.carracing import (  # re-exported: the env the teacher drives
     CarRacingGray,
     NoProgressTermination,
@@ -85,8 +86,8 @@ def build_carracing_actor_critic(env: EnvBase) -> tuple[TensorDictSequential, Te
     """The actor (conv trunk → ``features`` → FC 256 + ReLU → ``latent`` → Beta over
     ``beta_action`` → env ``action``) and the critic (the same trunk → FC 256 → 1)."""
     trunk = TensorDictModule(_ConvTrunk(), ["observation"], ["features"])
-    latent = TensorDictModule(nn.Sequential(nn.Linear(4096, 256), nn.ReLU()), ["features"], ["latent"])
-    params = TensorDictModule(_BetaParams(), ["latent"], ["concentration1", "concentration0"])
+    latent = TensorDictModule(nn.Sequential(nn.Linear(4096, 256), nn.ReLU()), ["features"], [keys.LATENT])
+    params = TensorDictModule(_BetaParams(), [keys.LATENT], ["concentration1", "concentration0"])
     beta_spec = Bounded(0.0, 1.0, shape=(*env.action_spec.shape[:-1], 2))
     dist = ProbabilisticActor(
         TensorDictSequential(trunk, latent, params),
@@ -97,7 +98,7 @@ def build_carracing_actor_critic(env: EnvBase) -> tuple[TensorDictSequential, Te
         default_interaction_type=InteractionType.DETERMINISTIC,
         return_log_prob=True,
     )
-    to_env = TensorDictModule(BetaToCarRacing(), ["beta_action"], ["action"])
+    to_env = TensorDictModule(BetaToCarRacing(), ["beta_action"], [keys.ACTION])
     actor = TensorDictSequential(dist, to_env)
     value_head = nn.Sequential(nn.Linear(4096, 256), nn.ReLU(), nn.Linear(256, 1))
     critic = TensorDictSequential(trunk, TensorDictModule(value_head, ["features"], ["state_value"]))

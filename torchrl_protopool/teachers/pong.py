@@ -21,6 +21,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, GymEnv, Transform, TransformedEnv
 from torchrl.modules import QValueActor
 
+from torchrl_protopool import keys
 from torchrl_protopool.envs import with_counters
 from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
 from torchrl_protopool.teachers.third_party import load_state_dict_checked
@@ -189,5 +190,5 @@ def load_pong_dqn(path: str | Path, per_frame_bn: bool = True) -> tuple[Teacher,
     load_state_dict_checked(net, path, "pong-dqn")
     env = make_pong()
     actor = QValueActor(net, in_keys=["observation"], spec=env.action_spec)
-    encoder = TensorDictModule(_Features(net), ["observation"], ["latent"])
+    encoder = TensorDictModule(_Features(net), ["observation"], [keys.LATENT])
     return wrap_teacher(actor, encoder, env=env, latent_dim=1536), make_pong

@@ -16,13 +16,15 @@ import functools
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torch.distributions import Categorical as CategoricalDist
+from torch.optim.lr_scheduler import LambdaLR
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import Categorical, OneHot
 from torchrl.envs import EnvBase, SerialEnv
@@ -33,8 +35,10 @@ from torchrl.objectives.value import GAE
 from torchrl.record.loggers import CSVLogger
 from tqdm.auto import tqdm
 
+from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_protopool.envs import make_env
+from torchrl_protopool.seeding import isolated_rng
 
 __all__ = [
     "PPOConfig",
@@ -160,9 +164,9 @@ def build_ppo_actor(env: EnvBase, hidden: int = 64) -> ProbabilisticActor:
         nn.Linear(hidden, n_out),
     ]
     if discrete:
-        net = TensorDictModule(nn.Sequential(*body), in_keys=["observation"], out_keys=["logits"])
+        net = TensorDictModule(nn.Sequential(*body), in_keys=["observation"], out_keys=[keys.LOGITS])
         dist = OneHotCategorical if isinstance(spec, OneHot) else CategoricalDist
-        return ProbabilisticActor(net, in_keys=["logits"], spec=spec, distribution_class=dist, return_log_prob=True)
+        return ProbabilisticActor(net, in_keys=[keys.LOGITS], spec=spec, distribution_class=dist, return_log_prob=True)
     net = TensorDictModule(
         nn.Sequential(*body, NormalParamExtractor()),
         in_keys=["observation"],
@@ -213,23 +217,43 @@ def _compact_optimizer_state(state: dict) -> dict:
     }
 
 
-def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True) -> tuple[TensorDictModuleBase, dict]:
-    """Train (or resume training) a PPO teacher; returns the actor and a summary dict.
-
-    Writes ``out_dir/checkpoint.pt`` (everything needed to resume), ``out_dir/teacher.pt``
-    (the actor and its config only: small enough to ship) and CSV logs.
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
+def _collector_workers(cfg: PPOConfig) -> int:
+    """How many collector processes step the envs (2 with ``cfg.parallel``)."""
     workers = 2 if cfg.parallel else 1
     if cfg.num_envs % workers:
         raise ValueError(
             f"num_envs={cfg.num_envs} does not split over {workers} collector workers: use an even number."
         )
+    return workers
+
+
+@dataclass
+class _Run:
+    """One training run's pieces, shared by its steps (build, restore, update, save)."""
+
+    cfg: PPOConfig
+    out_dir: Path
+    env: EnvBase
+    actor: TensorDictModuleBase
+    critic: TensorDictModuleBase
+    loss_module: ClipPPOLoss
+    advantage: GAE
+    optim: torch.optim.Optimizer
+    n_batches: int
+    start_batch: int = 0
+    wall_s: float = 0.0  # the training time of the earlier sessions of a resumed run
+    recent: list[float] = field(default_factory=list)  # the last 100 training episodes' returns
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / "checkpoint.pt"
+
+
+def _build_run(cfg: PPOConfig, out_dir: Path, workers: int) -> _Run:
+    """The envs of this process, the actor and critic, the PPO loss, GAE and Adam."""
     env = SerialEnv(cfg.num_envs // workers, cfg.make_train_env)  # in the workers: one per worker
     actor, critic = build_actor_critic(env, cfg)
-    with torch.no_grad():
+    with torch.no_grad():  # a dry run on a fake batch: shape errors show here, not in the collector
         td = env.fake_tensordict()
         actor(td)
         critic(td)
@@ -250,98 +274,163 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     advantage = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=critic, average_gae=False)
     optim = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     n_batches = math.ceil(cfg.total_frames / cfg.frames_per_batch)
-    ckpt_path = out_dir / "checkpoint.pt"
-    start_batch, wall = 0, 0.0
-    resumed_returns: list[float] = []
-    if ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path, "ppo_trainer", required=("actor", "critic", "optim", "batch"))
-        saved = ckpt.config
-        changed = [
-            k
-            for k in ("env_name", "arch", "frame_skip", "num_envs", "train_protocol")
-            if saved.get(k) != getattr(cfg, k) and (k in saved or k == "train_protocol")
-        ]
-        if changed:
-            raise ValueError(
-                f"{ckpt_path} was trained with "
-                + ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
-                + f", not {', '.join(f'{k}={getattr(cfg, k)!r}' for k in changed)}: "
-                "resume with the same settings, or train in another out_dir."
-            )
-        state = ckpt.state
-        actor.load_state_dict(state["actor"])
-        critic.load_state_dict(state["critic"])
-        optim.load_state_dict(state["optim"])
-        start_batch, wall = state["batch"], state.get("wall_s", 0.0)
-        resumed_returns = state.get("recent_returns", [])
-        torch.manual_seed(cfg.seed + start_batch)
-    logger = CSVLogger(exp_name="ppo", log_dir=str(out_dir / "logs"))
+    return _Run(cfg, out_dir, env, actor, critic, loss_module, advantage, optim, n_batches)
+
+
+#: the settings a run cannot change when it resumes (the envs and the networks' shapes)
+_RESUME_INVARIANTS = ("env_name", "arch", "frame_skip", "num_envs", "train_protocol")
+
+
+def _restore(run: _Run) -> None:
+    """Resume from ``out_dir/checkpoint.pt`` when it exists, refusing changed settings."""
+    if not run.checkpoint_path.exists():
+        return
+    ckpt = load_checkpoint(run.checkpoint_path, "ppo_trainer", required=("actor", "critic", "optim", "batch"))
+    saved, cfg = ckpt.config, run.cfg
+    # checkpoints from before train_protocol existed lack it: they trained on the default env
+    changed = [
+        k for k in _RESUME_INVARIANTS if saved.get(k) != getattr(cfg, k) and (k in saved or k == "train_protocol")
+    ]
+    if changed:
+        raise ValueError(
+            f"{run.checkpoint_path} was trained with "
+            + ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
+            + f", not {', '.join(f'{k}={getattr(cfg, k)!r}' for k in changed)}: "
+            "resume with the same settings, or train in another out_dir."
+        )
+    state = ckpt.state
+    run.actor.load_state_dict(state["actor"])
+    run.critic.load_state_dict(state["critic"])
+    run.optim.load_state_dict(state["optim"])
+    run.start_batch, run.wall_s = state["batch"], state.get("wall_s", 0.0)
+    run.recent = list(state.get("recent_returns", []))
+
+
+def _linear_lr_decay(optim: torch.optim.Optimizer, lr: float, n_batches: int, start_batch: int = 0) -> LambdaLR:
+    """Batch ``i`` trains at ``lr * (1 - i / n_batches)``; stepped once after each batch.
+
+    The rate depends on the batch index alone, so a resumed run sets it from the
+    checkpoint's batch (``start_batch``) and follows the sequence an uninterrupted run would.
+    """
+    for group in optim.param_groups:
+        group["initial_lr"] = lr  # the base rate, whatever a restored optimizer state holds
+    return LambdaLR(optim, lambda i: 1.0 - i / n_batches, last_epoch=start_batch - 1)
+
+
+def _build_collector(run: _Run, workers: int) -> Collector | MultiSyncCollector:
+    """The collector of the batches still to train, seeded from the first one's index."""
+    cfg = run.cfg
     collecting = dict(
         frames_per_batch=cfg.frames_per_batch,
-        total_frames=(n_batches - start_batch) * cfg.frames_per_batch,
+        total_frames=(run.n_batches - run.start_batch) * cfg.frames_per_batch,
         auto_register_policy_transforms=False,
     )
     if cfg.parallel:
-        if not env.is_closed:
-            env.close()
+        if not run.env.is_closed:
+            run.env.close()
         worker_env = functools.partial(SerialEnv, cfg.num_envs // workers, cfg.make_train_env)
         # the update runs in this process while the workers wait: keep its threads (torchrl
         # would leave it max(1, threads − workers), i.e. 1 on 2 cores)
         threads = torch.get_num_threads()
-        collector = MultiSyncCollector([worker_env] * workers, actor, num_threads=threads, **collecting)
+        collector = MultiSyncCollector([worker_env] * workers, run.actor, num_threads=threads, **collecting)
     else:
-        collector = Collector(env, actor, **collecting)
-    collector.set_seed(cfg.seed + start_batch)
-    recent: list[float] = list(resumed_returns)  # the last 100 training episodes' returns
-    bar = tqdm(total=n_batches, initial=start_batch, desc="ppo", disable=not progress)
+        collector = Collector(run.env, run.actor, **collecting)
+    collector.set_seed(cfg.seed + run.start_batch)
+    # the collector reset its envs when it was built, before the seed: without a new reset the
+    # first observations would be unseeded ones, and a run would not repeat
+    collector.reset()
+    return collector
+
+
+def _ppo_update(run: _Run, data: TensorDictBase) -> TensorDictBase:
+    """GAE on the batch, then ``ppo_epochs`` passes of shuffled minibatches; returns the
+    last minibatch's losses."""
+    cfg = run.cfg
+    with torch.no_grad():
+        run.advantage(data)
+    flat = data.reshape(-1)
+    params = list(run.loss_module.parameters())
+    for _ in range(cfg.ppo_epochs):
+        for idx in torch.randperm(flat.numel()).split(cfg.minibatch_size):
+            losses = run.loss_module(flat[idx])
+            loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+            run.optim.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            run.optim.step()
+    return losses
+
+
+def _save(run: _Run, batch: int, wall_s: float) -> None:
+    """``checkpoint.pt`` (everything a resumed run needs) and ``teacher.pt`` (the actor)."""
+    cfg = asdict(run.cfg)
+    state = {
+        "actor": run.actor.state_dict(),
+        "critic": run.critic.state_dict(),
+        "optim": _compact_optimizer_state(run.optim.state_dict()),
+        "batch": batch,
+        "recent_returns": run.recent,
+        "frames": batch * run.cfg.frames_per_batch,
+        "wall_s": wall_s,
+    }
+    save_checkpoint(run.checkpoint_path, "ppo_trainer", cfg, state)
+    save_checkpoint(run.out_dir / "teacher.pt", "teacher", cfg, {"actor": run.actor.state_dict()})
+
+
+def _train_batches(run: _Run, workers: int, progress: bool) -> float:
+    """Collect and train the batches still to do, checkpointing every few; returns the
+    seconds this session trained."""
+    cfg = run.cfg
+    scheduler = _linear_lr_decay(run.optim, cfg.lr, run.n_batches, run.start_batch)
+    collector = _build_collector(run, workers)
+    logger = CSVLogger(exp_name="ppo", log_dir=str(run.out_dir / "logs"))
+    bar = tqdm(total=run.n_batches, initial=run.start_batch, desc="ppo", disable=not progress)
     t0 = time.time()
-
-    def save(batch: int) -> None:
-        state = {
-            "actor": actor.state_dict(),
-            "critic": critic.state_dict(),
-            "optim": _compact_optimizer_state(optim.state_dict()),
-            "batch": batch,
-            "recent_returns": recent,
-            "frames": batch * cfg.frames_per_batch,
-            "wall_s": wall + time.time() - t0,
-        }
-        save_checkpoint(ckpt_path, "ppo_trainer", asdict(cfg), state)
-        save_checkpoint(out_dir / "teacher.pt", "teacher", asdict(cfg), {"actor": actor.state_dict()})
-
-    for i, data in enumerate(collector, start=start_batch):
-        frac = 1.0 - i / n_batches
-        for group in optim.param_groups:
-            group["lr"] = cfg.lr * frac
-        with torch.no_grad():
-            advantage(data)
-        flat = data.reshape(-1)
-        for _ in range(cfg.ppo_epochs):
-            for idx in torch.randperm(flat.numel()).split(cfg.minibatch_size):
-                losses = loss_module(flat[idx])
-                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-                optim.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.max_grad_norm)
-                optim.step()
+    for i, data in enumerate(collector, start=run.start_batch):
+        losses = _ppo_update(run, data)
+        scheduler.step()  # the next batch's rate
         collector.update_policy_weights_()
         done = data["next", "done"].squeeze(-1)
-        recent = (recent + data["next", "episode_reward"][done].squeeze(-1).tolist())[-100:]
-        mean_ret = sum(recent) / len(recent) if recent else float("nan")
+        run.recent = (run.recent + data["next", "episode_reward"][done].squeeze(-1).tolist())[-100:]
+        mean_ret = sum(run.recent) / len(run.recent) if run.recent else float("nan")
         step = (i + 1) * cfg.frames_per_batch
         logger.log_scalar("train/return_mean100", mean_ret, step=step)
         logger.log_scalar("train/loss_objective", losses["loss_objective"].item(), step=step)
         bar.update(1)
         bar.set_postfix(ret100=f"{mean_ret:.1f}")
-        if (i + 1) % cfg.checkpoint_every == 0 or i + 1 == n_batches:
-            save(i + 1)
+        if (i + 1) % cfg.checkpoint_every == 0 or i + 1 == run.n_batches:
+            _save(run, i + 1, run.wall_s + time.time() - t0)
     collector.shutdown()
     bar.close()
+    return time.time() - t0
+
+
+def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True) -> tuple[TensorDictModuleBase, dict]:
+    """Train (or resume training) a PPO teacher; returns the actor and a summary dict.
+
+    Writes ``out_dir/checkpoint.pt`` (everything needed to resume), ``out_dir/teacher.pt``
+    (the actor and its config only: small enough to ship) and CSV logs. The learning rate
+    decays linearly from ``cfg.lr`` to 0 over the batches.
+
+    The run draws its randomness from torch's global generator seeded with ``cfg.seed``
+    (``cfg.seed + batch`` from a resumed batch on) and restores the caller's generator
+    afterwards, so the same settings give the same run and the caller's ``torch.rand``
+    stream is untouched.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    workers = _collector_workers(cfg)
+    with isolated_rng(cfg.seed):
+        run = _build_run(cfg, out_dir, workers)
+        _restore(run)
+        # a resumed run continues on a stream of its own, since the one it stopped in is lost
+        with isolated_rng(cfg.seed + run.start_batch if run.start_batch else None):
+            elapsed = _train_batches(run, workers, progress)
     summary = {
-        "frames": n_batches * cfg.frames_per_batch,
-        "game_frames": n_batches * cfg.frames_per_batch * cfg.frame_skip,
-        "wall_s": wall + time.time() - t0,
-        "train_return_mean100": sum(recent) / len(recent) if recent else None,
+        "frames": run.n_batches * cfg.frames_per_batch,
+        "game_frames": run.n_batches * cfg.frames_per_batch * cfg.frame_skip,
+        "wall_s": run.wall_s + elapsed,
+        "train_return_mean100": sum(run.recent) / len(run.recent) if run.recent else None,
     }
     (out_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
-    return actor.eval(), summary
+    return run.actor.eval(), summary

@@ -1,7 +1,8 @@
 """Loaders for pre-trained teachers nobody here wrote.
 
 Each architecture is re-declared here with the layer names of its state dict; the weights
-are read from a path the user passes (e.g. ``../shared/teachers/...``), never shipped.
+are read from a path the user passes, never shipped (:func:`~torchrl_protopool.teachers.load_named_teacher`
+finds them by name under ``$PROTOPOOL_TEACHERS_DIR``).
 Each loader returns a :class:`~torchrl_protopool.Teacher` (actor, frozen encoder to the
 latent the paper wraps, action spec) and the env factory the teacher was trained for.
 """
@@ -19,6 +20,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import OneHotCategorical
 
+from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.envs import make_lunarlander
 from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
@@ -65,12 +67,12 @@ def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[..., EnvBas
     # nikhilbarhate99/Actor-Critic-PyTorch
     net = _named_linears(affine=(8, 128), action_layer=(128, 4), value_layer=(128, 1))
     load_state_dict_checked(net, path, "lunarlander-ac")
-    encoder = TensorDictModule(nn.Sequential(net["affine"], nn.ReLU()), ["observation"], ["latent"])
-    head = TensorDictModule(net["action_layer"], ["latent"], ["logits"])
+    encoder = TensorDictModule(nn.Sequential(net["affine"], nn.ReLU()), ["observation"], [keys.LATENT])
+    head = TensorDictModule(net["action_layer"], [keys.LATENT], [keys.LOGITS])
     env = make_lunarlander()
     actor = ProbabilisticActor(
         TensorDictSequential(encoder, head),
-        in_keys=["logits"],
+        in_keys=[keys.LOGITS],
         spec=env.action_spec,
         distribution_class=OneHotCategorical,
         return_log_prob=True,
@@ -85,8 +87,8 @@ def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[..., EnvBa
     net = _named_linears(l1=(8, 400), l2=(400, 300), l3=(300, 2))
     load_state_dict_checked(net, path, "lunarlander-td3")
     layers = [net["l1"], nn.ReLU(), net["l2"], nn.ReLU()]
-    encoder = TensorDictModule(nn.Sequential(*layers), ["observation"], ["latent"])
-    head = TensorDictModule(nn.Sequential(net["l3"], nn.Tanh()), ["latent"], ["action"])
+    encoder = TensorDictModule(nn.Sequential(*layers), ["observation"], [keys.LATENT])
+    head = TensorDictModule(nn.Sequential(net["l3"], nn.Tanh()), [keys.LATENT], [keys.ACTION])
     env_factory = functools.partial(make_lunarlander, continuous=True)
     env = env_factory()
     actor = TensorDictSequential(encoder, head)
