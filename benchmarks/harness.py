@@ -423,7 +423,9 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every table script shares."""
     teachers = "demo, lunarlander-ac, lunarlander-td3, pong-dqn, carracing-ppo"
     parser.add_argument("--teacher", default="lunarlander-ac", help=teachers)
-    weights = "state-dict path (default: ../shared/teachers/...), or a teacher.pt for carracing-ppo (default: shipped)"
+    weights = (
+        "state-dict path (default: under $PROTOPOOL_TEACHERS_DIR), or a teacher.pt for carracing-ppo (default: shipped)"
+    )
     parser.add_argument("--weights", default=None, help=weights)
     parser.add_argument("--seeds", type=int, default=15)
     parser.add_argument("--episodes", type=int, default=30)

@@ -26,13 +26,17 @@ from torchrl.envs import ExplorationType, SerialEnv
 from torchrl_protopool import SharedPWNet
 from torchrl_protopool.envs import keep_num_threads
 from torchrl_protopool.evaluation import EpsilonRandomAction, run_episodes
-from torchrl_protopool.teachers import DEFAULT_WEIGHTS
+from torchrl_protopool.teachers import default_weights
 from torchrl_protopool.teachers.pong import load_pong_dqn
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS["pong-dqn"]))
+    parser.add_argument(
+        "--weights",
+        default=default_weights("pong-dqn"),
+        help="pong-cnn-900.pkl (default: under PROTOPOOL_TEACHERS_DIR)",
+    )
     parser.add_argument("--episodes", type=int, default=4, help="episodes of the epsilon protocol per BN mode")
     parser.add_argument("--num-envs", type=int, default=4)
     parser.add_argument("--speed-steps", type=int, default=500, help="agent steps per env of each speed run")

@@ -92,7 +92,7 @@ def test_tiny_end_to_end_on_the_real_teacher(tmp_path):
     teacher, env_factory = load_named_teacher("pong-dqn")
     assert teacher.latent_dim == 1536 and teacher.num_actions == 6 and teacher.discrete
     dataset = collect_teacher_dataset(
-        env_factory(), teacher, 1, tmp_path / "data", exploration=0.0495, frame_size=(42, 32), progress=False
+        env_factory(), teacher, 1, tmp_path / "data", epsilon=0.0495, frame_size=(42, 32), progress=False
     )
     assert len(dataset) > 500 and dataset.all_rows["frame"].shape[1:] == (42, 32, 3)
     cfg = DistillConfig(epochs=3, freeze_last=1, batch_size=64)

@@ -43,7 +43,7 @@ TEACHER_HELP = (
     "written by train-teacher, or train-teacher's --out folder"
 )
 WEIGHTS_HELP = (
-    "a third-party teacher's state dict (default: ../shared/teachers), or a teacher.pt for carracing-ppo "
+    "a third-party teacher's state dict (default: under $PROTOPOOL_TEACHERS_DIR), or a teacher.pt for carracing-ppo "
     "(default: the shipped one)"
 )
 #: the errors a user can fix from the command line: printed as one line (``--debug``: traceback)
