@@ -35,7 +35,7 @@ def main() -> None:
     parser.add_argument(
         "--weights",
         default=default_weights("pong-dqn"),
-        help="pong-cnn-900.pkl (default: under PROTOPOOL_TEACHERS_DIR)",
+        help="pong-cnn-900.pkl (default: in PROTOPOOL_TEACHERS_DIR)",
     )
     parser.add_argument("--episodes", type=int, default=4, help="episodes of the epsilon protocol per BN mode")
     parser.add_argument("--num-envs", type=int, default=4)
