@@ -20,11 +20,12 @@ if SHARED_TEACHERS.is_dir():
 # the paper harness lives beside the benchmark scripts, not in the package
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-import pytest
-import torch
+# the environment above must be set before these imports
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
-from torchrl_protopool import collect_teacher_dataset, make_env, wrap_teacher
-from torchrl_protopool.teachers import build_ppo_actor, load_demo_teacher
+from torchrl_protopool import collect_teacher_dataset, make_env, wrap_teacher  # noqa: E402
+from torchrl_protopool.teachers import build_ppo_actor, load_demo_teacher  # noqa: E402
 
 torch.set_num_threads(1)  # the nets are tiny: one thread is fastest and leaves a core free
 
