@@ -29,11 +29,36 @@ from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl_protopool import keys
 from torchrl_protopool.modules.teacher import action_index
 
-__all__ = ["IN_MEMORY_BYTES", "DatasetError", "InMemoryRows", "RowReader", "TeacherDataset", "new_buffer"]
+__all__ = [
+    "IN_MEMORY_BYTES",
+    "DatasetError",
+    "InMemoryRows",
+    "RowReader",
+    "TeacherDataset",
+    "in_memory_limit",
+    "new_buffer",
+]
 
-#: the size up to which training loads the entries it reads into RAM (or onto the GPU) once
-#: instead of reading rows from the memory maps per batch (see ``TeacherDataset.batch_rows``)
+#: where the free memory cannot be read: the size up to which training loads the entries it
+#: reads into memory once instead of reading rows from the memory maps per batch
 IN_MEMORY_BYTES = 4 * 2**30
+
+
+def in_memory_limit(device: torch.device | str = "cpu") -> int:
+    """Bytes a training run may load onto ``device`` (see ``TeacherDataset.batch_rows``):
+    half of what is free there now (the GPU's free memory, or Linux's ``MemAvailable``), so
+    the model, the optimiser and the OS page cache keep the rest; :data:`IN_MEMORY_BYTES`
+    where it cannot be read."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0] // 2
+    try:
+        with open("/proc/meminfo") as meminfo:
+            fields = dict(line.split(":", 1) for line in meminfo)
+        return int(fields["MemAvailable"].split()[0]) * 1024 // 2
+    except (OSError, KeyError, ValueError):
+        return IN_MEMORY_BYTES
+
 
 FORMAT = "torchrl_protopool.teacher_dataset/1"
 
@@ -260,12 +285,12 @@ class TeacherDataset:
         self, keys: Sequence[NestedKey], device: torch.device | str = "cpu", in_memory: bool | None = None
     ) -> InMemoryRows | RowReader:
         """Where a training loop reads ``keys`` from: :class:`InMemoryRows` on ``device``
-        when ``in_memory`` (default: when those entries take at most :data:`IN_MEMORY_BYTES`),
+        when ``in_memory`` (default: when those entries fit in :func:`in_memory_limit`),
         else a :class:`RowReader` streaming them from the memory maps. Both give the same
         rows for the same indices."""
         reader = self.reader(keys)
         if in_memory is None:
-            in_memory = reader.nbytes <= IN_MEMORY_BYTES
+            in_memory = reader.nbytes <= in_memory_limit(device)
         return InMemoryRows(self, keys, device) if in_memory else reader
 
     def rows(self, index: torch.Tensor | Sequence[int], keys: Sequence[NestedKey] | None = None) -> TensorDictBase:

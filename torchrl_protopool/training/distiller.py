@@ -124,9 +124,9 @@ class Distiller:
             they go back to the device of the student's (frozen) encoder, so the policy acts
             where its teacher does.
         in_memory: load the entries the loss reads into tensors on ``device`` once (default:
-            when they take at most :data:`~torchrl_protopool.data.teacher_dataset.IN_MEMORY_BYTES`),
-            or stream every batch from the dataset's memory maps (``False``). The batches are
-            the same either way.
+            when they take at most half the memory free there,
+            :func:`~torchrl_protopool.data.teacher_dataset.in_memory_limit`), or stream every
+            batch from the dataset's memory maps (``False``). The batches are the same either way.
 
     Examples:
         >>> distiller = Distiller(student, dataset, DistillConfig(epochs=30), out_dir="runs/s0")
