@@ -12,9 +12,12 @@ done (tables in OUT/scale.md, plot OUT/scale.png) (a second run skips the parts 
   cancels the start-up cost (spawning workers, connecting to Ray).
 - ``ddp``: distillation samples/s for 1 and 2 ``torchrun`` processes (gloo), same global batch.
 - ``memory``: synthetic datasets of 1536-d latents (Pong's latent size) at each --sizes; in a
-  fresh process: load (which checks every row for NaN), one epoch of Shared-PW-Net, one
-  push of its prototypes onto their nearest states; their times and the process's peak RSS
-  after each (stored as ``projection_s`` / ``rss_projection_mib``, the keys of earlier results).
+  fresh process per training mode: load (which checks every row for NaN), one epoch of
+  Shared-PW-Net, one push of its prototypes onto their nearest states; their times and the
+  process's peak RSS after each (stored as ``projection_s`` / ``rss_projection_mib``, the keys
+  of earlier results). Modes: ``stream`` reads every batch from the memory maps (RSS bounded,
+  datasets larger than RAM), ``in_memory`` loads the latents and labels once (the default
+  whenever they fit in half the free memory).
 
 The synthetic datasets are written under --scratch (outside the repository) and deleted
 after their measurement unless --keep.
@@ -95,19 +98,20 @@ def write_synthetic(path: Path, size: int) -> None:
     shutil.rmtree(template.path)
 
 
-def measure_memory(path: Path) -> dict:
-    """Load, one epoch (batch 32, random init) and its push, a second push timed alone:
-    times and peak RSS (epoch time = the fit's time − the push's)."""
+def measure_memory(path: Path, mode: str) -> dict:
+    """Load, one epoch (batch 32, random init, ``mode`` ``stream`` or ``in_memory``) and its
+    push, a second push timed alone: times and peak RSS (epoch time = the fit's time − the push's)."""
     torch.set_num_threads(1)
     teacher = wide_teacher()
-    out = {"rss_start_mib": peak_rss_mib()}
+    out = {"rss_start_mib": peak_rss_mib(), "mode": mode}
     t0 = time.perf_counter()
     dataset = TeacherDataset.load(path)
     out.update(states=len(dataset), load_s=time.perf_counter() - t0, rss_load_mib=peak_rss_mib())
     student = SharedPWNet(teacher, 2 * teacher.num_actions, 2)
     cfg = DistillConfig(epochs=1, freeze_last=0, init="random")
     t0 = time.perf_counter()
-    Distiller(student, dataset, cfg, logger=None, progress=False).fit(resume=False)
+    in_memory = mode == "in_memory"
+    Distiller(student, dataset, cfg, logger=None, progress=False, in_memory=in_memory).fit(resume=False)
     out.update(fit_s=time.perf_counter() - t0, rss_fit_mib=peak_rss_mib())
     t0 = time.perf_counter()
     push_prototypes(student.head, dataset)
@@ -141,7 +145,7 @@ def child(args: list[str]) -> None:
         write_synthetic(Path(rest[0]), int(rest[1]))
         result = {}
     elif kind == "memory":
-        result = measure_memory(Path(rest[0]))
+        result = measure_memory(Path(rest[0]), rest[1])
     else:  # ddp
         result = measure_ddp(Path(rest[0]), rest[1], int(rest[2]), int(rest[3]))
     if result is not None:
@@ -156,7 +160,7 @@ def run_child(args: list[str], launcher: list[str] | None = None) -> dict:
     return json.loads(next(line for line in done.stdout.splitlines() if line.startswith("RESULT "))[7:])
 
 
-def part_memory(sizes: list[int], scratch: Path, keep: bool) -> list[dict]:
+def part_memory(sizes: list[int], scratch: Path, keep: bool, modes: list[str]) -> list[dict]:
     rows = []
     for size in sizes:
         path = scratch / f"synthetic-{size}"
@@ -165,9 +169,10 @@ def part_memory(sizes: list[int], scratch: Path, keep: bool) -> list[dict]:
             t0 = time.perf_counter()
             run_child(["write", str(path), str(size)])
             print(f"wrote {size:,} states in {time.perf_counter() - t0:.0f} s", flush=True)
-        row = run_child(["memory", str(path)])
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        for mode in modes:
+            row = run_child(["memory", str(path), mode])
+            rows.append(row)
+            print(json.dumps(row), flush=True)
         if not keep:
             shutil.rmtree(path)
     return rows
@@ -245,10 +250,19 @@ def plot(results: dict, path: Path) -> None:
             axes[i].set_title(title)
     if "memory" in results:
         rows = sorted(results["memory"], key=lambda r: r["states"])
-        n = [r["states"] for r in rows]
         ax = axes[2]
-        for key, label in (("load_s", "load + NaN check"), ("epoch_s", "one epoch"), ("projection_s", "push")):
-            ax.loglog(n, [r[key] for r in rows], "o-", label=label)
+        streamed = [r for r in rows if r.get("mode", "stream") == "stream"]
+        n = [r["states"] for r in streamed]
+        for key, label in (
+            ("load_s", "load + NaN check"),
+            ("epoch_s", "one epoch, streamed"),
+            ("projection_s", "push"),
+        ):
+            ax.loglog(n, [r[key] for r in streamed], "o-", label=label)
+        in_ram = [r for r in rows if r.get("mode") == "in_memory"]
+        if in_ram:
+            ax.loglog([r["states"] for r in in_ram], [r["epoch_s"] for r in in_ram], "o-", label="one epoch, in memory")
+        rows = streamed
         ax.set_xlabel("states (1536-d latents)")
         ax.set_ylabel("seconds")
         ax.legend(loc="upper left")
@@ -277,12 +291,14 @@ def markdown(results: dict) -> str:
         lines.append("")
     if "memory" in results:
         lines += [
-            "| states | on disk | load + NaN check | one epoch | push | peak RSS (at start, imports only) |",
-            "|---|---|---|---|---|---|",
+            "| states | on disk | training reads | load + NaN check | one epoch | push "
+            "| peak RSS (at start, imports only) |",
+            "|---|---|---|---|---|---|---|",
         ]
-        for r in sorted(results["memory"], key=lambda r: r["states"]):
+        for r in sorted(results["memory"], key=lambda r: (r["states"], r.get("mode", "stream"))):
             lines.append(
-                f"| {r['states']:,} | {r['disk_mib'] / 1024:.2f} GiB | {r['load_s']:.1f} s | {r['epoch_s']:.1f} s "
+                f"| {r['states']:,} | {r['disk_mib'] / 1024:.2f} GiB | {r.get('mode', 'stream')} | {r['load_s']:.1f} s "
+                f"| {r['epoch_s']:.1f} s "
                 f"| {r['projection_s']:.1f} s | {r['rss_projection_mib'] / 1024:.2f} GiB "
                 f"({r['rss_start_mib'] / 1024:.2f}) |"
             )
@@ -301,6 +317,7 @@ def main() -> None:
     parser.add_argument("--ddp-epochs", type=int, default=3)
     parser.add_argument("--ddp-batch", default="32,512", help="global batch sizes")
     parser.add_argument("--sizes", default="10000,100000,1000000")
+    parser.add_argument("--modes", default="stream,in_memory", help="memory part: how training reads the rows")
     parser.add_argument("--scratch", default="/tmp/protopool-scale")
     parser.add_argument("--keep", action="store_true", help="keep the synthetic datasets")
     parser.add_argument("--force", action="store_true", help="redo the parts already in OUT/scale.json")
@@ -325,7 +342,8 @@ def main() -> None:
                 collect_teacher_dataset(env_factory(), teacher, 30, data, progress=False)
             results[part] = part_ddp(args.teacher, data, args.ddp_epochs, [int(b) for b in args.ddp_batch.split(",")])
         elif part == "memory":
-            results[part] = part_memory([int(s) for s in args.sizes.split(",")], scratch, args.keep)
+            sizes = [int(s) for s in args.sizes.split(",")]
+            results[part] = part_memory(sizes, scratch, args.keep, args.modes.split(","))
         else:
             raise SystemExit(f"unknown part {part!r}: choose among collect, ddp, memory")
         results.setdefault("seconds", {})[part] = time.perf_counter() - t0
