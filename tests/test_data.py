@@ -15,6 +15,7 @@ from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env
+from torchrl_protopool.data import collect
 from torchrl_protopool.data.collect import _shrink_frame
 from torchrl_protopool.data.teacher_dataset import FORMAT, new_buffer
 from torchrl_protopool.teachers import build_ppo_actor
@@ -49,12 +50,70 @@ def test_save_load_round_trip(dataset):
 
 def test_epsilon_greedy_keeps_greedy_labels(teacher, tmp_path):
     data = collect_teacher_dataset(
-        make_env("LunarLander-v3"), teacher, 1, tmp_path / "eps", exploration=0.5, seed=3, progress=False
+        make_env("LunarLander-v3"), teacher, 1, tmp_path / "eps", epsilon=0.5, seed=3, progress=False
     )
     rows = data.all_rows
     executed, label = rows["action"].argmax(-1), rows["teacher", "action"].argmax(-1)
     assert (executed != label).float().mean() > 0.1  # exploration happened
     assert torch.equal(label, rows["teacher", "logits"].argmax(-1))  # labels stay greedy
+    meta = TeacherDataset.load(tmp_path / "eps").meta
+    assert (meta["exploration_type"], meta["epsilon"], meta["exploration"]) == ("deterministic", 0.5, 0.5)
+    assert data.explored
+
+
+def _collect(teacher, episodes=1, **kwargs):
+    return collect_teacher_dataset(make_env("LunarLander-v3"), teacher, episodes, progress=False, **kwargs)
+
+
+def _same_rows(a, b) -> bool:
+    keys = list(a.all_rows.keys(True, True))
+    return len(a) == len(b) and all(torch.equal(a.all_rows[k], b.all_rows[k]) for k in keys)
+
+
+def test_exploration_type_and_epsilon_say_how_the_teacher_acts(teacher, dataset):
+    meta = dataset.meta
+    assert (meta["exploration_type"], meta["epsilon"], meta["exploration"]) == ("deterministic", 0.0, "deterministic")
+    assert not dataset.explored
+    # with epsilon the collector runs RANDOM for the EGreedyModule: the teacher itself still takes its mode
+    greedy = _collect(teacher, seed=2, epsilon=1e-9).all_rows
+    assert torch.equal(greedy["action"], greedy["teacher", "action"].as_subclass(torch.Tensor))
+    sampled = _collect(teacher, seed=2, exploration_type=ExplorationType.RANDOM, epsilon=1e-9)
+    assert not torch.equal(sampled.all_rows["action"], sampled.all_rows["teacher", "action"])
+    assert (sampled.meta["exploration_type"], sampled.meta["exploration"]) == ("random", 1e-9)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        _collect(teacher, epsilon=1.5)
+    with pytest.raises(ValueError, match="DETERMINISTIC or RANDOM"):
+        _collect(teacher, exploration_type="sample")
+
+
+def test_epsilon_needs_a_discrete_teacher(continuous_teacher):
+    with pytest.raises(ValueError, match="discrete teacher"):
+        collect_teacher_dataset(make_env("LunarLanderContinuous-v3"), continuous_teacher, 1, epsilon=0.1)
+
+
+def test_deprecated_exploration_keyword_is_mapped(teacher):
+    with pytest.warns(DeprecationWarning, match="exploration_type"):
+        old = _collect(teacher, seed=4, exploration="sample")
+    assert _same_rows(old, _collect(teacher, seed=4, exploration_type=ExplorationType.RANDOM))
+    assert (old.meta["exploration_type"], old.meta["exploration"]) == ("random", "sample")
+    with pytest.warns(DeprecationWarning):
+        old = _collect(teacher, seed=4, exploration=0.3)
+    assert _same_rows(old, _collect(teacher, seed=4, epsilon=0.3))
+    assert (old.meta["exploration_type"], old.meta["epsilon"]) == ("deterministic", 0.3)
+    with pytest.raises(ValueError, match="not both"):
+        _collect(teacher, exploration=0.3, epsilon=0.3)
+    with pytest.raises(ValueError, match="'deterministic', 'sample' or a float"), pytest.warns(DeprecationWarning):
+        _collect(teacher, exploration="greedy")
+
+
+def test_a_seed_gives_the_same_dataset_and_leaves_the_callers_rng_alone(teacher):
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    first = _collect(teacher, seed=7, exploration_type=ExplorationType.RANDOM, epsilon=0.2)
+    assert torch.equal(torch.rand(3), expected)  # the caller's stream goes on as if nothing ran
+    again = _collect(teacher, seed=7, exploration_type=ExplorationType.RANDOM, epsilon=0.2)
+    assert _same_rows(first, again) and first.meta["teacher_returns"] == again.meta["teacher_returns"]
 
 
 def test_frames_are_stored_small(tmp_path):
@@ -74,6 +133,33 @@ def test_frames_are_stored_small(tmp_path):
 def test_existing_dataset_is_not_overwritten_silently(dataset, teacher):
     with pytest.raises(DatasetError, match="overwrite=True"):
         collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 1, dataset.path, progress=False)
+
+
+def test_scratch_grows_with_the_rows_not_max_frames(teacher, tmp_path, monkeypatch):
+    sizes = []
+
+    def spy(size, scratch_dir=None, batch_size=32):
+        sizes.append(size)
+        return new_buffer(size, scratch_dir, batch_size)
+
+    monkeypatch.setattr(collect, "new_buffer", spy)
+    (tmp_path / "d" / ".scratch").mkdir(parents=True)
+    (tmp_path / "d" / ".scratch" / "left-over").write_bytes(b"0" * 1024)  # an interrupted run's
+    data = collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 2, tmp_path / "d", progress=False)
+    assert sizes[-1] == len(data) and max(sizes) < 4 * len(data)  # the scratch one(s), then the final one
+    assert sorted(p.name for p in (tmp_path / "d").iterdir()) == ["buffer", "meta.json"]
+    with pytest.raises(RuntimeError, match="only 0 of 1 teacher episodes ended within max_frames=50"):
+        _collect(teacher, path=tmp_path / "e", max_frames=50, frames_per_batch=25)
+    assert not (tmp_path / "e" / ".scratch").exists()
+
+
+def test_scratch_rows_double_when_full(tmp_path):
+    rows = collect._ScratchRows(tmp_path / "scratch", episodes=2)
+    for start in range(0, 70, 10):  # a first "episode" of 10 rows: room for 25, then 50, then 100
+        rows.extend(TensorDict({"x": torch.arange(start, start + 10.0)}, [10]))
+    assert rows.capacity == 100 and len(rows) == 70
+    assert torch.equal(rows.buffer.storage[:70]["x"], torch.arange(70.0))
+    assert [p.name for p in (tmp_path / "scratch").iterdir()] == ["rows-3"]  # the smaller ones are deleted
 
 
 def test_bad_folders_are_explained(dataset, tmp_path):
