@@ -160,6 +160,10 @@ class RowReader:
         return sum(b * self._len for b in self._row_bytes)
 
 
+def _empty_like_rows(rows: torch.Tensor, n: int, pin: bool) -> torch.Tensor:
+    return torch.empty((n, *rows.shape[1:]), dtype=rows.dtype, pin_memory=pin)
+
+
 class InMemoryRows:
     """The dataset's ``keys`` loaded once into plain tensors on ``device`` (pinned first
     when it is a GPU), read by indexing: what a training step needs when they fit in memory.
@@ -176,11 +180,15 @@ class InMemoryRows:
     def __init__(self, dataset: TeacherDataset, keys: Sequence[NestedKey], device: torch.device | str = "cpu") -> None:
         self.keys = list(keys)
         self.device = torch.device(device)
-        chunks = [chunk for _, chunk in dataset.iter_chunks(keys=self.keys)]
-        whole = torch.cat(chunks) if len(chunks) > 1 else chunks[0]
-        if self.device.type == "cuda":
-            whole = whole.pin_memory()
-        self._tensors = [whole.get(k).as_subclass(torch.Tensor).to(self.device) for k in self.keys]
+        pin = self.device.type == "cuda"
+        self._tensors: list[torch.Tensor] = []
+        # filled chunk by chunk into tensors of the final size: the peak is the data once, not twice
+        for start, chunk in dataset.iter_chunks(keys=self.keys):
+            if not self._tensors:
+                self._tensors = [_empty_like_rows(chunk.get(k), len(dataset), pin) for k in self.keys]
+            for whole, k in zip(self._tensors, self.keys, strict=True):
+                whole[start : start + len(chunk)] = chunk.get(k).as_subclass(torch.Tensor)
+        self._tensors = [t.to(self.device) for t in self._tensors]
         self._len = len(dataset)
 
     def __len__(self) -> int:
