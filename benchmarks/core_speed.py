@@ -8,6 +8,7 @@
    gymnasium loop running the same teacher network (ratio).
 
     python benchmarks/core_speed.py --data runs/demo/data --out benchmarks/results/core
+    python benchmarks/gpu_speed.py     # the same ratios on CUDA, in under 5 minutes
 
 Writes ``OUT/core_speed.json`` and ``OUT/core_speed.png``.
 """
@@ -41,24 +42,34 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 
-def time_call(fn, repeats: int) -> float:
+def sync(device: torch.device) -> None:
+    """Wait for the GPU's queued work, so that a timing covers it."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_call(fn, repeats: int, device: torch.device | None = None) -> float:
     """Median seconds of ``fn()`` over ``repeats`` calls (after a warm-up call)."""
+    device = device or torch.device("cpu")
     fn()
     times = []
     for _ in range(repeats):
+        sync(device)
         t0 = time.perf_counter()
         fn()
+        sync(device)
         times.append(time.perf_counter() - t0)
     return sorted(times)[len(times) // 2]
 
 
-def forward_ratio(student, teacher, dataset, batch: int, repeats: int) -> dict:
-    obs = dataset.all_rows[:batch].select("observation").to_tensordict()
+def forward_ratio(student, teacher, dataset, batch: int, repeats: int, device: torch.device) -> dict:
+    """Median forward time of student and teacher on ``batch`` observations on ``device``."""
+    obs = dataset.all_rows[:batch].select("observation").to_tensordict().to(device)
     if batch == 1:
         obs = obs[0]
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        t_student = time_call(lambda: student(obs.clone()), repeats)
-        t_teacher = time_call(lambda: teacher.actor(obs.clone()), repeats)
+        t_student = time_call(lambda: student(obs.clone()), repeats, device)
+        t_teacher = time_call(lambda: teacher.actor(obs.clone()), repeats, device)
     return {"batch": batch, "student_s": t_student, "teacher_s": t_teacher, "ratio": t_student / t_teacher}
 
 
@@ -76,19 +87,23 @@ def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def plain_epoch_times(teacher: Teacher, dataset: TeacherDataset, epochs: int, batch: int) -> tuple[float, float | None]:
+def plain_epoch_times(
+    teacher: Teacher, dataset: TeacherDataset, epochs: int, batch: int, device: torch.device
+) -> tuple[float, float | None]:
     """Epoch times of the same head and loss terms in a bare loop: the latents and labels
-    as tensors, ``randperm`` batches, ``head(latent)``, the five terms written out, Adam."""
+    as tensors on ``device``, ``randperm`` batches, ``head(latent)``, the five terms written
+    out, Adam."""
     torch.manual_seed(0)
-    head = SharedPWNet(teacher, 8, 2).head.train()
-    latents = dataset.latents(torch.arange(len(dataset)))
-    labels = dataset.labels()
+    head = SharedPWNet(teacher, 8, 2).head.train().to(device)
+    latents = dataset.latents(torch.arange(len(dataset))).to(device)
+    labels = dataset.labels().to(device)
     off_action = 1.0 - head.own_slots
     opt = torch.optim.Adam(head.parameters(), lr=0.01, weight_decay=1e-8, foreach=True)
     times = []
     for _ in range(epochs):
+        sync(device)
         t0 = time.perf_counter()
-        for idx in torch.randperm(len(dataset)).split(batch):
+        for idx in torch.randperm(len(dataset), device=device).split(batch):
             out, sim, _, _, assign = head(latents[idx])
             assign = assign[0]
             present = assign.sum(-1).clamp(max=1.0)[labels[idx]]
@@ -104,6 +119,7 @@ def plain_epoch_times(teacher: Teacher, dataset: TeacherDataset, epochs: int, ba
             opt.zero_grad()
             loss.backward()
             opt.step()
+        sync(device)
         times.append(time.perf_counter() - t0)
     return mean_se(times)
 
@@ -112,29 +128,36 @@ def epoch_times(distiller: Distiller, epochs: int) -> tuple[float, float | None]
     """Mean ± SE of the wall time of each of ``epochs`` epochs, timed one by one."""
     times = []
     for e in range(1, epochs + 1):
+        sync(distiller.device)
         t0 = time.perf_counter()
         distiller.fit(until_epoch=e)
+        sync(distiller.device)
         times.append(time.perf_counter() - t0)
     return mean_se(times)
 
 
 def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset) -> dict:
     """The three measurements, in this process (results as written to ``core_speed.json``)."""
+    device = torch.device(args.device)
     # 1. distillation epochs (each timed separately; no push, no logging)
     student = SharedPWNet(teacher, 8, 2)
     cfg = DistillConfig(epochs=args.epochs, freeze_last=0, batch_size=32)
-    epoch_mean, epoch_se = epoch_times(Distiller(student, dataset, cfg, logger=None, progress=False), args.epochs)
-    plain_mean, plain_se = plain_epoch_times(teacher, dataset, args.epochs, 32)
+    ours = Distiller(student, dataset, cfg, logger=None, progress=False, device=device)
+    epoch_mean, epoch_se = epoch_times(ours, args.epochs)
+    plain_mean, plain_se = plain_epoch_times(teacher, dataset, args.epochs, 32, device)
 
     # 1b. several seeds in one vmapped run (how the table harness trains its 15 seeds)
     stacked = Distiller(
-        SharedPWNet(teacher, 8, 2), dataset, cfg, seeds=range(args.members), logger=None, progress=False
+        SharedPWNet(teacher, 8, 2), dataset, cfg, seeds=range(args.members), logger=None, progress=False, device=device
     )
     stacked_mean, stacked_se = epoch_times(stacked, args.epochs)
 
-    # 2. forward passes
-    student.eval()
-    forward = [forward_ratio(student, teacher, dataset, b, args.repeats) for b in (1, 256)]
+    # 2. forward passes, student and teacher on the device
+    student.eval().to(device)
+    teacher.actor.to(device)  # the student's encoder is the teacher's
+    forward = [forward_ratio(student, teacher, dataset, b, args.repeats, device) for b in (1, 256)]
+    student.to("cpu")
+    teacher.actor.to("cpu")
 
     # 3. collection vs a plain gymnasium loop, same teacher network
     t0 = time.perf_counter()
@@ -162,6 +185,8 @@ def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset)
             "ratio": collect_fps / gym_fps,
         },
         "torch_threads": torch.get_num_threads(),
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
     }
 
 
@@ -189,7 +214,7 @@ def plot(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", default="runs/demo/data", help="the demo's dataset (collected if missing)")
     parser.add_argument("--out", default="benchmarks/results/core")
@@ -197,7 +222,10 @@ def main() -> None:
     parser.add_argument("--collect-episodes", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--members", type=int, default=15, help="seeds trained together in one vmapped run")
-    args = parser.parse_args()
+    parser.add_argument("--device", default="cpu", help="where students and teacher run (envs stay on the CPU)")
+    parser.add_argument("--dataset-episodes", type=int, default=30, help="episodes of the dataset when collected")
+    parser.add_argument("--stem", default="core_speed", help="OUT/STEM.json and OUT/STEM.png")
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -206,11 +234,12 @@ def main() -> None:
     if (Path(args.data) / "meta.json").exists():
         dataset = TeacherDataset.load(args.data)
     else:
-        dataset = collect_teacher_dataset(env, teacher, 30, args.data)
+        dataset = collect_teacher_dataset(env, teacher, args.dataset_episodes, args.data, progress=False)
     results = measure(args, teacher, dataset)
-    (out / "core_speed.json").write_text(json.dumps(results, indent=2))
-    plot(results, out / "core_speed.png")
+    (out / f"{args.stem}.json").write_text(json.dumps(results, indent=2))
+    plot(results, out / f"{args.stem}.png")
     print(json.dumps(results, indent=2))
+    return results
 
 
 if __name__ == "__main__":
