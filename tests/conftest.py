@@ -29,6 +29,14 @@ from torchrl_protopool.teachers import build_ppo_actor, load_demo_teacher  # noq
 
 torch.set_num_threads(1)  # the nets are tiny: one thread is fastest and leaves a core free
 
+#: the devices a device-aware test runs on: the CPU always, CUDA where there is one
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA"))]
+
+
+@pytest.fixture(params=DEVICES)
+def device(request) -> torch.device:
+    return torch.device(request.param)
+
 
 @pytest.fixture(scope="session")
 def teacher():

@@ -18,13 +18,16 @@ from torchrl_protopool.evaluation import dataset_fidelity
 
 
 def _config(epochs=8, batch_size=64, **kw):
-    projection = PushSchedule(start=3)
-    return DistillConfig(epochs=epochs, freeze_last=2, batch_size=batch_size, projection=projection, **kw)
+    return DistillConfig(epochs=epochs, freeze_last=2, batch_size=batch_size, push=PushSchedule(start=3), **kw)
 
 
-def test_short_distillation_learns(dataset, teacher, tmp_path):
+def test_short_distillation_learns(dataset, teacher, tmp_path, device):
+    """On every device at hand: the heads train there and come back to the encoder's device."""
     student = SharedPWNet(teacher, 8, 2)
-    history = Distiller(student, dataset, _config(12, batch_size=16), out_dir=tmp_path, progress=False).fit()
+    distiller = Distiller(student, dataset, _config(12, batch_size=16), out_dir=tmp_path, progress=False, device=device)
+    assert distiller.device == device and student.head.prototypes.device == device
+    history = distiller.fit()
+    assert student.head.prototypes.device.type == "cpu"  # where the teacher's encoder is
     first, last = history[0]["loss_distill"], history[-1]["loss_distill"]
     assert last < 0.5 * first
     assert [h["epoch"] for h in history if h["pushed"]] == [3, 5, 7, 9]  # 9: the last epoch before the frozen phase

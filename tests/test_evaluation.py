@@ -90,3 +90,13 @@ def test_run_episodes_keeps_the_thread_count(teacher, monkeypatch):
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)
+
+
+def test_a_student_split_across_devices_is_refused_clearly(teacher):
+    """Its head on one device, the teacher's encoder on another: a message that says how to
+    move it, before any episode (the meta device stands in for a GPU on a CPU-only machine)."""
+    student = SharedPWNet(teacher, 4, 1)
+    assert student.device.type == "cpu"
+    student.head.to("meta")
+    with pytest.raises(ValueError, match=r"head is on meta but its encoder .* on cpu: move the whole policy"):
+        run_episodes(lambda: make_env("LunarLander-v3"), student, 1)

@@ -137,7 +137,7 @@ def run_episodes(
             total_frames=-1,
             exploration_type=exploration_type,
             auto_register_policy_transforms=False,
-            policy_device=device if device is not None else module_device(policy),
+            policy_device=device if device is not None else _policy_device(policy),
             env_device="cpu",
             storing_device="cpu",
         )
@@ -151,6 +151,12 @@ def run_episodes(
     bar.close()
     policy.train(was_training)
     return tally.summary()
+
+
+def _policy_device(policy: TensorDictModuleBase) -> torch.device:
+    """Where ``policy`` runs: a student checks its head and encoder are together."""
+    student_device = getattr(policy, "device", None)
+    return student_device if isinstance(student_device, torch.device) else module_device(policy)
 
 
 class _EpisodeTally:

@@ -173,6 +173,20 @@ class StudentPolicy(TensorDictSequential):
         self.encoder.eval()  # frozen: BatchNorm/Dropout of the teacher never change mode
         return self
 
+    @property
+    def device(self) -> torch.device:
+        """The device the policy runs on, or a clear error when its head and the teacher's
+        encoder it reads from are apart (an opaque device error in the forward otherwise)."""
+        head = module_device(self.head)
+        encoder_tensors = (*self.encoder.parameters(), *self.encoder.buffers())
+        if encoder_tensors and encoder_tensors[0].device != head:
+            raise ValueError(
+                f"the student's head is on {head} but its encoder (the teacher's) on {encoder_tensors[0].device}: "
+                f"move the whole policy, e.g. student.to('{head}') (it moves the teacher's encoder too: they are "
+                "one module), or the head back with student.head.to(...)."
+            )
+        return head
+
     def check_env(self, env: EnvBase) -> None:
         """Raise :class:`SpecMismatchError` if ``env``'s action spec is not the student's."""
         check_action_spec(self.action_spec, env.action_spec)
