@@ -50,3 +50,32 @@ def test_tensors_saved_on_another_device_load_where_asked(teacher, tmp_path):
     assert all(t.device.type == "meta" for t in ckpt.state["head"].values())
     loaded = StudentPolicy.load(tmp_path / "s.pt", teacher, map_location="cpu")
     assert all(t.device.type == "cpu" for t in loaded.head.state_dict().values())
+
+
+def test_changed_bytes_and_diverged_weights_are_refused(teacher, tmp_path):
+    student = SharedPWNet(teacher, 4, 2)
+    path = tmp_path / "s.pt"
+    student.save(path)
+    raw = torch.load(path, weights_only=True)
+    raw["state"]["head"]["weight"] = raw["state"]["head"]["weight"] + 1e-3  # what flipped bytes do to a tensor
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError, match="does not match its sha256"):
+        StudentPolicy.load(path, teacher)
+    with torch.no_grad():
+        student.head.prototypes[0, 0] = float("nan")
+    student.save(path)
+    with pytest.raises(CheckpointError, match=r"NaN or inf in head\.prototypes"):
+        StudentPolicy.load(path, teacher)
+
+
+def test_flipped_bytes_in_the_file_are_refused(teacher, tmp_path):
+    path = tmp_path / "s.pt"
+    SharedPWNet(teacher, 4, 2).save(path)
+    data = bytearray(path.read_bytes())
+    # flip 64 bytes inside the largest tensor's stored data (past the zip headers)
+    start = data.find(b"data/") + 2048
+    for i in range(start, start + 64):
+        data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError):
+        StudentPolicy.load(path, teacher)

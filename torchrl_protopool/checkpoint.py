@@ -10,13 +10,17 @@ resume state, a PPO teacher, a PPO training run's resume state) is one dict::
 :func:`load_checkpoint` reads it with ``torch.load(weights_only=True)`` (a crafted pickle
 cannot run code) onto ``map_location`` (a GPU-trained student loads on a CPU-only
 machine), and refuses a file of another kind, or of a newer version, with a message that
-says what to do. Files written before the format was versioned (a dict with ``"config"``
+says what to do. ``sha256`` is a digest of the config and of every tensor's bytes: a file
+whose bytes changed (a bad copy, a flipped bit) is refused, and so is one holding NaN or inf
+weights (a diverged run), naming the tensor. Files written before the format was versioned (a dict with ``"config"``
 and the state entries side by side) still load, with a :class:`DeprecationWarning`, for
 one release.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -25,7 +29,16 @@ from typing import Any, Literal
 
 import torch
 
-__all__ = ["FORMAT", "KINDS", "VERSION", "Checkpoint", "CheckpointError", "load_checkpoint", "save_checkpoint"]
+__all__ = [
+    "FORMAT",
+    "KINDS",
+    "VERSION",
+    "Checkpoint",
+    "CheckpointError",
+    "digest",
+    "load_checkpoint",
+    "save_checkpoint",
+]
 
 FORMAT = "torchrl_protopool.checkpoint"
 VERSION = 1
@@ -58,6 +71,29 @@ class Checkpoint:
     version: int = VERSION
 
 
+def _leaves(value: Any, name: str = "") -> list[tuple[str, Any]]:
+    """``(dotted name, leaf)`` of nested dicts / lists / tuples, in a fixed order."""
+    if isinstance(value, dict):
+        return [leaf for k in sorted(value, key=str) for leaf in _leaves(value[k], f"{name}.{k}" if name else str(k))]
+    if isinstance(value, (list, tuple)):
+        return [leaf for i, v in enumerate(value) for leaf in _leaves(v, f"{name}[{i}]")]
+    return [(name, value)]
+
+
+def digest(config: dict[str, Any], state: dict[str, Any]) -> str:
+    """sha256 of the config (as JSON) and of the state's names, tensor dtypes, shapes and bytes."""
+    h = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode())
+    for name, leaf in _leaves(state):
+        h.update(name.encode())
+        if isinstance(leaf, torch.Tensor):
+            t = leaf.detach().cpu().contiguous()
+            h.update(f"{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        else:
+            h.update(repr(leaf).encode())
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | Path, kind: Kind, config: dict[str, Any], state: dict[str, Any]) -> None:
     """Write a checkpoint of ``kind`` to ``path`` through a temporary file, so an
     interruption never leaves a half-written checkpoint behind."""
@@ -66,8 +102,28 @@ def save_checkpoint(path: str | Path, kind: Kind, config: dict[str, Any], state:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "state": state}, tmp)
+    payload = {"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "state": state}
+    torch.save({**payload, "sha256": digest(config, state)}, tmp)
     os.replace(tmp, path)
+
+
+def _check_contents(ckpt: Checkpoint, raw: dict[str, Any], path: Path, what: str) -> None:
+    """The digest matches (when the file has one) and every floating tensor is finite
+    (unless loaded onto the meta device, which holds no values to check)."""
+    if any(isinstance(t, torch.Tensor) and t.device.type == "meta" for _, t in _leaves(ckpt.state)):
+        return
+    if ckpt.version >= 1 and raw.get("sha256") != digest(ckpt.config, ckpt.state):
+        raise CheckpointError(
+            f"{what} at {path} does not match its sha256: its bytes changed after it was written (a bad copy, "
+            "a damaged disk). Copy it again, or re-run the step that writes it."
+        )
+    for name, leaf in _leaves(ckpt.state):
+        if isinstance(leaf, torch.Tensor) and leaf.is_floating_point():
+            if not bool(torch.isfinite(leaf).all()):
+                raise CheckpointError(
+                    f"{what} at {path} holds NaN or inf in {name}: the run that wrote it diverged. Train again "
+                    "(e.g. with a lower learning rate), or use an earlier checkpoint."
+                )
 
 
 def _read(path: Path, what: str, map_location: Any) -> dict[str, Any]:
@@ -153,4 +209,5 @@ def load_checkpoint(
     missing = [key for key in required if key not in ckpt.state]
     if missing:
         raise CheckpointError(f"{what} at {path} lacks {missing} (it has {sorted(ckpt.state)}): is it truncated?")
+    _check_contents(ckpt, raw, path, what)
     return ckpt
