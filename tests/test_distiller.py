@@ -131,3 +131,16 @@ def test_in_memory_and_streamed_batches_train_the_same_student(dataset, teacher)
         Distiller(student, dataset, cfg, logger=None, progress=False, device="cpu", in_memory=in_memory).fit()
         runs.append(student.head.state_dict())
     assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
+
+
+def test_resume_refuses_other_settings_or_another_dataset(dataset, teacher, tmp_path):
+    Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(3), out_dir=tmp_path, progress=False).fit()
+    with pytest.raises(CheckpointError, match=r"distill\.lr: 0\.01 → 0\.5.*only epochs may change"):
+        Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(4, lr=0.5), out_dir=tmp_path, progress=False).fit()
+    fewer = dataset.first_episodes(2)
+    with pytest.raises(CheckpointError, match="dataset"):
+        Distiller(SharedPWNet(teacher, 6, 2), fewer, _config(4), out_dir=tmp_path, progress=False).fit()
+    longer = Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(4), out_dir=tmp_path, progress=False)
+    assert len(longer.fit()) == 4  # more epochs continue the same run
+    restarted = Distiller(SharedPWNet(teacher, 6, 2), fewer, _config(2), out_dir=tmp_path, progress=False)
+    assert len(restarted.fit(resume=False)) == 2

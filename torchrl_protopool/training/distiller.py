@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import json
 import warnings
 from collections.abc import Sequence
@@ -29,6 +30,23 @@ from torchrl_protopool.training.push import push_prototypes
 from torchrl_protopool.training.schedules import GumbelSchedule, PushSchedule
 
 __all__ = ["DistillConfig", "Distiller", "NonFiniteLossError"]
+
+
+#: the settings a resumed run may change: more epochs continue the same run
+RESUMABLE_CHANGES = ("epochs",)
+
+
+def dataset_fingerprint(dataset: TeacherDataset) -> str:
+    """A short digest of what identifies a dataset (its size, keys, teacher returns and
+    collection settings, from ``meta.json``): two collections differ in it."""
+    meta = {k: v for k, v in dataset.meta.items() if k not in ("capacity", "files")}
+    return hashlib.sha256(json.dumps(meta, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _lookup(config: dict, dotted: str):
+    for part in dotted.split("."):
+        config = config.get(part, {}) if isinstance(config, dict) else None
+    return config
 
 
 class NonFiniteLossError(RuntimeError):
@@ -165,6 +183,7 @@ class Distiller:
                 f"the dataset holds {dataset.meta['num_actions']} {'discrete' if dataset.discrete else 'continuous'} "
                 f"actions, the student {student.head.num_actions} {'discrete' if student.discrete else 'continuous'}."
             )
+        self.fingerprint = dataset_fingerprint(dataset)  # of the dataset given: online rounds grow it
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1
         self.loss_module = loss_module or PrototypeDistillationLoss(
@@ -274,8 +293,32 @@ class Distiller:
         return self.out_dir / "checkpoint.pt" if self.out_dir is not None else None
 
     def _config(self) -> dict:
-        """What the run's checkpoint records as its settings."""
-        return {"distill": self.config.to_dict(), "seeds": self.seeds, "student": self.student.student_config()}
+        """What the run's checkpoint records as its settings: a resume must match them."""
+        return {
+            "distill": self.config.to_dict(),
+            "seeds": self.seeds,
+            "student": self.student.student_config(),
+            "dataset": self.fingerprint,
+        }
+
+    def _check_resumable(self, saved: dict, path: Path) -> None:
+        """Refuse to continue a run with other settings or on another dataset (it would mix
+        two runs in one checkpoint); only :data:`RESUMABLE_CHANGES` may differ."""
+        ours = self._config()
+        changed = [k for k in ("student", "seeds", "dataset") if k in saved and saved[k] != ours[k]]
+        old, new = saved.get("distill", {}), ours["distill"]
+        changed += [
+            f"distill.{k}"
+            for k in sorted(set(old) | set(new))
+            if k not in RESUMABLE_CHANGES and old.get(k) != new.get(k)
+        ]
+        if changed:
+            details = "; ".join(f"{k}: {_lookup(saved, k)!r} → {_lookup(ours, k)!r}" for k in changed)
+            raise CheckpointError(
+                f"{path} was trained with other settings ({details}): resume with the same ones (only "
+                f"{', '.join(RESUMABLE_CHANGES)} may change), start over (fit(resume=False), `--restart`), or use "
+                "another out_dir."
+            )
 
     def _state(self) -> dict:
         return {
@@ -292,12 +335,7 @@ class Distiller:
 
     def _restore(self, path: Path) -> dict:
         ckpt = load_checkpoint(path, "distiller", required=("heads", "optimizer", "scheduler", "epoch"))
-        saved = ckpt.config
-        if saved.get("student") != self.student.student_config() or saved.get("seeds") != self.seeds:
-            raise CheckpointError(
-                f"checkpoint {path} is of a student {saved.get('student')} with seeds {saved.get('seeds')}, not "
-                f"{self.student.student_config()} with seeds {self.seeds}: use another out_dir or the same settings."
-            )
+        self._check_resumable(ckpt.config, path)
         state = ckpt.state
         for student, head in zip(self.students, state["heads"], strict=True):
             student.head.load_state_dict(head)
