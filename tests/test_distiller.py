@@ -144,3 +144,28 @@ def test_resume_refuses_other_settings_or_another_dataset(dataset, teacher, tmp_
     assert len(longer.fit()) == 4  # more epochs continue the same run
     restarted = Distiller(SharedPWNet(teacher, 6, 2), fewer, _config(2), out_dir=tmp_path, progress=False)
     assert len(restarted.fit(resume=False)) == 2
+
+
+def test_held_out_episodes_choose_the_kept_epoch(dataset, teacher, tmp_path):
+    from torchrl_protopool.data import episode_split
+
+    train, val, episodes = episode_split(dataset, 0.34, seed=5)
+    again = episode_split(dataset, 0.34, seed=5)
+    assert torch.equal(train, again[0]) and episodes == again[2] and len(episodes) == 2
+    rows_episode = dataset.all_rows["episode"].as_subclass(torch.Tensor)
+    assert set(rows_episode[val].tolist()) == set(episodes)  # whole episodes
+    assert not set(rows_episode[train].tolist()) & set(episodes)
+    assert len(episode_split(dataset, 0.0, seed=5)[1]) == 0
+    student = SharedPWNet(teacher, 8, 2)
+    cfg = _config(8, val_fraction=0.34, seed=5)
+    distiller = Distiller(student, dataset, cfg, out_dir=tmp_path, progress=False)
+    history = distiller.fit()
+    window = [h for h in history if h["epoch"] >= distiller.best_from and not h["pushed"]]
+    best = max(window, key=lambda h: h["val_accuracy"])
+    assert distiller.validation_fidelity(student)["val_accuracy"] == best["val_accuracy"]
+    assert all(0.0 <= h["val_accuracy"] <= 1.0 for h in history)
+    allowed = torch.zeros(len(dataset), dtype=torch.bool)
+    allowed[train] = True
+    assert allowed[student.head.prototype_index].all()  # prototypes are training states only
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert saved["state"]["validation_episodes"] == episodes and saved["config"]["distill"]["val_fraction"] == 0.34

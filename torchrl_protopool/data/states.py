@@ -1,12 +1,37 @@
-"""Which dataset states belong to each action, and which serve as PW-Net's prototypes."""
+"""Which dataset states belong to each action, which serve as PW-Net's prototypes, and which
+episodes are held out for validation."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 
+from torchrl_protopool import keys
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
 
-__all__ = ["action_groups", "select_pwnet_prototypes"]
+__all__ = ["action_groups", "episode_split", "select_pwnet_prototypes"]
+
+
+def episode_split(dataset: TeacherDataset, fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """``(train rows, validation rows, validation episodes)``: ``ceil(fraction · episodes)``
+    whole episodes drawn with ``seed`` are held out (states of one episode are too alike to
+    split between the two sides). ``fraction=0``, or a dataset of one episode, holds none out.
+
+    Examples:
+        >>> train, val, episodes = episode_split(dataset, 0.5, seed=0)
+        >>> len(train) + len(val) == len(dataset)
+        True
+    """
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"the validation fraction must be in [0, 1), got {fraction}.")
+    episode = torch.cat([c.get(keys.EPISODE).reshape(-1) for _, c in dataset.iter_chunks(keys=[keys.EPISODE])])
+    ids = torch.unique(episode)
+    held = min(math.ceil(fraction * len(ids)), len(ids) - 1) if fraction > 0 else 0
+    chosen = ids[torch.randperm(len(ids), generator=torch.Generator().manual_seed(seed))[:held]].sort().values
+    is_val = torch.isin(episode, chosen)
+    rows = torch.arange(len(dataset))
+    return rows[~is_val], rows[is_val], chosen.tolist()
 
 
 def action_groups(labels: torch.Tensor, discrete: bool, num_actions: int) -> list[torch.Tensor]:

@@ -15,14 +15,17 @@ from typing import Literal
 import torch
 import torch.distributed as dist
 from tensordict import TensorDict
+from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from tqdm.auto import tqdm
 
+from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from torchrl_protopool.data import TeacherDataset
+from torchrl_protopool.data import TeacherDataset, episode_split
 from torchrl_protopool.distributed import average_gradients, world
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
+from torchrl_protopool.modules.teacher import action_index
 from torchrl_protopool.objectives.distillation import Distill, PrototypeDistillationLoss
 from torchrl_protopool.seeding import isolated_rng
 from torchrl_protopool.training.init import align_assignment, init_prototypes
@@ -58,8 +61,12 @@ class DistillConfig:
     """Training hyperparameters; defaults are the reference's (Pong: lr_gamma 0.97).
 
     ``freeze_last`` epochs at the end train only the slot assignment and W (prototypes and
-    φ frozen); the kept model is the lowest-train-loss epoch among the epochs after the last
-    push and in that frozen phase (so its prototypes are real training states).
+    φ frozen); the kept model is the epoch most faithful to the teacher on the held-out
+    episodes (``val_fraction`` of them, whole episodes; accuracy, or MSE for continuous
+    teachers) among the epochs after the last push and in that frozen phase (so its
+    prototypes are real training states); with ``val_fraction=0``, the lowest-train-loss one.
+    The total loss can fall while the distillation term rises, which is why it is not the
+    criterion when there is a held-out set.
     ``push`` is when prototypes are pushed onto real states (:class:`PushSchedule`; the
     name ``projection`` is still read from older configs).
     """
@@ -76,6 +83,8 @@ class DistillConfig:
     align_assignment: bool = True
     distill: Distill | None = None  # "ce" / "kl" (discrete), "mse" (continuous); None: ce / mse
     seed: int = 0
+    # whole episodes held out (seeded by ``seed``) to measure fidelity and choose the kept epoch
+    val_fraction: float = 0.1
     gumbel: GumbelSchedule = field(default_factory=GumbelSchedule)
     push: PushSchedule = field(default_factory=PushSchedule)
     #: deprecated name of ``push`` (kept for one release)
@@ -184,6 +193,10 @@ class Distiller:
                 f"actions, the student {student.head.num_actions} {'discrete' if student.discrete else 'continuous'}."
             )
         self.fingerprint = dataset_fingerprint(dataset)  # of the dataset given: online rounds grow it
+        self.offline_size = len(dataset)
+        self.train_rows, self.val_rows, self.val_episodes = episode_split(
+            dataset, self.config.val_fraction, self.config.seed
+        )
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1
         self.loss_module = loss_module or PrototypeDistillationLoss(
@@ -224,6 +237,13 @@ class Distiller:
         """Train on ``dataset``; only the stored keys the loss reads are gathered (not
         frames, not observations), into memory once when they fit (see ``in_memory``)."""
         self.dataset = dataset
+        # held-out rows are the offline dataset's; rows appended later (online rounds) all train
+        self.train_rows = torch.cat(
+            [self.train_rows[self.train_rows < self.offline_size], torch.arange(self.offline_size, len(dataset))]
+        )
+        self._allowed = torch.zeros(len(dataset), dtype=torch.bool)
+        self._allowed[self.train_rows] = True
+        self._val = dataset.rows(self.val_rows, [dataset.latent_key, dataset.label_key]) if len(self.val_rows) else None
         keys = self.loss_module.in_keys
         if self.stacked:  # the vmapped loss takes a [members, batch] tensordict
             self._data = dataset.reader(keys)
@@ -282,7 +302,7 @@ class Distiller:
                 torch.manual_seed(seed)  # inside fit()'s isolated_rng: the caller's stream is left alone
                 student.head.reset_parameters()
                 if self.movable_prototypes:
-                    init_prototypes(student.head, self.dataset, self.config.init, seed)
+                    init_prototypes(student.head, self.dataset, self.config.init, seed, rows=self.train_rows)
                     if self.config.init == "kmeans" and self.config.align_assignment:
                         align_assignment(student.head)
         self._to_stacked()
@@ -322,6 +342,7 @@ class Distiller:
 
     def _state(self) -> dict:
         return {
+            "validation_episodes": self.val_episodes,
             "heads": [s.head.state_dict() for s in self.students],
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
@@ -352,7 +373,8 @@ class Distiller:
         per_member = []
         for seed in self.seeds:
             torch.manual_seed(seed * 1_000_003 + epoch)
-            per_member.append(torch.randperm(len(self.dataset)).split(self.config.batch_size))
+            order = self.train_rows[torch.randperm(len(self.train_rows))]
+            per_member.append(order.split(self.config.batch_size))
         return [torch.stack(step) for step in zip(*per_member, strict=True)]
 
     def _train_epoch(self, epoch: int) -> list[dict]:
@@ -473,12 +495,11 @@ class Distiller:
         pushed = e in self.push_epochs
         if pushed:
             for student in self.students:
-                push_prototypes(student.head, self.dataset)
+                push_prototypes(student.head, self.dataset, allowed=self._allowed)
             self._to_stacked()
         for i, (student, stats) in enumerate(zip(self.students, members, strict=True)):
-            best = self.best[i]
-            if e >= self.best_from and not pushed and (best is None or stats["loss"] < best[0]):
-                self.best[i] = (stats["loss"], {k: v.clone() for k, v in student.head.state_dict().items()})
+            stats.update(self.validation_fidelity(student))
+            self._keep_if_best(i, e, pushed, stats)
         stats = {k: sum(m[k] for m in members) / len(members) for k in members[0]}
         stats.update(
             member_loss=[m["loss"] for m in members], epoch=e, lr=lr, gumbel_scale=scale, gumbel_tau=tau, pushed=pushed
@@ -487,11 +508,41 @@ class Distiller:
         self.epoch += 1
         if self.logger is not None:
             for k, v in stats.items():
-                if k.startswith("loss") or k in ("lr", "gumbel_scale", "gumbel_tau"):
+                if k.startswith(("loss", "val_")) or k in ("lr", "gumbel_scale", "gumbel_tau"):
                     self.logger.log_scalar(f"distill/{k}", float(v), step=e)
         if self.checkpoint_path is not None and self.writer:
             self._save()
         return stats
+
+    def _keep_if_best(self, i: int, e: int, pushed: bool, stats: dict) -> None:
+        """Keep member ``i``'s head if epoch ``e`` is its best so far in the allowed window:
+        the most faithful on the held-out episodes, else (none held out) the lowest loss."""
+        if e < self.best_from or pushed:
+            return
+        score = -stats["loss"] if "val_fidelity" not in stats else stats["val_fidelity"]
+        if self.best[i] is None or score > self.best[i][0]:
+            self.best[i] = (score, {k: v.clone() for k, v in self.students[i].head.state_dict().items()})
+
+    @torch.no_grad()
+    def validation_fidelity(self, student: StudentPolicy) -> dict[str, float]:
+        """The student's agreement with the teacher on the held-out episodes, acting as a
+        policy does (eval mode, hard assignment): ``val_accuracy`` (discrete) or ``val_mse``
+        (continuous, per step and action dimension), and ``val_fidelity`` (higher is better:
+        the accuracy, or minus the MSE); empty without held-out episodes."""
+        if self._val is None:
+            return {}
+        was_training = student.training
+        student.eval()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            rows = self._val.select(self.dataset.latent_key).to(self.device)
+            action = student.act_from_latent(rows).get(keys.ACTION).cpu()
+        student.train(was_training)
+        label = self._val.get(self.dataset.label_key)
+        if student.discrete:
+            accuracy = float((action_index(action) == action_index(label)).float().mean())
+            return {"val_accuracy": accuracy, "val_fidelity": accuracy}
+        mse = float((action - label.to(action.dtype)).pow(2).mean())
+        return {"val_mse": mse, "val_fidelity": -mse}
 
     def _finish(self) -> None:
         for student, seed, best in zip(self.students, self.seeds, self.best, strict=True):

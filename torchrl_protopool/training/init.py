@@ -12,15 +12,24 @@ from torchrl_protopool.modules.prototype_head import PrototypeHead
 __all__ = ["align_assignment", "init_prototypes", "kmeans_centroids"]
 
 
-def kmeans_centroids(dataset: TeacherDataset, num_slots: int, seed: int = 0, max_states: int = 50_000) -> torch.Tensor:
-    """[N, K, D] k-means centroids of each action's latents (see :func:`action_groups`).
+def kmeans_centroids(
+    dataset: TeacherDataset,
+    num_slots: int,
+    seed: int = 0,
+    max_states: int = 50_000,
+    rows: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """[N, K, D] k-means centroids of each action's latents (see :func:`action_groups`),
+    over the dataset ``rows`` (default: all; the training rows when some are held out).
 
     At most ``max_states`` states per action are clustered (a seeded subsample).
 
     Raises:
         ValueError: an action has fewer states than ``num_slots``.
     """
-    groups = action_groups(dataset.labels(), dataset.discrete, dataset.meta["num_actions"])
+    rows = torch.arange(len(dataset)) if rows is None else rows
+    groups = action_groups(dataset.labels()[rows], dataset.discrete, dataset.meta["num_actions"])
+    groups = [rows[idx] for idx in groups]
     gen = torch.Generator().manual_seed(seed)
     centroids = []
     for action, idx in enumerate(groups):
@@ -39,8 +48,14 @@ def kmeans_centroids(dataset: TeacherDataset, num_slots: int, seed: int = 0, max
 
 
 @torch.no_grad()
-def init_prototypes(head: PrototypeHead, dataset: TeacherDataset | None, method: str = "kmeans", seed: int = 0) -> None:
-    """Initialise ``head.prototypes`` in place.
+def init_prototypes(
+    head: PrototypeHead,
+    dataset: TeacherDataset | None,
+    method: str = "kmeans",
+    seed: int = 0,
+    rows: torch.Tensor | None = None,
+) -> None:
+    """Initialise ``head.prototypes`` in place (from the dataset ``rows``, default all).
 
     ``"random"``: standard normal (seeded). ``"kmeans"``: the K·N centroids of
     :func:`kmeans_centroids`, interleaved across actions (slot 0 of every action, then slot
@@ -55,10 +70,11 @@ def init_prototypes(head: PrototypeHead, dataset: TeacherDataset | None, method:
         raise ValueError(f"init must be 'kmeans' or 'random', got {method!r}.")
     if dataset is None:
         raise ValueError("k-means initialisation needs the teacher dataset.")
-    centroids = kmeans_centroids(dataset, head.num_slots, seed).transpose(0, 1).reshape(-1, head.latent_dim)
+    rows = torch.arange(len(dataset)) if rows is None else rows
+    centroids = kmeans_centroids(dataset, head.num_slots, seed, rows=rows).transpose(0, 1).reshape(-1, head.latent_dim)
     m = head.num_prototypes
     if m > len(centroids):
-        extra = torch.randperm(len(dataset), generator=gen)[: m - len(centroids)].sort().values
+        extra = rows[torch.randperm(len(rows), generator=gen)[: m - len(centroids)]].sort().values
         centroids = torch.cat([centroids, dataset.latents(extra)])
     head.prototypes.copy_(centroids[:m])
 

@@ -17,9 +17,10 @@ __all__ = ["nearest_states", "project_prototypes", "push_prototypes"]
 
 @torch.no_grad()
 def nearest_states(
-    head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384
+    head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384, allowed: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Dataset index and squared φ distance of the state nearest each prototype.
+    """Dataset index and squared φ distance of the state nearest each prototype (among the
+    rows where the boolean mask ``allowed`` is true, default all).
 
     Streams the dataset in chunks: memory is one chunk × M distances, whatever its size.
     Under ``torch.distributed``, each rank searches its contiguous shard of the rows and
@@ -33,6 +34,8 @@ def nearest_states(
     device = head.prototypes.device
     for start, chunk in dataset.iter_chunks(chunk_size, keys=[dataset.latent_key], rows=(lo, hi)):
         d = head.sq_distance(chunk.get(dataset.latent_key).float().to(device)).cpu()
+        if allowed is not None:  # e.g. the training rows: prototypes never become held-out states
+            d[~allowed[start : start + len(d)]] = float("inf")
         value, arg = d.min(0)
         better = value < best
         best[better], index[better] = value[better], arg[better] + start
@@ -50,10 +53,12 @@ def nearest_states(
 
 
 @torch.no_grad()
-def push_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384) -> torch.Tensor:
+def push_prototypes(
+    head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384, allowed: torch.Tensor | None = None
+) -> torch.Tensor:
     """Replace each prototype by the latent of its nearest training state (in φ space) and
     record that state's dataset index in ``head.prototype_index``; returns the indices."""
-    index, _ = nearest_states(head, dataset, chunk_size)
+    index, _ = nearest_states(head, dataset, chunk_size, allowed)
     latents = dataset.latents(index)
     head.prototypes.copy_(latents)
     head.prototype_index.copy_(index)
