@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -169,3 +171,24 @@ def test_held_out_episodes_choose_the_kept_epoch(dataset, teacher, tmp_path):
     assert allowed[student.head.prototype_index].all()  # prototypes are training states only
     saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert saved["state"]["validation_episodes"] == episodes and saved["config"]["distill"]["val_fraction"] == 0.34
+
+
+def test_fidelity_gate_warns_on_a_too_small_student_only(tmp_path, teacher):
+    """One prototype for four actions cannot be faithful; eight with two slots are."""
+    import warnings
+
+    from torchrl_protopool import collect_teacher_dataset, make_env
+    from torchrl_protopool.training import LowFidelityWarning
+
+    data = collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 6, tmp_path / "d", seed=2, progress=False)
+    cfg = DistillConfig(epochs=10, freeze_last=2, batch_size=32, push=PushSchedule(start=3), val_fraction=0.34)
+    with pytest.warns(LowFidelityWarning, match="more prototypes or slots"):
+        tiny = Distiller(SharedPWNet(teacher, 1, 1), data, cfg, out_dir=tmp_path / "tiny", progress=False)
+        tiny.fit()
+    assert not tiny.fidelity[0]["passed"] and tiny.fidelity[0]["reference"] > tiny.fidelity[0]["student"] + 0.05
+    assert json.loads((tmp_path / "tiny" / "fidelity.json").read_text())[0]["passed"] is False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LowFidelityWarning)
+        good = Distiller(SharedPWNet(teacher, 8, 2), data, cfg, logger=None, progress=False)
+        good.fit()
+    assert good.fidelity[0]["passed"], good.fidelity

@@ -147,6 +147,7 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
         init=args.init,
         distill=args.distill,
         seed=args.seed,
+        val_fraction=args.val_fraction,
         push=PushSchedule(start=args.push_start, every=args.push_every),
     )
     student = SharedPWNet(teacher, args.prototypes, args.slots)
@@ -186,6 +187,13 @@ def _distill(args: argparse.Namespace) -> dict | None:
     out = Path(args.out)
     write_run(out, teacher=teacher_spec, weights=weights, data=data, student=out / "student.pt")
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
+    if distiller.fidelity:  # the held-out fidelity against an MLP head's (see DistillConfig.gate)
+        gate = metrics["fidelity_gate"] = distiller.fidelity[0]
+        verdict = "ok" if gate["passed"] else "LOW"
+        held_out = f"{gate['metric']} {gate['student']:.4f} (MLP head {gate['reference']:.4f})"
+        print(f"fidelity on held-out episodes: {held_out}: {verdict}")
+        if not gate["passed"]:
+            print(f"warning: {gate['message']}", file=sys.stderr)
     if args.online:
         metrics["online"] = distiller.rounds
         # which student the metrics are of: a round's, or the one retrained on the aggregate
@@ -276,6 +284,20 @@ def _explain(args: argparse.Namespace) -> None:
     print(f"report: {page.resolve()}")
 
 
+def _verify(args: argparse.Namespace) -> None:
+    """``protopool verify DATA``: every check of a teacher dataset (files, sizes, hashes, meta.json's
+    fields, NaN/inf, labels), one line per problem on stdout; any problem makes the exit status 1."""
+    data = find_data(args.data)[0]
+    check = TeacherDataset.verify(data)
+    for note in check.notes:
+        print(f"note: {note}")
+    for problem in check.problems:
+        print(problem)
+    if not check.ok:
+        raise DatasetError(f"{len(check.problems)} problem(s) in the teacher dataset {data}")
+    print(f"ok: {check.rows} rows, {check.files} files verified")
+
+
 # ---- the parser: one function per command adds its flags -----------------------------------------------------------
 
 
@@ -335,6 +357,7 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=0.01)
     p.add_argument("--freeze-last", type=int, default=20)
+    p.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out to choose the kept epoch")
     # --projection-*: the names of earlier releases, kept for one more
     p.add_argument("--push-start", "--projection-start", type=int, default=10, help="first push epoch")
     p.add_argument("--push-every", "--projection-every", type=int, default=2, help="epochs between pushes")
@@ -403,6 +426,12 @@ COMMANDS = (
     Command("evaluate", _evaluate, "evaluate a distilled student against its teacher", _evaluate_flags),
     Command("explain", _explain, "write the HTML explanation report of a run folder", _explain_flags),
     Command("demo", _demo, "bundled teacher → 30 episodes → Shared-PW-Net → evaluation", _demo_flags),
+    Command(
+        "verify",
+        _verify,
+        "check a teacher dataset: its files, sizes, hashes, meta.json and values",
+        lambda p: p.add_argument("data", help="a teacher dataset folder, or the run folder of collect"),
+    ),
 )
 
 

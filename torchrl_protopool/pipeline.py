@@ -89,6 +89,8 @@ def run_demo(
     metrics: dict = dict(results)
     metrics["dataset"] = {"states": len(dataset), "episodes": dataset.meta["episodes"]}
     metrics["distill"] = {"epochs": len(history), "final_loss": history[-1]["loss"]}
+    if distiller.fidelity:
+        metrics["fidelity_gate"] = distiller.fidelity[0]
     # the run folder explain and evaluate --run read (the layout the demo always had)
     write_run(out_dir, teacher=cfg.teacher, weights=None, data=data_dir, student=out_dir / "student" / "student.pt")
     if cfg.report:

@@ -1,6 +1,7 @@
 """Training: the distillation loop, online (DAgger) distillation, prototype init and push."""
 
 from torchrl_protopool.training.distiller import DistillConfig, Distiller, NonFiniteLossError
+from torchrl_protopool.training.gate import FidelityGate, LowFidelityWarning, reference_fidelity
 from torchrl_protopool.training.init import align_assignment, init_prototypes, kmeans_centroids
 from torchrl_protopool.training.online import MixturePolicy, OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.push import nearest_states, project_prototypes, push_prototypes
@@ -9,7 +10,9 @@ from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSched
 __all__ = [
     "DistillConfig",
     "Distiller",
+    "FidelityGate",
     "GumbelSchedule",
+    "LowFidelityWarning",
     "MixturePolicy",
     "NonFiniteLossError",
     "OnlineConfig",
@@ -22,4 +25,5 @@ __all__ = [
     "nearest_states",
     "project_prototypes",
     "push_prototypes",
+    "reference_fidelity",
 ]

@@ -28,6 +28,7 @@ from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import action_index
 from torchrl_protopool.objectives.distillation import Distill, PrototypeDistillationLoss
 from torchrl_protopool.seeding import isolated_rng
+from torchrl_protopool.training.gate import FidelityGate, reference_fidelity
 from torchrl_protopool.training.init import align_assignment, init_prototypes
 from torchrl_protopool.training.push import push_prototypes
 from torchrl_protopool.training.schedules import GumbelSchedule, PushSchedule
@@ -36,7 +37,7 @@ __all__ = ["DistillConfig", "Distiller", "NonFiniteLossError"]
 
 
 #: the settings a resumed run may change: more epochs continue the same run
-RESUMABLE_CHANGES = ("epochs",)
+RESUMABLE_CHANGES = ("epochs", "gate")
 
 
 def dataset_fingerprint(dataset: TeacherDataset) -> str:
@@ -87,6 +88,8 @@ class DistillConfig:
     val_fraction: float = 0.1
     gumbel: GumbelSchedule = field(default_factory=GumbelSchedule)
     push: PushSchedule = field(default_factory=PushSchedule)
+    # after fit, the held-out fidelity against an MLP head's on the same latents (a warning)
+    gate: FidelityGate = field(default_factory=FidelityGate)
     #: deprecated name of ``push`` (kept for one release)
     projection: InitVar[PushSchedule | None] = None
 
@@ -103,6 +106,7 @@ class DistillConfig:
         d = dict(d)
         d["gumbel"] = GumbelSchedule(**d.get("gumbel", {}))
         d["push"] = PushSchedule(**d.pop("projection", d.get("push", {})))
+        d["gate"] = FidelityGate(**d.get("gate", {}))
         return cls(**d)
 
 
@@ -213,6 +217,8 @@ class Distiller:
             s.head.to(self.device)
         self.loss_module.to(self.device)
         self.in_memory = in_memory
+        #: after :meth:`fit`, per student the fidelity gate's report (see ``DistillConfig.gate``)
+        self.fidelity: list[dict] = []
         self._use_dataset(dataset)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         # under torch.distributed every rank trains the same model; rank 0 alone writes
@@ -553,5 +559,32 @@ class Distiller:
             if self.out_dir is not None and self.writer:
                 student.save(self.out_dir / ("student.pt" if not self.stacked else f"student_seed{seed}.pt"))
         self._to_stacked()
+        self.fidelity = self._gate()
         if self.out_dir is not None and self.writer:
             (self.out_dir / "history.json").write_text(json.dumps(self.history, indent=2))
+            if self.fidelity:
+                (self.out_dir / "fidelity.json").write_text(json.dumps(self.fidelity, indent=2))
+
+    def _gate(self) -> list[dict]:
+        """Per student, the fidelity gate's report (:mod:`~torchrl_protopool.training.gate`),
+        warning for those far below the reference; empty without held-out episodes."""
+        gate = self.config.gate
+        if self._val is None or not gate.enabled:
+            return []
+        torch.manual_seed(self.config.seed + 7)  # inside fit()'s isolated_rng
+        # at most 50,000 training states: the reference must cost seconds, not an epoch of the run
+        rows = self.train_rows[torch.randperm(len(self.train_rows))[:50_000]].sort().values
+        train = self.dataset.rows(rows, [self.dataset.latent_key, self.dataset.label_key])
+        key = (self.dataset.latent_key, self.dataset.label_key)
+        reference = reference_fidelity(
+            self.student,
+            (train.get(key[0]), train.get(key[1])),
+            (self._val.get(key[0]), self._val.get(key[1])),
+            epochs=gate.epochs,
+        )
+        reports = []
+        for student in self.students:
+            fidelity = self.validation_fidelity(student)["val_fidelity"]
+            reports.append(gate.judge(student.discrete, 1 - fidelity if student.discrete else -fidelity, reference))
+            gate.warn(reports[-1])
+        return reports

@@ -1,0 +1,110 @@
+"""The fidelity gate: is a distilled student far less faithful than it could be?
+
+A prototype student is judged against a reference that costs seconds: an MLP head (two
+hidden layers of 50, the BC-MLP baseline's) trained on the same frozen latents and the same
+training episodes, scored on the same held-out episodes. A student far below it gets a
+:class:`LowFidelityWarning` that says how far and what to change.
+
+The thresholds were set on the one failure measured so far, a 4-d continuous TD3 walker: a
+Shared-PW-Net P8-S2 student at held-out MSE 0.0117 against 0.00016 for an MLP head fell
+after 84 steps (return −115 against the teacher's 312), while a P16-S3 student at 0.0090
+drove as the teacher did. The gate warns when the student's error is more than 5× the
+reference's *and* the gap is material: more than 0.05 of accuracy (discrete), or more than
+0.01 of MSE per action dimension (continuous). It is a warning, not a verdict: returns on
+the student's own states (``evaluate``) remain the test.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from torchrl_protopool.modules.baselines import MLPHead
+from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.teacher import action_index
+
+__all__ = ["FidelityGate", "LowFidelityWarning", "reference_fidelity"]
+
+
+class LowFidelityWarning(UserWarning):
+    """A student is far less faithful to its teacher than an MLP head on the same latents."""
+
+
+def _error(discrete: bool, output: torch.Tensor, label: torch.Tensor) -> float:
+    """1 − accuracy (discrete) or MSE per step and dimension (continuous)."""
+    if discrete:
+        return float((output.argmax(-1) != action_index(label)).float().mean())
+    return float((output - label.to(output.dtype)).pow(2).mean())
+
+
+def reference_fidelity(
+    student: StudentPolicy,
+    train: tuple[torch.Tensor, torch.Tensor],
+    val: tuple[torch.Tensor, torch.Tensor],
+    epochs: int = 10,
+    batch_size: int = 64,
+    lr: float = 3e-3,
+) -> float:
+    """Held-out error (see :func:`_error`) of an MLP head trained on ``train`` = (latents,
+    labels) for ``epochs``, scored on ``val``; continuous outputs are clamped to the
+    student's action bounds, as the student's are. Seed torch before calling it."""
+    head = student.head
+    activations = getattr(head, "activations", ["identity"] * head.num_actions)
+    mlp = MLPHead(head.latent_dim, head.num_actions, [50, 50], activations)
+    opt = torch.optim.Adam(mlp.parameters(), lr=lr)
+    latents, labels = train
+    target = action_index(labels) if student.discrete else labels.float()
+    for _ in range(epochs):
+        for idx in torch.randperm(len(latents)).split(batch_size):
+            out = mlp(latents[idx].float())
+            loss = F.cross_entropy(out, target[idx]) if student.discrete else F.mse_loss(out, target[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        out = mlp(val[0].float())
+        if not student.discrete:
+            spec = student.action_spec.space
+            out = torch.maximum(torch.minimum(out, spec.high), spec.low)
+    return _error(student.discrete, out, val[1])
+
+
+@dataclass(frozen=True)
+class FidelityGate:
+    """When a student's held-out error counts as far worse than the reference's: more than
+    ``ratio`` times it and more than ``accuracy_gap`` (discrete) / ``mse_gap`` (continuous)
+    above it. ``enabled=False`` skips the reference."""
+
+    ratio: float = 5.0
+    accuracy_gap: float = 0.05
+    mse_gap: float = 0.01
+    epochs: int = 10
+    enabled: bool = True
+
+    def judge(self, discrete: bool, student_error: float, reference_error: float) -> dict:
+        """A report: both errors, ``passed``, and the message a failing student gets."""
+        gap = self.accuracy_gap if discrete else self.mse_gap
+        failed = student_error > self.ratio * reference_error and student_error - reference_error > gap
+        what = "accuracy" if discrete else "MSE"
+        shown = (1 - student_error, 1 - reference_error) if discrete else (student_error, reference_error)
+        report = {
+            "metric": what,
+            "student": shown[0],
+            "reference": shown[1],
+            "reference_model": "MLP head (50, 50) on the same latents",
+            "passed": not failed,
+        }
+        if failed:
+            report["message"] = (
+                f"the student's held-out {what} is {shown[0]:.4g} against {shown[1]:.4g} for an MLP head on the "
+                "same latents: it is far less faithful than it could be. Give it more prototypes or slots "
+                "(SharedPWNet(teacher, num_prototypes, num_slots)), or follow it with online rounds (--online)."
+            )
+        return report
+
+    def warn(self, report: dict) -> None:
+        if not report["passed"]:
+            warnings.warn(LowFidelityWarning(report["message"]), stacklevel=3)
