@@ -18,7 +18,7 @@ from torchrl.modules.distributions import OneHotCategorical
 from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_protopool.modules.prototype_head import PrototypeHead
-from torchrl_protopool.modules.teacher import Teacher
+from torchrl_protopool.modules.teacher import SpecMismatchError, Teacher
 
 __all__ = ["SpecMismatchError", "StudentPolicy", "check_action_spec", "default_activations", "module_device"]
 
@@ -31,10 +31,6 @@ def module_device(module: nn.Module) -> torch.device:
     for tensor in (*module.parameters(), *module.buffers()):
         return tensor.device
     return torch.device("cpu")
-
-
-class SpecMismatchError(ValueError):
-    """The student's action spec is not the env's."""
 
 
 class _TensorOut(TensorDictModule):

@@ -24,12 +24,16 @@ from torchrl.modules import QValueModule
 
 from torchrl_protopool import keys
 
-__all__ = ["Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
+__all__ = ["SpecMismatchError", "Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
 
 _OPTIONS = (
     "pass encoder=<a TensorDictModule writing the latent key, or an nn.Module applied to the "
     "actor's in_keys>, or encoder='identity' to distil from the raw observation"
 )
+
+
+class SpecMismatchError(ValueError):
+    """A policy's actions, or a student's action spec, do not fit the env's action spec."""
 
 
 class TeacherSplitError(ValueError):
@@ -178,6 +182,57 @@ def _find_spec(actor: TensorDictModuleBase) -> TensorSpec | None:
     return None
 
 
+def _encoder(
+    actor: TensorDictModuleBase, encoder: TensorDictModuleBase | nn.Module | str | None, latent_key: NestedKey
+) -> tuple[TensorDictModuleBase, nn.Module | None]:
+    """The encoder :func:`wrap_teacher` describes, and the head it split off (if it split)."""
+    in_keys = list(_head_network(actor).in_keys)
+    if encoder is None:
+        return _auto_encoder(actor, latent_key)
+    if isinstance(encoder, str):
+        if encoder != "identity":
+            raise TeacherSplitError(f"unknown encoder {encoder!r}: {_OPTIONS}.")
+        if len(in_keys) != 1:
+            raise TeacherSplitError(f"encoder='identity' needs an actor with one in_key, got {in_keys}.")
+        return TensorDictModule(nn.Identity(), in_keys=in_keys, out_keys=[latent_key]), None
+    if isinstance(encoder, TensorDictModuleBase):
+        if latent_key not in encoder.out_keys:
+            raise TeacherSplitError(
+                f"the encoder writes {encoder.out_keys}, not latent_key={latent_key!r}: pass latent_key= to match it."
+            )
+        return encoder, None
+    if isinstance(encoder, nn.Module):
+        return TensorDictModule(encoder, in_keys=in_keys, out_keys=[latent_key]), None
+    raise TeacherSplitError(f"encoder of type {type(encoder).__name__} is not supported: {_OPTIONS}.")
+
+
+@torch.no_grad()
+def _probe_actions(actor: TensorDictModuleBase, env: EnvBase) -> None:
+    """Run the actor once on a reset of ``env`` and refuse actions the env's spec does not
+    hold: TorchRL envs accept, say, integer actions where they expect one-hot ones, and then
+    play garbage (measured: a CartPole teacher scoring 9 instead of 500)."""
+    spec = env.action_spec
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(env.reset()).get(keys.ACTION)
+    if spec.is_in(action):
+        return
+    fix = ""
+    if isinstance(spec, OneHot):
+        fix = (
+            " The env expects one-hot actions: build the actor with "
+            "distribution_class=torchrl.modules.distributions.OneHotCategorical, or the env with "
+            "categorical_action_encoding=True."
+        )
+    elif isinstance(spec, Categorical):
+        fix = " The env expects an action index: use distribution_class=torch.distributions.Categorical."
+    elif action.is_floating_point():
+        fix = " A continuous actor must keep its actions within the spec's bounds (e.g. a TanhNormal, or a clamp)."
+    raise SpecMismatchError(
+        f"the teacher's action {tuple(action.shape)} {action.dtype} (e.g. {action.reshape(-1)[:4].tolist()}) is not "
+        f"in the env's action spec {type(spec).__name__}{tuple(spec.shape)} {spec.dtype}.{fix}"
+    )
+
+
 def wrap_teacher(
     actor: TensorDictModuleBase,
     encoder: TensorDictModuleBase | nn.Module | str | None = None,
@@ -212,7 +267,10 @@ def wrap_teacher(
         teacher_logits_key: where it writes a discrete teacher's logits.
 
     Raises:
-        TeacherSplitError: the actor cannot be split; the message names the options.
+        TeacherSplitError: the actor cannot be split (or is not a tensordict module); the
+            message names the options.
+        SpecMismatchError: with ``env``, the actor's action on a reset state is not in the
+            env's action spec (e.g. integer actions for a one-hot spec); the message says the fix.
 
     Examples:
         >>> from torchrl.envs import GymEnv
@@ -223,27 +281,14 @@ def wrap_teacher(
         >>> teacher.latent_dim, teacher.num_actions
         (64, 4)
     """
+    if not isinstance(actor, TensorDictModuleBase):
+        raise TeacherSplitError(
+            f"the teacher must be a TorchRL / tensordict module (e.g. torchrl.modules.Actor, ProbabilisticActor, "
+            f"QValueActor or a TensorDictModule reading the observation), got a {type(actor).__name__}: wrap it, "
+            "e.g. TensorDictModule(net, in_keys=['observation'], out_keys=['action'])."
+        )
     _freeze(actor)
-    in_keys = list(_head_network(actor).in_keys)
-    head: nn.Module | None = None
-    if encoder is None:
-        enc, head = _auto_encoder(actor, latent_key)
-    elif isinstance(encoder, str):
-        if encoder != "identity":
-            raise TeacherSplitError(f"unknown encoder {encoder!r}: {_OPTIONS}.")
-        if len(in_keys) != 1:
-            raise TeacherSplitError(f"encoder='identity' needs an actor with one in_key, got {in_keys}.")
-        enc = TensorDictModule(nn.Identity(), in_keys=in_keys, out_keys=[latent_key])
-    elif isinstance(encoder, TensorDictModuleBase):
-        if latent_key not in encoder.out_keys:
-            raise TeacherSplitError(
-                f"the encoder writes {encoder.out_keys}, not latent_key={latent_key!r}: pass latent_key= to match it."
-            )
-        enc = encoder
-    elif isinstance(encoder, nn.Module):
-        enc = TensorDictModule(encoder, in_keys=in_keys, out_keys=[latent_key])
-    else:
-        raise TeacherSplitError(f"encoder of type {type(encoder).__name__} is not supported: {_OPTIONS}.")
+    enc, head = _encoder(actor, encoder, latent_key)
     _freeze(enc)
 
     spec = action_spec or (env.action_spec if env is not None else None) or _find_spec(actor)
@@ -256,6 +301,8 @@ def wrap_teacher(
         latent_dim = _first_in_features(head)
     if latent_dim is None:
         raise ValueError("the latent size is unknown: pass env= or latent_dim= to wrap_teacher.")
+    if env is not None:
+        _probe_actions(actor, env)
     return Teacher(
         actor=actor,
         encoder=enc,

@@ -43,7 +43,7 @@ RESUMABLE_CHANGES = ("epochs", "gate")
 def dataset_fingerprint(dataset: TeacherDataset) -> str:
     """A short digest of what identifies a dataset (its size, keys, teacher returns and
     collection settings, from ``meta.json``): two collections differ in it."""
-    meta = {k: v for k, v in dataset.meta.items() if k not in ("capacity", "files")}
+    meta = {k: v for k, v in dataset.meta.items() if k not in ("capacity", "files", "format")}
     return hashlib.sha256(json.dumps(meta, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
