@@ -69,3 +69,22 @@ def test_missing_spec_is_explained():
     body = TensorDictModule(nn.Sequential(nn.Linear(8, 10), nn.ReLU(), nn.Linear(10, 2)), ["observation"], ["action"])
     with pytest.raises(ValueError, match="action_spec"):
         wrap_teacher(body)
+
+
+def test_actions_outside_the_env_spec_are_refused_with_the_fix():
+    """An integer-action actor on a one-hot env plays garbage without an error in TorchRL."""
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+    from torchrl.modules import ProbabilisticActor
+
+    from torchrl_protopool import SpecMismatchError, TeacherSplitError, make_env, wrap_teacher
+
+    env = make_env("CartPole-v1")
+    net = TensorDictModule(nn.Sequential(nn.Linear(4, 16), nn.Tanh(), nn.Linear(16, 2)), ["observation"], ["logits"])
+    categorical = ProbabilisticActor(net, in_keys=["logits"], distribution_class=torch.distributions.Categorical)
+    with pytest.raises(SpecMismatchError, match="OneHotCategorical"):
+        wrap_teacher(categorical, env=env)
+    with pytest.raises(TeacherSplitError, match="TensorDictModule"):
+        wrap_teacher(nn.Linear(4, 2), env=env)
+    with pytest.raises(TeacherSplitError, match="got a function"):
+        wrap_teacher(lambda td: td, env=env)
