@@ -93,3 +93,13 @@ def test_online_rounds_plot(tmp_path):
     online = ["--online", "1", "--online-frames", "50", "--online-eval-episodes", "1", "--keep", "last"]
     assert main(["distill", "--data", str(data), "--out", str(out), *TINY, *online, "--eval-episodes", "0"]) == 0
     assert (out / "online_returns.png").is_file()
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [["--epochs", "0"], ["--batch-size", "0"], ["--lr", "-1"], ["--val-fraction", "1.5"], ["--prototypes", "2.5"]],
+)
+def test_bad_numbers_stop_at_the_parser(flags, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["distill", *flags])
+    assert stop.value.code == 2 and f"argument {flags[0]}" in capsys.readouterr().err

@@ -51,6 +51,32 @@ USER_ERRORS = (CheckpointError, DatasetError, TeacherSplitError, SpecMismatchErr
 EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
 
 
+def _bounded(kind: type, low: float, *, strict: bool, high: float | None = None) -> Callable[[str], float]:
+    """An argparse type: ``kind(value)`` within [low, high) (``strict``: above ``low``), so a
+    bad value stops at the parser (exit 2) with a message, not deep in the library."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        if (value <= low if strict else value < low) or (high is not None and value >= high):
+            bound = f"> {low}" if strict else f">= {low}"
+            raise argparse.ArgumentTypeError(
+                f"must be {bound}{f' and < {high}' if high is not None else ''}, got {text}"
+            )
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+POSITIVE_INT = _bounded(int, 0, strict=True)
+COUNT = _bounded(int, 0, strict=False)
+POSITIVE_FLOAT = _bounded(float, 0.0, strict=True)
+FRACTION = _bounded(float, 0.0, strict=False, high=1.0)
+
+
 def _teacher_spec(spec: str) -> str:
     """``--teacher`` for :func:`load_named_teacher`: a folder of train-teacher stands for its teacher."""
     folder = Path(spec)
@@ -321,14 +347,16 @@ def _train_teacher_flags(p: argparse.ArgumentParser) -> None:
         help="agent steps (the collector's frames, after action repeat); default 1,500,000 "
         "(CarRacing-v3: 375,000, i.e. 3M game frames at action repeat 8)",
     )
-    p.add_argument("--num-envs", type=int, default=None, help="default: 8 (CarRacing-v3: 4, in worker processes)")
-    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument(
+        "--num-envs", type=POSITIVE_INT, default=None, help="default: 8 (CarRacing-v3: 4, in worker processes)"
+    )
+    p.add_argument("--eval-episodes", type=COUNT, default=20)
 
 
 def _collect_flags(p: argparse.ArgumentParser) -> None:
     _out_seed(p, "runs/collect")
     _teacher_flags(p, "demo", "demo")
-    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--episodes", type=POSITIVE_INT, default=30)
     p.add_argument(
         "--exploration",
         type=_exploration,
@@ -340,7 +368,7 @@ def _collect_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epsilon", type=float, default=None, help="epsilon-greedy on top (discrete teachers)")
     p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
-    p.add_argument("--workers", type=int, default=1, help="env worker processes (MultiSyncCollector)")
+    p.add_argument("--workers", type=POSITIVE_INT, default=1, help="env worker processes (MultiSyncCollector)")
     p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
 
 
@@ -348,27 +376,27 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
     _out_seed(p, "runs/distill")
     _teacher_flags(p, None, "the teacher in the run.json of --data or of its parent, else demo")
     p.add_argument("--data", default="runs/collect", help="a run folder of collect, or its data folder")
-    p.add_argument("--eval-episodes", type=int, default=30)
-    p.add_argument("--prototypes", type=int, default=8)
-    p.add_argument("--slots", type=int, default=2)
+    p.add_argument("--eval-episodes", type=COUNT, default=30)
+    p.add_argument("--prototypes", type=POSITIVE_INT, default=8)
+    p.add_argument("--slots", type=POSITIVE_INT, default=2)
     p.add_argument("--init", choices=("kmeans", "random"), default="kmeans")
     p.add_argument("--distill", choices=("ce", "kl", "mse"), default=None, help="default: ce / mse")
-    p.add_argument("--epochs", type=int, default=100)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=0.01)
-    p.add_argument("--freeze-last", type=int, default=20)
-    p.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out to choose the kept epoch")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=100)
+    p.add_argument("--batch-size", type=POSITIVE_INT, default=32)
+    p.add_argument("--lr", type=POSITIVE_FLOAT, default=0.01)
+    p.add_argument("--freeze-last", type=COUNT, default=20)
+    p.add_argument("--val-fraction", type=FRACTION, default=0.1, help="episodes held out to choose the kept epoch")
     # --projection-*: the names of earlier releases, kept for one more
-    p.add_argument("--push-start", "--projection-start", type=int, default=10, help="first push epoch")
-    p.add_argument("--push-every", "--projection-every", type=int, default=2, help="epochs between pushes")
+    p.add_argument("--push-start", "--projection-start", type=COUNT, default=10, help="first push epoch")
+    p.add_argument("--push-every", "--projection-every", type=POSITIVE_INT, default=2, help="epochs between pushes")
     p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
     _online_flags(p)
 
 
 def _online_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--online", type=int, default=0, help="DAgger rounds after the offline epochs (0: none)")
-    p.add_argument("--online-frames", type=int, default=2000, help="states collected per round")
+    p.add_argument("--online", type=COUNT, default=0, help="DAgger rounds after the offline epochs (0: none)")
+    p.add_argument("--online-frames", type=POSITIVE_INT, default=2000, help="states collected per round")
     p.add_argument(
         "--online-eval-episodes", type=int, default=10, help="student episodes after each round (0: none, no plot)"
     )
@@ -393,7 +421,7 @@ def _evaluate_flags(p: argparse.ArgumentParser) -> None:
     _teacher_flags(p, None, "the run's")
     p.add_argument("--student", default=None, help="a student.pt (default: the run's)")
     p.add_argument("--data", default=None, help="teacher dataset for fidelity on its states (default: the run's)")
-    p.add_argument("--eval-episodes", type=int, default=30)
+    p.add_argument("--eval-episodes", type=COUNT, default=30)
 
 
 def _explain_flags(p: argparse.ArgumentParser) -> None:
@@ -402,12 +430,12 @@ def _explain_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--student", default=None, help=f"default: {RUN_FILE}'s")
     p.add_argument("--data", default=None, help=f"default: {RUN_FILE}'s")
     p.add_argument("--out", default=None, help="default: RUN_DIR/report")
-    p.add_argument("--steps", type=int, default=400, help="steps of the explained evaluation episode")
+    p.add_argument("--steps", type=POSITIVE_INT, default=400, help="steps of the explained evaluation episode")
 
 
 def _demo_flags(p: argparse.ArgumentParser) -> None:
     _out_seed(p, "runs/demo")
-    p.add_argument("--epochs", type=int, default=None, help="distillation epochs (default 100)")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=None, help="distillation epochs (default 100)")
 
 
 class Command(NamedTuple):
@@ -438,7 +466,9 @@ COMMANDS = (
 def build_parser() -> argparse.ArgumentParser:
     """The ``protopool`` argument parser: one sub-command per entry of :data:`COMMANDS`."""
     parser = argparse.ArgumentParser(prog="protopool", description=__doc__)
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny nets run fastest on 1)")
+    parser.add_argument(
+        "--threads", type=POSITIVE_INT, default=1, help="torch CPU threads (tiny nets run fastest on 1)"
+    )
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error, not one line")
     parser.add_argument(
         "--device", default=None, help="where students train, e.g. cpu, cuda, cuda:1 (default: cuda when available)"
