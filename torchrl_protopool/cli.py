@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import asdict
@@ -24,6 +25,7 @@ from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
 from torchrl_protopool.explain import plot_online_rounds
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
+from torchrl_protopool.locking import RunLockedError, run_lock
 from torchrl_protopool.modules.policy import SpecMismatchError, StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, wrap_teacher
@@ -47,7 +49,15 @@ WEIGHTS_HELP = (
     "(default: the shipped one)"
 )
 #: the errors a user can fix from the command line: printed as one line (``--debug``: traceback)
-USER_ERRORS = (CheckpointError, DatasetError, TeacherSplitError, SpecMismatchError, FileNotFoundError, ValueError)
+USER_ERRORS = (
+    CheckpointError,
+    DatasetError,
+    TeacherSplitError,
+    SpecMismatchError,
+    RunLockedError,
+    FileNotFoundError,
+    ValueError,
+)
 EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
 
 
@@ -481,12 +491,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _written_folder(args: argparse.Namespace) -> str | None:
+    """The folder a command writes, locked for its duration (under torchrun only rank 0
+    writes: the other ranks take no lock)."""
+    if os.environ.get("RANK", "0") != "0" or args.command in ("explain", "verify"):
+        return None
+    return getattr(args, "out", None)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``protopool`` with ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
-        metrics = args.fn(args)
+        with run_lock(_written_folder(args)):
+            metrics = args.fn(args)
     except USER_ERRORS as err:
         if args.debug:
             raise

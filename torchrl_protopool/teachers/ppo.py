@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_protopool.envs import make_env
+from torchrl_protopool.locking import run_lock
 from torchrl_protopool.seeding import isolated_rng
 
 __all__ = [
@@ -420,7 +421,7 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     workers = _collector_workers(cfg)
-    with isolated_rng(cfg.seed):
+    with run_lock(out_dir), isolated_rng(cfg.seed):
         run = _build_run(cfg, out_dir, workers)
         _restore(run)
         # a resumed run continues on a stream of its own, since the one it stopped in is lost

@@ -23,6 +23,7 @@ from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_protopool.data import TeacherDataset, episode_split
 from torchrl_protopool.distributed import average_gradients, world
+from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import action_index
@@ -463,7 +464,8 @@ class Distiller:
             the members when several seeds train), ``member_loss`` (each member's total),
             ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``pushed``.
         """
-        with isolated_rng():  # every epoch seeds itself: the caller's random stream is left alone
+        lock = self.out_dir if self.writer else None  # one writer per run folder
+        with run_lock(lock), isolated_rng():  # every epoch seeds itself: the caller's stream is left alone
             if not (self._started and resume):  # a second fit() on this object just continues
                 self._start(resume)
             cfg = self.config

@@ -25,6 +25,7 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl_protopool import keys
 from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.data.episodes import run_episodes
+from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
@@ -175,7 +176,8 @@ class OnlineDistiller(Distiller):
         history = super().fit(resume, until_epoch)
         if self.epoch < self.config.epochs:
             return history
-        with isolated_rng():  # the rounds seed themselves: the caller's random stream is left alone
+        lock = self.out_dir if self.writer else None
+        with run_lock(lock), isolated_rng():  # the rounds seed themselves: the caller's stream is left alone
             self._fit_rounds(resume, until_round)
         return self.history
 
