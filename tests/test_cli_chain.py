@@ -103,3 +103,13 @@ def test_bad_numbers_stop_at_the_parser(flags, capsys):
     with pytest.raises(SystemExit) as stop:
         main(["distill", *flags])
     assert stop.value.code == 2 and f"argument {flags[0]}" in capsys.readouterr().err
+
+
+def test_explaining_a_student_with_another_runs_dataset_says_so(tmp_path, capsys):
+    for name, seed in (("a", "0"), ("b", "1")):
+        assert main(["collect", "--episodes", "1", "--seed", seed, "--out", str(tmp_path / f"c{name}")]) == 0
+    distill = ["--epochs", "2", "--freeze-last", "1", "--prototypes", "4", "--slots", "1", "--eval-episodes", "0"]
+    assert main(["distill", "--data", str(tmp_path / "ca"), "--out", str(tmp_path / "d"), *distill]) == 0
+    capsys.readouterr()
+    assert main(["explain", str(tmp_path / "d"), "--data", str(tmp_path / "cb" / "data"), "--steps", "5"]) == 1
+    assert "distilled from another dataset" in capsys.readouterr().err

@@ -33,7 +33,7 @@ from torchrl_protopool.pipeline import DemoConfig, format_table, run_demo, write
 from torchrl_protopool.runs import RUN_FILE, find_data, read_run, require, teacher_of, write_run
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
 from torchrl_protopool.teachers.ppo import PPOConfig, carracing_config, ppo_teacher_encoder, train_ppo_teacher
-from torchrl_protopool.training.distiller import DistillConfig, Distiller
+from torchrl_protopool.training.distiller import DistillConfig, Distiller, dataset_fingerprint
 from torchrl_protopool.training.online import OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.schedules import PushSchedule
 
@@ -274,6 +274,16 @@ def _run_inputs(args: argparse.Namespace, folder: Path, need_data: bool) -> tupl
     return teacher, weights, student, data
 
 
+def _check_trained_on(student: StudentPolicy, dataset: TeacherDataset | None) -> None:
+    """A student explained or evaluated against another dataset than its own points at rows
+    that are not its prototypes' (or do not exist): say so instead."""
+    if dataset is not None and student.trained_on is not None and student.trained_on != dataset_fingerprint(dataset):
+        raise DatasetError(
+            f"the student was distilled from another dataset than {dataset.path} (fingerprints {student.trained_on} "
+            f"and {dataset_fingerprint(dataset)}): pass the dataset it was trained on (--data), or distil one on it."
+        )
+
+
 def _evaluate(args: argparse.Namespace) -> dict:
     folder = args.run
     if folder is None:  # the student's own run folder, when it has one
@@ -282,7 +292,9 @@ def _evaluate(args: argparse.Namespace) -> dict:
     teacher_spec, weights, student_path, data = _run_inputs(args, Path(folder), need_data=False)
     teacher, env_factory = load_named_teacher(teacher_spec, weights)
     student = StudentPolicy.load(student_path, teacher)
-    dataset = TeacherDataset.load(data) if data is not None else None
+    dataset = TeacherDataset.load(data)
+    _check_trained_on(student, dataset) if data is not None else None
+    _check_trained_on(student, dataset)
     results = _evaluate_pair(teacher, env_factory, student, args, dataset)
     # what was evaluated: explain and evaluate --run read it like distill's
     write_run(args.out, teacher=teacher_spec, weights=weights, data=data, student=student_path)
@@ -306,6 +318,7 @@ def _explain(args: argparse.Namespace) -> None:
     teacher, env_factory = load_named_teacher(teacher_spec, weights)
     student = StudentPolicy.load(student_path, teacher)
     dataset = TeacherDataset.load(data)
+    _check_trained_on(student, dataset)
     metrics_file = run_dir / "metrics.json"
     run_metrics = json.loads(metrics_file.read_text()) if metrics_file.exists() else None
     page = write_report(

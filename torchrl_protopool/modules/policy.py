@@ -111,6 +111,8 @@ class StudentPolicy(TensorDictSequential):
         self.latent_key = teacher.latent_key
         self.output_key = output_key
         self.discrete = teacher.discrete
+        #: the fingerprint of the dataset it was distilled from (``None``: unknown)
+        self.trained_on: str | None = None
 
     @property
     def encoder(self) -> TensorDictModule:
@@ -136,10 +138,12 @@ class StudentPolicy(TensorDictSequential):
         """The constructor arguments (besides the teacher) that rebuild this student."""
         return dict(self._config)
 
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path, trained_on: str | None = None) -> None:
         """Write the trainable head and its settings (not the teacher's encoder) as a
-        ``"student"`` checkpoint (:mod:`torchrl_protopool.checkpoint`)."""
-        config = {"class": type(self).__name__, **self.student_config()}
+        ``"student"`` checkpoint (:mod:`torchrl_protopool.checkpoint`); ``trained_on``
+        names its dataset (a fingerprint), so that tools given another one can say so."""
+        trained_on = trained_on if trained_on is not None else self.trained_on
+        config = {"class": type(self).__name__, **self.student_config(), "trained_on": trained_on}
         save_checkpoint(path, "student", config, {"head": self.head.state_dict()})
 
     @classmethod
@@ -155,7 +159,9 @@ class StudentPolicy(TensorDictSequential):
         if kind is None or not issubclass(kind, cls):
             raise CheckpointError(f"{path} holds a {name}, not a {cls.__name__}.")
         key = cfg.pop("logits_key")
+        trained_on = cfg.pop("trained_on", None)
         student = kind(teacher, **cfg, **kwargs, logits_key=tuple(key) if isinstance(key, list) else key)
+        student.trained_on = trained_on
         try:
             student.head.load_state_dict(ckpt.state["head"])
         except RuntimeError as err:

@@ -559,6 +559,7 @@ class Distiller:
             student.head.to(self.home)
             student.eval()
             if self.out_dir is not None and self.writer:
+                student.trained_on = self.fingerprint
                 student.save(self.out_dir / ("student.pt" if not self.stacked else f"student_seed{seed}.pt"))
         self._to_stacked()
         self.fidelity = self._gate()
