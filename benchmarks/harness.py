@@ -91,7 +91,8 @@ class ModelSpec:
             student = BCMLP(teacher)
         else:
             raise ValueError(f"unknown model kind {self.kind!r}.")
-        return student, DistillConfig(init=self.init, **cfg)
+        # the paper's protocol (and the committed tables): no held-out episodes, the kept epoch by train loss
+        return student, DistillConfig(init=self.init, **{"val_fraction": 0.0, **cfg})
 
 
 def paper_models(prototypes: int, slots: int, discrete: bool) -> list[ModelSpec]:

@@ -58,7 +58,7 @@ def run_one(job: OnlineJob) -> dict:
     p, s = protocol.shared or (2 * teacher.num_actions, 2)
     full = TeacherDataset.load(f"benchmarks/results/{job.teacher_name}/data")
     half = full.first_episodes(full.meta["episodes"] // 2)
-    cfg = DistillConfig(seed=seed)
+    cfg = DistillConfig(seed=seed, val_fraction=0.0)  # as the committed results: no held-out episodes
     history: list[dict] = []
     kept = None
     policy = teacher.actor if mode == "teacher" else SharedPWNet(teacher, p, s)
