@@ -113,3 +113,10 @@ def test_explaining_a_student_with_another_runs_dataset_says_so(tmp_path, capsys
     capsys.readouterr()
     assert main(["explain", str(tmp_path / "d"), "--data", str(tmp_path / "cb" / "data"), "--steps", "5"]) == 1
     assert "distilled from another dataset" in capsys.readouterr().err
+
+
+def test_an_output_path_that_is_a_file_is_one_line(tmp_path, capsys):
+    (tmp_path / "taken").write_text("not a folder")
+    assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "taken")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1

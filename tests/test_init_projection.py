@@ -76,3 +76,13 @@ def test_aligned_assignment_starts_each_slot_on_its_own_centroid(dataset, teache
     for m in range(6):  # prototype m = k·N + n is action n's k-th centroid; slot (1, 1) and (3, 1) have none
         expected[m % 4, m, m // 4] = 1.0
     torch.testing.assert_close(bump, expected)
+
+
+def test_more_prototypes_than_states_is_explained(dataset):
+    from torchrl_protopool import SharedPWNet, make_env, wrap_teacher
+    from torchrl_protopool.teachers import load_demo_teacher
+
+    env = make_env("LunarLander-v3")
+    head = SharedPWNet(wrap_teacher(load_demo_teacher(env), env=env), len(dataset) + 50, 1).head
+    with pytest.raises(ValueError, match=r"cannot be .* distinct training states"):
+        init_prototypes(head, dataset, "kmeans", 0)

@@ -141,3 +141,9 @@ def test_acting_student_follows_changes_of_its_prototypes(teacher, dataset):
         logits = student.head.assignment_logits
         logits.copy_(-logits)  # every slot now prefers another prototype
         assert not torch.equal(student.head.assignment().argmax(1), held)
+
+
+def test_sizes_must_be_ints(teacher):
+    for bad in (2.5, True, "8"):
+        with pytest.raises(TypeError, match="num_prototypes must be an int"):
+            SharedPWNet(teacher, bad, 2)

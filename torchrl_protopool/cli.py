@@ -55,7 +55,7 @@ USER_ERRORS = (
     TeacherSplitError,
     SpecMismatchError,
     RunLockedError,
-    FileNotFoundError,
+    OSError,  # a missing file, a folder that is a file, no permission, a full disk
     ValueError,
 )
 EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}

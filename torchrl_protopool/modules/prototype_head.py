@@ -152,6 +152,9 @@ class PrototypeHead(nn.Module):
         train_prototypes: bool = True,
     ) -> None:
         super().__init__()
+        for name, value in (("num_prototypes", num_prototypes), ("num_slots", num_slots), ("num_actions", num_actions)):
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise TypeError(f"{name} must be an int, got {value!r} ({type(value).__name__}).")
         if num_prototypes < 1 or num_slots < 1 or num_actions < 1:
             raise ValueError(
                 f"need at least one prototype, slot and action; got M={num_prototypes}, K={num_slots}, N={num_actions}."

@@ -73,6 +73,11 @@ def init_prototypes(
     rows = torch.arange(len(dataset)) if rows is None else rows
     centroids = kmeans_centroids(dataset, head.num_slots, seed, rows=rows).transpose(0, 1).reshape(-1, head.latent_dim)
     m = head.num_prototypes
+    if m > len(centroids) + len(rows):
+        raise ValueError(
+            f"{m} prototypes cannot be {m} distinct training states: the dataset has {len(rows)} to train on. "
+            "Use fewer prototypes, or collect more episodes."
+        )
     if m > len(centroids):
         extra = rows[torch.randperm(len(rows), generator=gen)[: m - len(centroids)]].sort().values
         centroids = torch.cat([centroids, dataset.latents(extra)])
