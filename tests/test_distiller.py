@@ -137,7 +137,7 @@ def test_in_memory_and_streamed_batches_train_the_same_student(dataset, teacher)
 
 def test_resume_refuses_other_settings_or_another_dataset(dataset, teacher, tmp_path):
     Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(3), out_dir=tmp_path, progress=False).fit()
-    with pytest.raises(CheckpointError, match=r"distill\.lr: 0\.01 → 0\.5.*only epochs may change"):
+    with pytest.raises(CheckpointError, match=r"distill\.lr: 0\.01 → 0\.5.*only epochs, gate may change"):
         Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(4, lr=0.5), out_dir=tmp_path, progress=False).fit()
     fewer = dataset.first_episodes(2)
     with pytest.raises(CheckpointError, match="dataset"):
