@@ -9,15 +9,17 @@ import os
 import re
 import shutil
 
+import gymnasium
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.envs import ExplorationType, GymWrapper, SerialEnv, set_exploration_type
 
-from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env
+from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env, wrap_teacher
 from torchrl_protopool.data import collect
 from torchrl_protopool.data.collect import _shrink_frame
 from torchrl_protopool.data.teacher_dataset import FORMAT, new_buffer
+from torchrl_protopool.envs import with_counters
 from torchrl_protopool.teachers import build_ppo_actor
 
 
@@ -119,8 +121,6 @@ def test_a_seed_gives_the_same_dataset_and_leaves_the_callers_rng_alone(teacher)
 def test_frames_are_stored_small(tmp_path):
     torch.manual_seed(0)
     env = make_env("LunarLander-v3", from_pixels=True)
-    from torchrl_protopool import wrap_teacher
-
     crasher = wrap_teacher(build_ppo_actor(env), env=env)  # untrained: crashes within a few hundred steps
     data = collect_teacher_dataset(env, crasher, 1, tmp_path / "frames", frame_size=(20, 30), progress=False)
     frames = data.all_rows["frame"]
@@ -247,3 +247,108 @@ def test_reading_a_dataset_keeps_mapped_memory_bounded(tmp_path):
     assert torch.equal(loaded.rows([3, 1])["latent"][:, 0], torch.tensor([3.0, 1.0]))
     # the control: the same pages read through one map all stay resident
     assert float(loaded.all_rows["latent"].sum()) > 0 and _mapped_mib(big) > 48
+
+
+_FACTORY = functools.partial(make_env, "LunarLander-v3")
+
+
+def test_batched_envs_keep_whole_episodes_deterministically(teacher):
+    """num_envs=4: the same dataset twice for a seed (and whatever the batch size), complete
+    episodes numbered 0.., steps from 0 in each, returns matching the stored rewards, labels
+    the teacher's deterministic answer, and gymnasium's in-process vector env under it."""
+    first = collect_teacher_dataset(_FACTORY, teacher, 6, seed=5, num_envs=4, progress=False)
+    again = collect_teacher_dataset(_FACTORY, teacher, 6, seed=5, num_envs=4, frames_per_batch=37, progress=False)
+    assert _same_rows(first, again) and first.meta == again.meta
+    rows = first.all_rows
+    assert rows["episode"].unique().tolist() == list(range(6)) and first.meta["episodes"] == 6
+    for e in range(6):
+        mine = rows[rows["episode"] == e]
+        assert torch.equal(mine["step"], torch.arange(len(mine)))
+        assert mine["next", "reward"].sum().item() == pytest.approx(first.meta["teacher_returns"][e], rel=1e-4)
+    obs = rows.select("observation").to_tensordict()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        assert torch.equal(teacher.actor(obs.clone())["action"], rows["teacher", "action"].as_subclass(torch.Tensor))
+    assert len(set(first.meta["teacher_returns"])) == 6  # the envs play different episodes
+    batched = collect._batched_env(_FACTORY, _FACTORY(), 3)
+    assert isinstance(batched.base_env._env, gymnasium.vector.SyncVectorEnv) and batched.batch_size == (3,)
+    batched.close()
+
+
+def test_batched_envs_explore_deterministically(teacher):
+    kwargs = {"seed": 3, "num_envs": 3, "exploration_type": ExplorationType.RANDOM, "epsilon": 0.3}
+    first, again = (collect_teacher_dataset(_FACTORY, teacher, 3, progress=False, **kwargs) for _ in range(2))
+    assert _same_rows(first, again)
+    assert not torch.equal(first.all_rows["action"], first.all_rows["teacher", "action"])
+
+
+class _Unrecorded(gymnasium.Wrapper):
+    """A gym wrapper that ``gymnasium.make(env.spec)`` would not rebuild."""
+
+
+def _unrecorded_env():
+    return with_counters(GymWrapper(_Unrecorded(gymnasium.make("LunarLander-v3"))))
+
+
+def test_envs_gymnasium_cannot_rebuild_step_in_a_serial_env(teacher):
+    batched = collect._batched_env(_unrecorded_env, _unrecorded_env(), 2)
+    assert isinstance(batched, SerialEnv)  # not started yet: nothing to close
+    threads = torch.get_num_threads()
+    data = collect_teacher_dataset(_unrecorded_env, teacher, 2, seed=1, num_envs=2, progress=False)
+    assert torch.get_num_threads() == threads  # closing a SerialEnv resets it: restored
+    rows = data.all_rows
+    assert rows["episode"].unique().tolist() == [0, 1]
+    for e in range(2):
+        assert torch.equal(rows["step"][rows["episode"] == e], torch.arange(int((rows["episode"] == e).sum())))
+
+
+def test_batched_episodes_come_in_the_order_they_end():
+    """Three envs, batches of 4 steps: ends at (env, step) (1, 1), (0, 2), (2, 2) in the first
+    batch, an episode of env 0 running on into the second, where (0, 1) and (1, 1) end (the
+    tie: env 0 first)."""
+    done = torch.zeros(3, 8, dtype=torch.bool)
+    done[1, 1] = done[0, 2] = done[2, 2] = done[0, 5] = done[1, 5] = True
+    steps = torch.arange(24).reshape(3, 8)
+    batches = [
+        TensorDict({"t": steps[:, s : s + 4], ("next", "done"): done[:, s : s + 4, None]}, [3, 4]) for s in (0, 4)
+    ]
+    ends = [episode["t"].tolist() for episode in collect._episodes(batches, whole=False, by_time=True)]
+    assert ends == [[8, 9], [0, 1, 2], [16, 17, 18], [3, 4, 5], [10, 11, 12, 13]]
+    # the workers' order (stream by stream within a batch) is kept for their old datasets
+    streams = [episode["t"].tolist() for episode in collect._episodes(batches, whole=False)]
+    assert streams == [[0, 1, 2], [8, 9], [16, 17, 18], [3, 4, 5], [10, 11, 12, 13]]
+
+
+def test_frames_are_shrunk_on_every_step_as_stored_before():
+    """_ShrinkPixels keeps the frame of each state, shrunk as an episode's frames were
+    afterwards, and drops the full one; a batched collection stores frames too."""
+    plain, framed = make_env("LunarLander-v3", from_pixels=True), make_env("LunarLander-v3", from_pixels=True)
+    framed = collect._framed(framed, (20, 30))
+    assert "pixels" not in framed.observation_spec.keys() and framed.observation_spec["frame"].shape == (20, 30, 3)
+    plain.set_seed(4)
+    framed.set_seed(4)
+    torch.manual_seed(0)
+    full = plain.rollout(5)
+    torch.manual_seed(0)
+    small = framed.rollout(5)
+    assert "pixels" not in small.keys(True) and torch.equal(small["frame"], _shrink_frame(full["pixels"], (20, 30)))
+    assert torch.equal(small["next", "frame"], _shrink_frame(full["next", "pixels"], (20, 30)))
+    factory = functools.partial(make_env, "LunarLander-v3", from_pixels=True)
+    torch.manual_seed(0)
+    crasher = wrap_teacher(build_ppo_actor(plain), env=plain)
+    data = collect_teacher_dataset(factory, crasher, 2, frame_size=(20, 30), num_envs=2, progress=False)
+    assert data.all_rows["frame"].shape == (len(data), 20, 30, 3) and data.all_rows["frame"].float().std() > 0
+    with pytest.raises(ValueError, match="renders 'pixels'"):
+        collect_teacher_dataset(make_env("LunarLander-v3"), crasher, 1, frame_size=(20, 30))
+
+
+def test_num_envs_requests_are_checked(teacher):
+    with pytest.raises(ValueError, match="factory"):
+        collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 2, num_envs=2)
+    with pytest.raises(ValueError, match="num_envs must be"):
+        collect_teacher_dataset(_FACTORY, teacher, 2, num_envs=0)
+    with pytest.raises(ValueError, match="not both"):
+        collect_teacher_dataset(_FACTORY, teacher, 2, num_envs=2, workers=2)
+    # more envs than episodes: only as many as the episodes are made (here one: the one-env path)
+    assert _same_rows(
+        collect_teacher_dataset(_FACTORY, teacher, 1, seed=2, num_envs=8, progress=False), _collect(teacher, seed=2)
+    )

@@ -1,14 +1,17 @@
 """Collect a teacher dataset: run the teacher with a TorchRL collector and store its states.
 
 The pipeline, one function each: check the request (:func:`_acting_mode`,
-:func:`_checked_env`), build the acting policy (:func:`_acting_policy`) and the collector
-(:func:`_make_collector`), cut its output into whole episodes (:func:`_episodes`) and
-store them in a growing scratch buffer (:class:`_ScratchRows`), then compact the rows into
-a buffer of exactly their size and save it (:func:`_compact`).
+:func:`_checked_env`), build the acting policy (:func:`_acting_policy`), the env(s) (one,
+``num_envs`` stepping together: :func:`_batched_env`; frames shrunk on every step:
+:class:`_ShrinkPixels`) and the collector (:func:`_make_collector`), cut its output into
+whole episodes (:func:`_episodes`) and store them in a growing scratch buffer
+(:class:`_ScratchRows`), then compact the rows into a buffer of exactly their size and
+save it (:func:`_compact`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import shutil
 import warnings
@@ -16,19 +19,30 @@ from collections.abc import Callable, Iterable, Iterator
 from itertools import islice
 from pathlib import Path
 
+import gymnasium
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
-from torchrl.data import TensorDictReplayBuffer
-from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from torchrl.data import Bounded, Composite, TensorDictReplayBuffer
+from torchrl.envs import (
+    EnvBase,
+    ExplorationType,
+    GymEnv,
+    GymWrapper,
+    SerialEnv,
+    Transform,
+    TransformedEnv,
+    set_exploration_type,
+)
 from torchrl.modules import EGreedyModule
 from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
 from torchrl_protopool.data.teacher_dataset import FORMAT, DatasetError, TeacherDataset, new_buffer
+from torchrl_protopool.envs import keep_num_threads
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
 
@@ -36,6 +50,8 @@ __all__ = ["collect_teacher_dataset"]
 
 #: the two ways a teacher acts, as ``meta.json`` names them
 _MODES = {ExplorationType.DETERMINISTIC: "deterministic", ExplorationType.RANDOM: "random"}
+#: where a TorchRL env built with ``from_pixels=True`` puts its rendered frame
+_PIXELS = "pixels"
 
 
 def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -56,6 +72,7 @@ def collect_teacher_dataset(
     max_frames: int = 1_000_000,
     frames_per_batch: int = 250,
     seed: int = 0,
+    num_envs: int = 1,
     workers: int = 1,
     ray_address: str | None = None,
     overwrite: bool = False,
@@ -68,16 +85,38 @@ def collect_teacher_dataset(
     ``episode`` column (``step`` counts from 0 within each). With one env, TorchRL's
     :class:`~torchrl.collectors.Collector` assembles them itself (``trajs_per_batch=1``,
     ``traj_format="cat"``: each whole trajectory, unpadded, as soon as it ends; checked to
-    give bit-identical rows to cutting its fixed-size batches). With ``workers`` > 1 the
-    worker batches are cut here instead: TorchRL numbers the workers' trajectories from a
-    shared pool in the order they *start*, as the workers race for it, so its trajectories
-    come in an order that changes from run to run; cutting each worker's stream keeps the
-    dataset the same for a seed. Nothing drawn from torch's global generator is left
-    changed: the collection runs on it seeded with ``seed`` and restores it afterwards.
+    give bit-identical rows to cutting its fixed-size batches). With ``num_envs`` > 1 the
+    ``[num_envs, T]`` batches are cut here, in the order the episodes end (those ending on
+    the same step by env index): the collector's own assembly is deterministic in one
+    process but hands the episodes ending within a batch over in the order they *started*,
+    so the first ``episodes`` of its stream are not the first to end. With ``workers`` > 1
+    the worker batches are cut here too, worker by worker within each batch: TorchRL numbers
+    the workers' trajectories from a shared pool in the order they *start*, as the workers
+    race for it, so its trajectories come in an order that changes from run to run; cutting
+    each worker's stream keeps the dataset the same for a seed. Nothing drawn from torch's
+    global generator is left changed: the collection runs on it seeded with ``seed`` and
+    restores it afterwards. With ``frame_size``, each rendered frame is shrunk as soon as
+    the env returns it (:class:`_ShrinkPixels`), so no full-size frame is kept in a batch.
+
+    ``num_envs`` > 1 runs the envs in gymnasium's in-process ``SyncVectorEnv`` (under
+    TorchRL's :class:`~torchrl.envs.GymWrapper`) when the factory makes a TorchRL
+    ``GymEnv``/``GymWrapper`` that gymnasium can rebuild from its spec, else in TorchRL's
+    :class:`~torchrl.envs.SerialEnv`. Measured on LunarLander-v3 with the demo teacher on 2
+    busy CPU cores (``benchmarks/collect_speed.py``: kept states/s over those of a bare
+    gymnasium loop of the same network): one env 0.08, the vector env 0.23 (4 envs), 0.37
+    (8) and 0.50 (16), i.e. 3×, 4.7× and 6.3× one env. Stepping the envs alone, ``SerialEnv``
+    reached 0.11 (4) to 0.18 (16) where the vector env reached 0.25 to 0.73, as each of its
+    sub-envs keeps its TorchRL wrapper's per-step cost, and TorchRL's ``GymEnv(name,
+    num_envs=n)`` (gymnasium's subprocess ``AsyncVectorEnv``) 0.20 (8), and it loses the state
+    observation beside ``"pixels"``. With frames, every env renders and shrinks its own (one
+    env already runs at ~0.67 of a bare render-and-shrink loop) and the episodes still running
+    when the last kept one ends are rendered for nothing: more envs gained little or nothing
+    (0.8-1.2× one env, 3 to 30 episodes). ``num_envs`` stays 1 by default because another
+    value keeps other episodes: the same seed would give another dataset.
 
     Args:
         env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``,
-            or a picklable factory of one (needed with ``workers`` > 1); with ``frame_size``
+            or a picklable factory of one (needed with ``num_envs`` or ``workers`` > 1); with ``frame_size``
             it must render ``"pixels"`` (``from_pixels=True``).
         teacher: the wrapped teacher.
         episodes: complete episodes to keep (the paper: 30).
@@ -90,8 +129,14 @@ def collect_teacher_dataset(
         frame_size: (height, width) of a small frame stored per state for visualisation.
         max_frames: safety bound on collected states (the scratch buffer grows with the
             rows actually kept, it is not allocated at this size).
-        frames_per_batch: collector batch size (per worker).
+        frames_per_batch: collector batch size (per worker; with ``num_envs`` > 1, split
+            over the envs: ``ceil(frames_per_batch / num_envs)`` steps each). It does not
+            change which episodes are kept.
         seed: env and exploration seed.
+        num_envs: envs stepping together in this process, the teacher acting on all of
+            them in one batched call per step (at most ``episodes`` are made); > 1 needs an
+            env factory. Each value keeps its own episodes for a seed; without frames, 8 to
+            16 collect LunarLander 4.7-6.3× faster than 1; with frames, 1 is about as fast.
         workers: env worker processes (TorchRL's ``MultiSyncCollector``, one env each).
         ray_address: run the ``workers`` on a Ray cluster instead (TorchRL's
             ``RayCollector``, one remote collector per worker, 1 CPU each), e.g.
@@ -115,26 +160,39 @@ def collect_teacher_dataset(
         >>> noisy = collect_teacher_dataset(env, teacher, 2, epsilon=0.05, seed=1)  # epsilon-greedy
         >>> noisy.meta["exploration_type"], noisy.meta["epsilon"]
         ('deterministic', 0.05)
+        >>> import functools
+        >>> factory = functools.partial(make_env, "LunarLander-v3")  # a factory: num_envs > 1 makes its envs
+        >>> batched = collect_teacher_dataset(factory, teacher, 8, num_envs=4)  # one teacher call per step
+        >>> batched.meta["episodes"], batched.all_rows["episode"].unique().tolist()
+        (8, [0, 1, 2, 3, 4, 5, 6, 7])
     """
     exploration_type, epsilon = _acting_mode(exploration_type, epsilon, exploration, teacher)
-    probe = _checked_env(env, episodes, workers, ray_address, path, overwrite)
+    probe = _checked_env(env, episodes, num_envs, workers, ray_address, frame_size, path, overwrite)
     policy, collector_mode = _acting_policy(teacher, exploration_type, epsilon)
+    num_envs = min(num_envs, episodes)  # an env more than the episodes asked would only play unkept ones
     scratch = Path(path) / ".scratch" if path is not None else None
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
     rows, returns = _ScratchRows(scratch, episodes), []
     try:
         with isolated_rng(seed):
-            collector = _make_collector(
-                env, probe, policy, collector_mode, frames_per_batch, max_frames, seed, workers, ray_address
-            )
+            common = {"total_frames": max_frames, "exploration_type": collector_mode}
+            remote = workers > 1 or ray_address is not None
+            if remote:
+                framed = _framed_factory(env, frame_size)
+                collector = _worker_collector(
+                    framed, probe, policy, frames_per_batch, seed, workers, ray_address, common
+                )
+            else:
+                collector = _local_collector(env, probe, policy, frames_per_batch, seed, num_envs, frame_size, common)
             try:
-                stream = _episodes(collector, whole=workers <= 1 and ray_address is None)
+                stream = _episodes(collector, whole=not remote and num_envs == 1, by_time=num_envs > 1)
                 for index, episode in enumerate(tqdm(islice(stream, episodes), total=episodes, disable=not progress)):
                     returns.append(float(episode["next", "episode_reward"][-1]))
                     rows.extend(_labelled(episode, index, teacher, frame_size))
             finally:
-                collector.shutdown()
+                with keep_num_threads():  # closing a SerialEnv or the workers resets torch's thread count
+                    collector.shutdown()
         if len(returns) < episodes:
             raise RuntimeError(
                 f"only {len(returns)} of {episodes} teacher episodes ended within max_frames={max_frames}: "
@@ -182,23 +240,33 @@ def _acting_mode(
 def _checked_env(
     env: EnvBase | Callable[[], EnvBase],
     episodes: int,
+    num_envs: int,
     workers: int,
     ray_address: str | None,
+    frame_size: tuple[int, int] | None,
     path: str | Path | None,
     overwrite: bool,
 ) -> EnvBase:
     """Check the request; returns the env itself, or one made by the factory to look at."""
     if episodes < 1:
         raise ValueError(f"episodes must be ≥ 1, got {episodes}.")
-    if (workers > 1 or ray_address is not None) and isinstance(env, EnvBase):
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be ≥ 1, got {num_envs}.")
+    remote = workers > 1 or ray_address is not None
+    if num_envs > 1 and remote:
+        raise ValueError("num_envs > 1 steps the envs in this process: pass num_envs or workers/ray_address, not both.")
+    if (remote or num_envs > 1) and isinstance(env, EnvBase):
         raise ValueError(
-            "with workers > 1 or ray_address, pass a picklable env factory (e.g. functools.partial(make_env, name))."
+            "with num_envs > 1, workers > 1 or ray_address, pass an env factory (picklable for workers), "
+            "e.g. functools.partial(make_env, name), not an env."
         )
     if path is not None and (Path(path) / "meta.json").exists() and not overwrite:
         raise DatasetError(f"{path} already holds a teacher dataset: load it, or pass overwrite=True.")
     probe = env if isinstance(env, EnvBase) else env()
     if probe.batch_size != torch.Size([]):
         raise ValueError(f"collect_teacher_dataset needs an unbatched env, got batch_size {tuple(probe.batch_size)}.")
+    if frame_size is not None and _PIXELS not in probe.observation_spec.keys():
+        raise ValueError(f"frame_size needs an env that renders {_PIXELS!r}, e.g. make_env(name, from_pixels=True).")
     return probe
 
 
@@ -227,23 +295,23 @@ def _acting_policy(
     return TensorDictSequential(actor, greedy), ExplorationType.RANDOM  # EGreedyModule only acts under RANDOM
 
 
-def _make_collector(
+def _local_collector(
     env: EnvBase | Callable[[], EnvBase],
     probe: EnvBase,
     policy: TensorDictModuleBase,
-    exploration_type: ExplorationType,
     frames_per_batch: int,
-    max_frames: int,
     seed: int,
-    workers: int,
-    ray_address: str | None,
-) -> BaseCollector:
-    """One env: a ``Collector`` yielding whole trajectories; workers: ``[workers, T]`` batches."""
-    common = {"total_frames": max_frames, "exploration_type": exploration_type}
-    if ray_address is None and workers <= 1:
-        probe.set_seed(seed)
+    num_envs: int,
+    frame_size: tuple[int, int] | None,
+    common: dict,
+) -> Collector:
+    """In this process: one env, whose collector yields whole trajectories, or ``num_envs``
+    stepping together, whose collector yields ``[num_envs, T]`` batches."""
+    if num_envs == 1:
+        single = _framed(probe, frame_size)
+        single.set_seed(seed)
         return Collector(
-            probe,
+            single,
             policy,
             frames_per_batch=frames_per_batch,
             auto_register_policy_transforms=False,
@@ -251,6 +319,31 @@ def _make_collector(
             traj_format="cat",  # unpadded: no mask to apply
             **common,
         )
+    batched = _framed(_batched_env(env, probe, num_envs), frame_size)
+    batched.set_seed(seed)
+    batch = num_envs * math.ceil(frames_per_batch / num_envs)
+    # a whole number of batches: the collector would otherwise warn that it rounds up
+    total = math.ceil(common["total_frames"] / batch) * batch
+    return Collector(
+        batched,
+        policy,
+        frames_per_batch=batch,
+        auto_register_policy_transforms=False,
+        **{**common, "total_frames": total},
+    )
+
+
+def _worker_collector(
+    env: Callable[[], EnvBase],
+    probe: EnvBase,
+    policy: TensorDictModuleBase,
+    frames_per_batch: int,
+    seed: int,
+    workers: int,
+    ray_address: str | None,
+    common: dict,
+) -> BaseCollector:
+    """``workers`` env processes (or Ray actors), one env each: ``[workers, T]`` batches."""
     probe.close()  # only looked at: the workers make their own envs
     streams = max(workers, 1)
     if ray_address is not None:
@@ -278,23 +371,132 @@ def _make_collector(
     return collector
 
 
-def _episodes(batches: Iterable[TensorDictBase], whole: bool) -> Iterator[TensorDictBase]:
-    """Complete episodes in the order they end. ``whole``: each batch is one already;
-    otherwise cut ``[streams, T]`` batches at ``("next", "done")``, holding each stream's
-    unfinished tail for its next batch (in-flight episodes are never yielded)."""
+def _batched_env(factory: Callable[[], EnvBase], probe: EnvBase, n: int) -> EnvBase:
+    """``n`` of the factory's envs stepping together in this process (batch size ``[n]``):
+    gymnasium's ``SyncVectorEnv`` where :func:`_gym_vector_env` can build it, else
+    TorchRL's ``SerialEnv`` (every env kind; each sub-env keeps its TorchRL wrapper's
+    per-step cost, so it gains less)."""
+    vector = _gym_vector_env(probe, n)
+    probe.close()  # only looked at
+    return vector if vector is not None else SerialEnv(n, factory)
+
+
+def _gym_vector_env(probe: EnvBase, n: int) -> EnvBase | None:
+    """``n`` copies of the probe's gymnasium env in one in-process ``SyncVectorEnv``, under a
+    TorchRL ``GymWrapper`` and a copy of the probe's transforms. ``None`` where the copies
+    might differ from the probe: the env is not a plain ``GymEnv``/``GymWrapper`` of a
+    gymnasium env, repeats actions in the wrapper, holds a gym wrapper that
+    ``gymnasium.make(spec)`` cannot rebuild or would drop, or the vector env's specs differ."""
+    base = probe.base_env if isinstance(probe, TransformedEnv) else probe
+    if type(base) not in (GymEnv, GymWrapper) or base.wrapper_frame_skip != 1:
+        return None
+    made = base._env  # the gymnasium env the TorchRL wrapper steps
+    if not isinstance(made, gymnasium.Env) or made.spec is None:
+        return None
+    spec = made.spec
+    try:
+        remade = gymnasium.make(spec)
+    except (ValueError, TypeError, gymnasium.error.Error):  # e.g. a wrapper without its constructor arguments
+        return None
+    same_wrappers = _wrapper_types(remade) == _wrapper_types(made)
+    remade.close()
+    if not same_wrappers:
+        return None
+    # DISABLED: TorchRL resets the envs that ended, as it does its own batched envs (NEXT_STEP it refuses)
+    vector = gymnasium.vector.SyncVectorEnv(
+        [functools.partial(gymnasium.make, spec)] * n, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED
+    )
+    env = GymWrapper(vector, categorical_action_encoding=base._categorical_action_encoding, device=base.device)
+    if isinstance(probe, TransformedEnv):
+        env = TransformedEnv(env, probe.transform.clone())
+    per_env = (probe.output_spec.expand(n), probe.input_spec.expand(n))
+    if (env.output_spec, env.input_spec) != per_env:
+        env.close()
+        return None
+    return env
+
+
+def _wrapper_types(env: gymnasium.Env) -> list[type]:
+    """The classes of a gymnasium env's wrappers, outermost first, and of the env."""
+    types = [type(env)]
+    while isinstance(env, gymnasium.Wrapper):
+        env = env.env
+        types.append(type(env))
+    return types
+
+
+class _ShrinkPixels(Transform):
+    """Replace the rendered ``"pixels"`` ([*batch, H, W, 3] uint8) by the stored ``"frame"``
+    ([*batch, h, w, 3]) on every step and reset, all envs of a batch in one
+    :func:`_shrink_frame` call: the collector then never holds a full-size frame (LunarLander
+    renders 400×600×3 bytes per step). The frame of a state is the one it was rendered with,
+    bit-identical to shrinking an episode's frames afterwards (each frame is averaged alone).
+
+    Args:
+        size: (height, width) of the stored frame.
+    """
+
+    def __init__(self, size: tuple[int, int]) -> None:
+        super().__init__(in_keys=[_PIXELS], out_keys=[keys.FRAME])
+        self.size = (int(size[0]), int(size[1]))
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        pixels = next_tensordict.pop(_PIXELS)
+        batch = pixels.shape[:-3]
+        frame = _shrink_frame(pixels.reshape(-1, *pixels.shape[-3:]), self.size)
+        return next_tensordict.set(keys.FRAME, frame.reshape(*batch, *frame.shape[1:]))
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        pixels = observation_spec[_PIXELS]
+        del observation_spec[_PIXELS]
+        shape = (*pixels.shape[:-3], *self.size, pixels.shape[-1])
+        observation_spec[keys.FRAME] = Bounded(0, 255, shape=shape, dtype=torch.uint8, device=pixels.device)
+        return observation_spec
+
+
+def _framed(env: EnvBase, frame_size: tuple[int, int] | None) -> EnvBase:
+    """``env`` storing small frames (:class:`_ShrinkPixels`), or itself without ``frame_size``.
+    A new env around it (``auto_unwrap=False``): a caller's env keeps its own transforms."""
+    return env if frame_size is None else TransformedEnv(env, _ShrinkPixels(frame_size), auto_unwrap=False)
+
+
+def _framed_factory(factory: Callable[[], EnvBase], frame_size: tuple[int, int] | None) -> Callable[[], EnvBase]:
+    """A picklable factory of :func:`_framed` envs, for the workers: frames cross from the
+    worker processes already small."""
+    return factory if frame_size is None else functools.partial(_make_framed, factory, frame_size)
+
+
+def _make_framed(factory: Callable[[], EnvBase], frame_size: tuple[int, int]) -> EnvBase:
+    return _framed(factory(), frame_size)
+
+
+def _episodes(batches: Iterable[TensorDictBase], whole: bool, by_time: bool = False) -> Iterator[TensorDictBase]:
+    """Complete episodes. ``whole``: each batch is one already; otherwise cut ``[streams, T]``
+    batches at ``("next", "done")``, holding each stream's unfinished tail for its next batch
+    (in-flight episodes are never yielded). Within a batch, stream by stream, or with
+    ``by_time`` in the order they end (on the same step: by stream), as envs stepping
+    together end them."""
     if whole:
         yield from batches
         return
     pending: dict[int, TensorDictBase] = {}
     for batch in batches:
-        for i, rows in enumerate((batch if batch.batch_dims == 2 else batch.unsqueeze(0)).unbind(0)):
-            start = 0
-            for end in rows["next", "done"].reshape(-1).nonzero().reshape(-1).tolist():
-                part = rows[start : end + 1]
-                yield torch.cat([pending.pop(i), part]) if i in pending else part
-                start = end + 1
-            if start < rows.shape[0]:
-                pending[i] = torch.cat([pending[i], rows[start:]]) if i in pending else rows[start:]
+        batch = batch if batch.batch_dims == 2 else batch.unsqueeze(0)
+        done = batch["next", "done"].reshape(batch.shape)
+        # (stream, step) of each end, sorted by stream then step, or by step then stream
+        ends = done.T.nonzero().flip(-1) if by_time else done.nonzero()
+        starts = [0] * batch.shape[0]
+        for i, end in ends.tolist():
+            part = batch[i, starts[i] : end + 1]
+            yield torch.cat([pending.pop(i), part]) if i in pending else part
+            starts[i] = end + 1
+        for i, start in enumerate(starts):
+            if start < batch.shape[1]:
+                rest = batch[i, start:]
+                pending[i] = torch.cat([pending[i], rest]) if i in pending else rest
 
 
 def _labelled(
@@ -307,8 +509,7 @@ def _labelled(
     stored = [*teacher.in_keys, teacher.latent_key, teacher.teacher_action_key, keys.ACTION, keys.EPISODE, keys.STEP]
     stored += [("next", "reward")]
     stored += [teacher.teacher_logits_key] if teacher.logits_key is not None else []
-    if frame_size is not None:
-        episode[keys.FRAME] = _shrink_frame(episode["pixels"], frame_size)
+    if frame_size is not None:  # shrunk by the env (_ShrinkPixels)
         stored.append(keys.FRAME)
     return episode.select(*stored)
 
