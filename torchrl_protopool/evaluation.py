@@ -93,8 +93,11 @@ def evaluate(
     Examples:
         >>> results = evaluate(lambda: make_env("LunarLander-v3"),
         ...                    {"teacher": teacher.actor, "student": student},
-        ...                    episodes=30, teacher=teacher, dataset=dataset)
-        >>> results["student"]["fidelity"]["accuracy"]  # doctest: +SKIP
+        ...                    episodes=2, teacher=teacher, dataset=dataset, progress=False)
+        >>> sorted(results["student"]["fidelity"])
+        ['accuracy', 'dataset_accuracy', 'dataset_states', 'states']
+        >>> results["student"]["return_ratio"]  # an untrained student's, from 2 episodes: varies  # doctest: +SKIP
+        -0.61
     """
     results: dict[str, dict] = {}
     for name, policy in policies.items():

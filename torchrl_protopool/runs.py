@@ -8,9 +8,11 @@ Paths are stored so that they resolve from the folder: relative to it when they 
 it (the folder can be moved), absolute otherwise.
 
 Examples:
-    >>> write_run("runs/collect", teacher="demo", weights=None, data="runs/collect/data")  # doctest: +SKIP
-    >>> read_run("runs/collect")["data"]  # doctest: +SKIP
-    PosixPath('/home/me/runs/collect/data')
+    >>> from torchrl_protopool.runs import read_run, write_run
+    >>> write_run("runs/collect", teacher="demo", weights=None, data="runs/collect/data").name
+    'run.json'
+    >>> read_run("runs/collect")["data"].as_posix()  # absolute, wherever the command runs  # doctest: +ELLIPSIS
+    '...runs/collect/data'
 """
 
 from __future__ import annotations

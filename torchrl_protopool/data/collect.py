@@ -154,7 +154,7 @@ def collect_teacher_dataset(
     Examples:
         >>> env = make_env("LunarLander-v3")
         >>> teacher = wrap_teacher(load_demo_teacher(env), env=env)
-        >>> data = collect_teacher_dataset(env, teacher, episodes=2, path="/tmp/ll-data")
+        >>> data = collect_teacher_dataset(env, teacher, episodes=2, path="runs/ll-data")
         >>> data.all_rows["latent"].shape[-1]
         64
         >>> noisy = collect_teacher_dataset(env, teacher, 2, epsilon=0.05, seed=1)  # epsilon-greedy

@@ -125,7 +125,7 @@ class DatasetCheck:
         notes: what could not be checked, e.g. the hashes of a dataset written before they were recorded.
 
     Examples:
-        >>> check = TeacherDataset.verify("runs/collect/data")
+        >>> check = TeacherDataset.verify(dataset.path)
         >>> check.ok, check.problems
         (True, [])
     """
@@ -658,6 +658,7 @@ class InMemoryRows:
     so the same indices give the same batches as a :class:`RowReader`.
 
     Examples:
+        >>> from torchrl_protopool.data import InMemoryRows
         >>> rows = InMemoryRows(dataset, ["latent", ("teacher", "action")])
         >>> latent, label = rows.tensors(torch.arange(32))
     """
@@ -851,8 +852,8 @@ class TeacherDataset:
             path: the dataset folder (created if missing; a dataset there is replaced).
 
         Examples:
-            >>> dataset.grown(len(dataset) + 100).save("/tmp/copy")
-            >>> TeacherDataset.verify("/tmp/copy").ok
+            >>> dataset.grown(len(dataset) + 100).save("copy")  # a folder of the working directory
+            >>> TeacherDataset.verify("copy").ok
             True
         """
         path = Path(path)
@@ -949,8 +950,10 @@ class TeacherDataset:
                 file, entry or field.
 
         Examples:
-            >>> dataset = TeacherDataset.load("runs/collect/data")
-            >>> dataset = TeacherDataset.load("shared/data", verify=True)  # from elsewhere: check the bytes
+            >>> loaded = TeacherDataset.load(dataset.path)
+            >>> loaded = TeacherDataset.load(dataset.path, verify=True)  # e.g. from elsewhere: check the bytes
+            >>> len(loaded) == len(dataset)
+            True
         """
         if batch_size is not None:
             warnings.warn(
@@ -990,9 +993,9 @@ class TeacherDataset:
             not be checked (a dataset written before hashes were recorded has none).
 
         Examples:
-            >>> check = TeacherDataset.verify("runs/collect/data")
-            >>> print("\n".join(check.problems) or f"ok: {check.rows} rows")
-            ok: 6730 rows
+            >>> check = TeacherDataset.verify(dataset.path)
+            >>> print(check.problems or f"ok: {check.rows == len(dataset)}")
+            ok: True
         """
         path = Path(path)
         try:

@@ -121,8 +121,11 @@ def explain_decisions(
         >>> expl = explain_decisions(student, env.rollout(10, student))
         >>> expl["states", "decision_prototypes"].shape  # the 3 prototypes behind each of 10 decisions
         torch.Size([10, 3])
-        >>> expl = explain_decisions(trained_student, rollout, dataset)  # doctest: +SKIP
-        >>> expl["prototypes", "episode"]  # doctest: +SKIP
+        >>> from torchrl_protopool.training import push_prototypes
+        >>> _ = push_prototypes(student.head, dataset)  # as training does: prototypes become real states
+        >>> expl = explain_decisions(student, env.rollout(10, student), dataset)
+        >>> expl["prototypes", "episode"].shape, expl["prototypes", "step"].shape  # where each one comes from
+        (torch.Size([6]), torch.Size([6]))
     """
     head = prototype_head(student)
     single = tensordict.batch_dims == 0

@@ -94,8 +94,11 @@ def interpretability_metrics(student: StudentPolicy, dataset: TeacherDataset, pu
       continuous) is one the prototype is assigned to; ``None`` for a prototype held by no slot.
 
     Examples:
-        >>> m = interpretability_metrics(student, dataset, purity_k=10)  # doctest: +SKIP
-        >>> m["dead"], m["sharpness"]  # doctest: +SKIP
+        >>> m = interpretability_metrics(student, dataset, purity_k=10)
+        >>> len(m["usage"]), len(m["purity"])  # one entry per prototype
+        (8, 8)
+        >>> m["dead"], m["sharpness"]  # depend on the training  # doctest: +SKIP
+        ([3, 6], 0.97)
     """
     head = prototype_head(student)
     m = head.num_prototypes

@@ -203,8 +203,13 @@ def write_report(
         seed: the episode's reset seed.
 
     Examples:
-        >>> page = write_report("runs/report", student, dataset,  # doctest: +SKIP
-        ...                     lambda **kw: make_env("LunarLander-v3", **kw), action_names=ACTION_NAMES["demo"])
+        >>> from torchrl_protopool.explain import ACTION_NAMES
+        >>> from torchrl_protopool.training import push_prototypes
+        >>> _ = push_prototypes(student.head, dataset)  # a trained student's prototypes are real states
+        >>> page = write_report("runs/report", student, dataset, lambda **kw: make_env("LunarLander-v3", **kw),
+        ...                     action_names=ACTION_NAMES["demo"], steps=30, decisions=2)
+        >>> page.name, (page.parent / "gallery.png").is_file()
+        ('index.html', True)
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

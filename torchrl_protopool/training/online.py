@@ -114,10 +114,17 @@ class OnlineDistiller(Distiller):
         **kwargs: the other :class:`Distiller` keywords.
 
     Examples:
-        >>> d = OnlineDistiller(student, dataset, DistillConfig(), teacher=teacher,
-        ...                     env_factory=lambda: make_env("LunarLander-v3"), online=OnlineConfig(rounds=3))
-        >>> d.fit()
-        >>> d.rounds[-1]["return_mean"]  # doctest: +SKIP
+        >>> d = OnlineDistiller(student, dataset, DistillConfig(epochs=4, freeze_last=1), teacher=teacher,
+        ...                     env_factory=lambda: make_env("LunarLander-v3"), progress=False,
+        ...                     online=OnlineConfig(rounds=2, frames_per_round=200, eval_episodes=1))
+        >>> history = d.fit()  # 4 offline epochs, 2 rounds of 200 student states, then the final retraining
+        >>> [r["beta"] for r in d.rounds], len(d.dataset) > len(dataset)
+        ([0.5, 0.25], True)
+        >>> d.rounds[-1]["return_mean"], d.rounds[-1]["fidelity"]  # after 4 epochs: varies  # doctest: +SKIP
+        (-116.3, {'accuracy': 0.82, 'states': 211})
+
+        The benchmarks' settings: ``DistillConfig()`` (100 epochs) on 15 teacher episodes, then
+        ``OnlineConfig(rounds=5)``; see the benchmarks page.
     """
 
     def __init__(

@@ -25,8 +25,11 @@ class GumbelSchedule:
 
     Examples:
         >>> s = GumbelSchedule()
-        >>> s(0), s(30)
-        ((1.0, 1.0), (1000.0, 0.512))
+        >>> s(0)  # (scale, tau) at epoch 0
+        (1.0, 1.0)
+        >>> scale, tau = s(30)
+        >>> scale, round(tau, 3)
+        (1000.0, 0.512)
     """
 
     max_scale: float = 1000.0
