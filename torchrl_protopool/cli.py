@@ -141,7 +141,7 @@ def _collect(args: argparse.Namespace) -> dict:
     spec = _teacher_spec(args.teacher)
     teacher, env_factory = load_named_teacher(spec, args.weights)
     env_kwargs = {"from_pixels": True} if args.frame_size is not None else {}
-    remote = args.workers > 1 or args.ray_address is not None
+    remote = args.workers > 1 or args.ray_address is not None or args.num_envs > 1  # these need a factory
     env = functools.partial(env_factory, **env_kwargs) if remote else env_factory(**env_kwargs)
     size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
     data = collect_teacher_dataset(
@@ -153,6 +153,7 @@ def _collect(args: argparse.Namespace) -> dict:
         frame_size=size,
         seed=args.seed,
         workers=args.workers,
+        num_envs=args.num_envs,
         ray_address=args.ray_address,
         overwrite=args.overwrite,
     )
@@ -392,6 +393,9 @@ def _collect_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
     p.add_argument("--workers", type=POSITIVE_INT, default=1, help="env worker processes (MultiSyncCollector)")
+    p.add_argument(
+        "--num-envs", type=POSITIVE_INT, default=1, help="envs stepping together in this process (8-16 without frames)"
+    )
     p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
 
 
