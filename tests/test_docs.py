@@ -8,7 +8,6 @@ import html.parser
 import importlib
 import os
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +15,7 @@ from unittest import mock
 from urllib.parse import unquote, urlsplit
 
 import pytest
+from browser import headless_chromium
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -173,16 +173,7 @@ def test_every_public_name_is_documented(site):
 
 
 def _browser():
-    webdriver = pytest.importorskip("selenium.webdriver")
-    if shutil.which("chromium") is None or shutil.which("chromedriver") is None:
-        pytest.skip("chromium / chromium-driver are not installed (.ci/run installs them)")
-    options = webdriver.ChromeOptions()
-    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"):
-        options.add_argument(flag)
-    options.add_argument("--window-size=1300,1500")
-    options.binary_location = shutil.which("chromium")
-    service = webdriver.ChromeService(executable_path=shutil.which("chromedriver"))
-    return webdriver.Chrome(options=options, service=service)
+    return headless_chromium(1300, 1500)
 
 
 def test_pages_render_in_headless_chromium(site, tmp_path_factory):

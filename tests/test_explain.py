@@ -4,10 +4,10 @@ consistent, and the HTML report renders in a real headless browser."""
 from __future__ import annotations
 
 import json
-import shutil
 
 import pytest
 import torch
+from browser import headless_chromium
 from matplotlib.image import imread
 
 from torchrl_protopool import (
@@ -113,16 +113,7 @@ def test_interpretability_metrics_are_consistent(framed_run):
 
 
 def _browser():
-    webdriver = pytest.importorskip("selenium.webdriver")
-    if shutil.which("chromium") is None or shutil.which("chromedriver") is None:
-        pytest.skip("chromium / chromium-driver are not installed (.ci/run installs them)")
-    options = webdriver.ChromeOptions()
-    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"):
-        options.add_argument(flag)
-    options.add_argument("--window-size=1200,2400")
-    options.binary_location = shutil.which("chromium")
-    service = webdriver.ChromeService(executable_path=shutil.which("chromedriver"))
-    return webdriver.Chrome(options=options, service=service)
+    return headless_chromium(1200, 2400)
 
 
 def test_report_renders_in_headless_chromium(framed_run, tmp_path):
