@@ -352,3 +352,24 @@ def test_num_envs_requests_are_checked(teacher):
     assert _same_rows(
         collect_teacher_dataset(_FACTORY, teacher, 1, seed=2, num_envs=8, progress=False), _collect(teacher, seed=2)
     )
+
+
+def test_overwrite_builds_the_new_dataset_aside(teacher, tmp_path, monkeypatch):
+    """A collection that dies while saving its replacement leaves the old dataset loadable."""
+    from torchrl_protopool.data import collect as collect_module
+
+    path = tmp_path / "d"
+    old = collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 1, path, seed=0, progress=False)
+    old_latents = old.all_rows["latent"].as_subclass(torch.Tensor).clone()
+
+    def dies(self, where):
+        raise KeyboardInterrupt  # as a kill during the write of the new rows
+
+    monkeypatch.setattr(collect_module.TeacherDataset, "save", dies)
+    with pytest.raises(KeyboardInterrupt):
+        collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 2, path, seed=1, overwrite=True, progress=False)
+    monkeypatch.undo()
+    kept = TeacherDataset.load(path)
+    assert torch.equal(kept.all_rows["latent"].as_subclass(torch.Tensor), old_latents)
+    new = collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 2, path, seed=1, overwrite=True, progress=False)
+    assert new.meta["episodes"] == 2 and TeacherDataset.load(path).meta["episodes"] == 2

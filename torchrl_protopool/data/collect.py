@@ -198,12 +198,18 @@ def collect_teacher_dataset(
                 f"only {len(returns)} of {episodes} teacher episodes ended within max_frames={max_frames}: "
                 "raise max_frames or check that the env terminates."
             )
-        if path is not None:
-            shutil.rmtree(Path(path) / "buffer", ignore_errors=True)
+        replacing = path is not None and (Path(path) / "meta.json").exists()
+        if path is not None and not replacing:
+            shutil.rmtree(Path(path) / "buffer", ignore_errors=True)  # the rows of a killed collection
         meta = _meta(teacher, len(rows), returns, exploration_type, epsilon, seed)
-        dataset = _compact(rows.buffer, meta, Path(path) if path is not None else None)
+        # replacing a dataset (overwrite): the new rows are built aside and save() swaps them in
+        # with their meta.json, so a collection killed before the swap leaves the old one whole
+        where = scratch / "new" if replacing else (Path(path) if path is not None else None)
+        dataset = _compact(rows.buffer, meta, where)
         if path is not None:
             dataset.save(path)
+            if replacing:  # the rows now live at path, not in the scratch folder removed below
+                dataset = TeacherDataset.load(path, check_finite=False)
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
