@@ -28,7 +28,7 @@ def prototype_head(student: StudentPolicy) -> PrototypeHead:
 
 
 def _prototype_table(head: PrototypeHead, dataset: TeacherDataset | None) -> TensorDict:
-    """[M] per prototype: the actions it serves, the dataset state it was projected onto."""
+    """[M] per prototype: the actions it serves, the dataset state it was pushed onto."""
     slots = head.assigned_prototypes()  # [N, K], -1 for an empty slot
     serves = torch.stack([(slots == m).any(-1) for m in range(head.num_prototypes)])  # [M, N]
     index = head.prototype_index.clone()
@@ -93,7 +93,7 @@ def explain_decisions(
     For each state and each action (output dimension): its slots, the prototype each holds,
     the state's similarity to every prototype, each slot's contribution to the output
     (W · slot similarity), the prototypes' summed contributions and the ``top`` ones. For
-    each prototype: the actions it serves and the real training state it was projected onto
+    each prototype: the actions it serves and the real training state it was pushed onto
     (dataset index, episode, step, stored frame and, for pixel observations, the stacked
     frames of that state, with ``dataset``).
 

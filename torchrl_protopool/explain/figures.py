@@ -81,7 +81,7 @@ def prototype_images(explanation: TensorDictBase) -> list[torch.Tensor | None]:
 
 
 def plot_gallery(explanation: TensorDictBase, stem: str | Path, action_names: Sequence[str] | None = None) -> int:
-    """A gallery of the prototypes: the real state each was projected onto (its frame),
+    """A gallery of the prototypes: the real state each was pushed onto (its frame),
     labelled with its dataset episode/step and the actions it serves. Returns the number
     of images drawn."""
     protos = explanation["prototypes"]

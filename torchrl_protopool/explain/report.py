@@ -224,7 +224,7 @@ def write_report(
     if run_metrics:
         parts += _run_section(run_metrics)
     parts += ["<h2>Prototype assignment</h2>", '<img src="assignment.png" alt="assignment matrix">']
-    parts += ["<h2>Prototypes: the real training states they were projected onto</h2>"]
+    parts += ["<h2>Prototypes: the real training states they were pushed onto</h2>"]
     parts += ['<img src="gallery.png" alt="prototype gallery">']
     parts += _metrics_section(metrics, names)
     parts += [f"<h2>An evaluation episode ({len(rollout)} steps)</h2>", '<img src="timeline.png" alt="timeline">']

@@ -26,7 +26,7 @@ __all__ = [
 def pass_through_relu(x: torch.Tensor) -> torch.Tensor:
     """``relu(x)`` exactly, with the identity's gradient where it clamps.
 
-    A plain ReLU output that goes negative on every state (a projection step can push it
+    A plain ReLU output that goes negative on every state (a push of the prototypes can send it
     there) gets no gradient again and stays at zero for good: on CarRacing, 6 of 10 seeds of
     a student ended with gas (or brake) dead at 0 and a car that never moves. Passed through,
     an MSE target above zero pulls the output back, and a target of zero gives no gradient
@@ -58,7 +58,7 @@ def default_projection(latent_dim: int, hidden: int = 50) -> nn.Sequential:
 
 def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """[B, M] squared distances; unlike ``cdist(...)**2`` its gradient is finite at 0,
-    which matters right after a prototype is projected onto a training state."""
+    which matters right after a prototype is pushed onto a training state."""
     sq = x.pow(2).sum(-1, keepdim=True) + y.pow(2).sum(-1) - 2 * x @ y.T
     return sq.clamp_min(0.0)
 
@@ -194,7 +194,7 @@ class PrototypeHead(nn.Module):
             self.register_buffer("weight", fixed_weight.float().clone())
         self.register_buffer("gumbel_scale", torch.tensor(1.0))
         self.register_buffer("gumbel_tau", torch.tensor(1.0))
-        # dataset index of the state each prototype was last projected onto (-1: never)
+        # dataset index of the state each prototype was last pushed onto (-1: never)
         self.register_buffer("prototype_index", torch.full((num_prototypes,), -1, dtype=torch.long))
         self.reset_parameters()
 

@@ -28,7 +28,7 @@ class SharedPWNet(StudentPolicy):
     It is a :class:`~tensordict.nn.TensorDictSequential`, so it is a policy for
     :class:`~torchrl.collectors.Collector` and ``env.rollout`` as it is. Interpretable
     intermediates are written under ``("protopool", ...)``: ``similarity`` [M],
-    ``distance`` [M] (squared, φ space), ``slot_similarity`` [N, K], ``assignment`` [N, M, K].
+    ``sq_distance`` [M] (squared distances in φ space), ``slot_similarity`` [N, K], ``assignment`` [N, M, K].
 
     Args:
         teacher: the wrapped teacher (:func:`~torchrl_protopool.wrap_teacher`).

@@ -5,7 +5,7 @@ states it never saw. After the offline epochs, each round collects frames with a
 ``Collector`` whose policy executes the student's action, or the teacher's with probability
 β (decaying per round), labels every visited state with the teacher, appends the states to
 the same replay buffer (``source`` = round + 1; the teacher's episodes are 0) and trains a
-few more epochs; prototypes are still projected onto stored (real) states only.
+few more epochs; prototypes are still pushed onto stored (real) states only.
 """
 
 from __future__ import annotations
