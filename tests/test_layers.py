@@ -45,6 +45,11 @@ def _imported_rooms(path: Path) -> set[str]:
     return rooms
 
 
+def _forbidden(room: str, imported: set[str]) -> set[str]:
+    """The rooms ``room`` imports although the layering does not allow it."""
+    return {r for r in imported if r != room and r not in ALLOWED[room]}
+
+
 FILES = sorted(p for p in PACKAGE.rglob("*.py") if _room(p) not in TOP)
 
 
@@ -52,7 +57,7 @@ FILES = sorted(p for p in PACKAGE.rglob("*.py") if _room(p) not in TOP)
 def test_each_room_imports_only_the_layers_below(path):
     room = _room(path)
     assert room in ALLOWED, f"{room} is a new room: add it to the layering with what it may import"
-    forbidden = {r for r in _imported_rooms(path) if r != room and r not in ALLOWED[room]}
+    forbidden = _forbidden(room, _imported_rooms(path))
     assert not forbidden, f"{path.relative_to(PACKAGE)} ({room}) imports {sorted(forbidden)}"
 
 
@@ -60,7 +65,8 @@ def test_the_rule_catches_a_crossing(tmp_path):
     crossing = tmp_path / "probe.py"
     crossing.write_text("from torchrl_protopool.data import TeacherDataset\nimport torchrl_protopool.training\n")
     assert _imported_rooms(crossing) == {"data", "training"}
-    assert not ({"data", "training"} <= ALLOWED["modules"])
+    assert _forbidden("modules", _imported_rooms(crossing)) == {"data", "training"}  # in modules/: refused
+    assert _forbidden("explain", _imported_rooms(crossing)) == set()  # in explain/: allowed
 
 
 def test_nothing_in_the_package_imports_the_benchmark_harness():

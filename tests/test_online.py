@@ -137,3 +137,23 @@ def test_cli_online(teacher, dataset, tmp_path):
     assert metrics["online"][0]["dataset_size"] == len(dataset) + 100
     # the default keeps a fresh student trained with the offline schedule on the aggregate
     assert metrics["online_kept"] == {"keep": "retrain", "round": None, "retrain_epochs": 2}
+
+
+def test_a_non_writing_rank_writes_nothing(dataset, teacher, tmp_path):
+    """Under torchrun every rank trains; only rank 0 (``writer``) writes files."""
+    env_factory = lambda: make_env("LunarLander-v3")  # noqa: E731
+    online = OnlineConfig(rounds=1, frames_per_round=100, epochs_per_round=1, eval_episodes=1, keep="last")
+    d = OnlineDistiller(
+        SharedPWNet(teacher, 6, 2),
+        dataset,
+        _config(),
+        teacher=teacher,
+        env_factory=env_factory,
+        online=online,
+        out_dir=tmp_path / "rank1",
+        logger=None,
+        progress=False,
+    )
+    d.writer = False  # what world() gives a rank other than 0
+    d.fit()
+    assert len(d.rounds) == 1 and not (tmp_path / "rank1").exists()

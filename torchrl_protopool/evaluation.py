@@ -44,10 +44,10 @@ def dataset_fidelity(policy: TensorDictModuleBase, teacher: Teacher, dataset: Te
         for _, chunk in dataset.iter_chunks(4096, keys=read):
             state = chunk.select(*inputs).copy().to(device)
             actions = (policy.act_from_latent(state) if from_latent else policy(state)).get(keys.ACTION).cpu()
-            a, c = agreement(teacher, chunk.get(label), actions)
+            a, c = agreement(teacher.discrete, chunk.get(label), actions)
             agree, count = agree + a, count + c
             if explored:
-                executed += agreement(teacher, chunk.get(keys.ACTION), actions)[0]
+                executed += agreement(teacher.discrete, chunk.get(keys.ACTION), actions)[0]
     policy.train(was_training)
     out = fidelity_summary(teacher, agree, count, prefix="dataset_")
     if explored:  # what the paper measures: agreement with the action the exploring teacher took

@@ -90,6 +90,8 @@ print(f"{len(history)} epochs, loss {first:.3f} -> {last:.3f}")
 # Teacher and student play the same episodes (same seeds, same start states).
 # ``fidelity`` is the agreement with the teacher's action on the student's own states
 # (``accuracy``) and on the teacher's dataset (``dataset_accuracy``).
+from torchrl_protopool.pipeline import format_table  # noqa: E402
+
 results = evaluate(
     lambda: make_env("LunarLander-v3"),
     {"teacher": teacher.actor, "student": student},
@@ -98,9 +100,7 @@ results = evaluate(
     dataset=data,
     progress=False,
 )
-for name, res in results.items():
-    print(f"{name}: return {res['return_mean']:.2f} ± {res['return_se']:.2f}")
-print(results["student"]["fidelity"])
+print(format_table(results))  # return ± SE, ratio to the teacher, fidelity
 
 # %%
 # Explain decisions

@@ -127,6 +127,8 @@ print(f"{len(data)} states; distillation loss (MSE) {first:.4f} -> {last:.4f}")
 # states the dataset never showed it, and errors compound. Online distillation
 # (:class:`~torchrl_protopool.OnlineDistiller`, ``protopool distill --online ROUNDS``) labels
 # the states the student visits itself; the benchmarks compare both.
+from torchrl_protopool.pipeline import format_table  # noqa: E402
+
 results = evaluate(
     env_factory,
     {"teacher": teacher.actor, "student": student},
@@ -135,9 +137,7 @@ results = evaluate(
     dataset=data,
     progress=False,
 )
-for name, res in results.items():
-    print(f"{name}: return {res['return_mean']:.2f} ± {res['return_se']:.2f}")
-print(results["student"]["fidelity"])
+print(format_table(results))  # return ± SE, ratio to the teacher, fidelity
 
 # %%
 # Explanations of a continuous decision

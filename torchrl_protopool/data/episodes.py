@@ -37,10 +37,10 @@ def mean_se(values: list[float]) -> tuple[float, float | None]:
     return mean, math.sqrt(var / n)
 
 
-def agreement(teacher: Teacher, target: torch.Tensor, actions: torch.Tensor) -> tuple[float, int]:
-    """Sum of per-state agreement (discrete: equal actions; continuous: squared error
-    averaged over action dimensions) and the number of states."""
-    if teacher.discrete:
+def agreement(discrete: bool, target: torch.Tensor, actions: torch.Tensor) -> tuple[float, int]:
+    """Sum of per-state agreement (discrete: equal actions, one-hot, indices or logits;
+    continuous: squared error averaged over action dimensions) and the number of states."""
+    if discrete:
         return (action_index(target) == action_index(actions)).float().sum().item(), len(actions)
     return (target - actions).pow(2).mean(-1).sum().item(), len(actions)
 
@@ -185,7 +185,7 @@ class _EpisodeTally:
             rows = batch[kept]
             on_teacher = rows.copy().to(module_device(self.teacher.actor))
             labels = self.teacher.label(on_teacher).get(self.teacher.teacher_action_key).cpu()
-            a, c = agreement(self.teacher, labels, rows.get(self.chosen_key))
+            a, c = agreement(self.teacher.discrete, labels, rows.get(self.chosen_key))
             self.agree, self.count = self.agree + a, self.count + c
         ends = batch["next", "episode_reward"][..., 0]
         for i in range(self.n):

@@ -685,11 +685,6 @@ class InMemoryRows:
         index = index.to(self.device)
         return [t[index] for t in self._tensors]
 
-    def __getitem__(self, index: torch.Tensor) -> TensorDictBase:
-        """The rows at ``index`` as a TensorDict (for code that wants one)."""
-        values = self.tensors(index)
-        return TensorDict(dict(zip(self.keys, values, strict=True)), batch_size=index.shape, device=self.device)
-
 
 class TeacherDataset:
     """A teacher dataset on disk: the replay buffer and its metadata.

@@ -230,18 +230,14 @@ class PrototypeHead(nn.Module):
         an empty slot of a fixed assignment)."""
         if self.assignment_logits is None:
             return self.fixed_assignment
-        version = (self.assignment_logits._version, id(self.assignment_logits))
-        cache = self.__dict__.get("_assign_cache")
-        if not self.training and cache is not None and cache[0] == version and not torch.is_grad_enabled():
-            return cache[1]
         if self.training:
             # F.gumbel_softmax's arithmetic, with a tensor temperature so that it runs under vmap
             gumbels = -torch.empty_like(self.assignment_logits).exponential_().log()
             return ((self.assignment_logits * self.gumbel_scale + gumbels) / self.gumbel_tau).softmax(1)
-        hard = F.one_hot(self.assignment_logits.argmax(1), self.num_prototypes).transpose(1, 2).float()
-        if not torch.is_grad_enabled():  # acting: the hard assignment stays until the logits change
-            self.__dict__["_assign_cache"] = (version, hard)
-        return hard
+        return self._acting_cache("assignment", (self.assignment_logits,), self._hard_assignment)
+
+    def _hard_assignment(self) -> torch.Tensor:
+        return F.one_hot(self.assignment_logits.argmax(1), self.num_prototypes).transpose(1, 2).float()
 
     def assigned_prototypes(self) -> torch.Tensor:
         """[N, K] index of the prototype each slot holds at evaluation (-1: empty slot)."""
@@ -257,31 +253,27 @@ class PrototypeHead(nn.Module):
         return pairwise_sq_distance(self.projection(latent), self._projected_prototypes())
 
     def train(self, mode: bool = True) -> PrototypeHead:
-        # a mode switch drops what eval mode cached (see _projected_prototypes)
-        self.__dict__.pop("_proto_cache", None)
-        self.__dict__.pop("_assign_cache", None)
+        self.__dict__.pop("_acting", None)  # a mode switch drops what acting cached
         return super().train(mode)
 
-    def _frozen_version(self) -> tuple | None:
-        """A key of everything the eval-mode prototypes and assignment depend on, when no
-        gradient is wanted (acting, evaluating), else ``None``: then they are computed anew."""
+    def _acting_cache(self, name: str, inputs: tuple[torch.Tensor, ...], compute) -> torch.Tensor:
+        """``compute()``, kept while acting (eval mode, no gradient) until one of ``inputs``
+        changes: φ(prototypes) and the hard assignment then cost a policy step nothing (half
+        of the head's layers at batch 1). Any in-place change (training, a push,
+        ``load_state_dict``) bumps a tensor version and renews it, as does a mode switch; an
+        edit through ``.data`` bumps no version: call ``eval()`` after it."""
         if self.training or torch.is_grad_enabled():
-            return None
-        return tuple((id(t), t._version) for t in (self.prototypes, *self.projection.parameters()))
+            return compute()
+        key = tuple((id(t), t._version) for t in inputs)
+        cache = self.__dict__.setdefault("_acting", {})
+        if name not in cache or cache[name][0] != key:
+            cache[name] = (key, compute())
+        return cache[name][1]
 
     def _projected_prototypes(self) -> torch.Tensor:
-        """φ(prototypes); cached while acting: a policy step then runs φ on the states only
-        (half of the head's layers at batch 1). Any in-place change of the prototypes or of
-        φ (training, a push, ``load_state_dict``) bumps a tensor version and renews it, as
-        does a mode switch; an edit through ``.data`` bumps no version: call ``eval()`` after it."""
-        version = self._frozen_version()
-        cache = self.__dict__.get("_proto_cache")
-        if version is not None and cache is not None and cache[0] == version:
-            return cache[1]
-        projected = self.projection(self.prototypes)
-        if version is not None:
-            self.__dict__["_proto_cache"] = (version, projected)
-        return projected
+        """φ(prototypes), cached while acting (see :meth:`_acting_cache`)."""
+        inputs = (self.prototypes, *self.projection.parameters())
+        return self._acting_cache("prototypes", inputs, lambda: self.projection(self.prototypes))
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, ...]:
         if latent.shape[-1] != self.latent_dim:

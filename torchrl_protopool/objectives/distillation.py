@@ -252,8 +252,7 @@ class PrototypeDistillationLoss(LossModule):
         tensordict; a training loop holding plain tensors calls this directly and builds no
         tensordict per step (one student; the stacked members go through :meth:`forward`)."""
         net = self.student_network
-        # the head's nn.Module itself: TensorDictModule's writer passes each output through
-        # TensorDict.from_any, which runs importlib's find_spec("pandas") every time
+        # the head's nn.Module itself: the loss needs its tensors, not a tensordict
         outputs = net.module(*inputs)
         outputs = dict(zip(net.out_keys, outputs if isinstance(outputs, tuple) else (outputs,), strict=True))
         distill = self._distill(outputs[self.tensor_keys.output], target, teacher_logits)

@@ -22,11 +22,11 @@ from tqdm.auto import tqdm
 from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_protopool.data import TeacherDataset, episode_split
+from torchrl_protopool.data.episodes import agreement
 from torchrl_protopool.distributed import average_gradients, world
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
-from torchrl_protopool.modules.teacher import action_index
 from torchrl_protopool.objectives.distillation import Distill, PrototypeDistillationLoss
 from torchrl_protopool.seeding import isolated_rng
 from torchrl_protopool.training.gate import FidelityGate, reference_fidelity
@@ -46,6 +46,20 @@ def dataset_fingerprint(dataset: TeacherDataset) -> str:
     collection settings, from ``meta.json``): two collections differ in it."""
     meta = {k: v for k, v in dataset.meta.items() if k not in ("capacity", "files", "format")}
     return hashlib.sha256(json.dumps(meta, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _check_fits(student: StudentPolicy, dataset: TeacherDataset) -> None:
+    """The dataset's latents and actions are the ones the student was built for."""
+    if dataset.meta["latent_dim"] != student.head.latent_dim:
+        raise ValueError(
+            f"the dataset's latents have size {dataset.meta['latent_dim']} but the student expects "
+            f"{student.head.latent_dim}: collect the dataset with the student's teacher."
+        )
+    if dataset.discrete != student.discrete or dataset.meta["num_actions"] != student.head.num_actions:
+        raise ValueError(
+            f"the dataset holds {dataset.meta['num_actions']} {'discrete' if dataset.discrete else 'continuous'} "
+            f"actions, the student {student.head.num_actions} {'discrete' if student.discrete else 'continuous'}."
+        )
 
 
 def _lookup(config: dict, dotted: str):
@@ -187,16 +201,7 @@ class Distiller:
         self.seeds = [self.config.seed] if seeds is None else [int(s) for s in seeds]
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}.")
-        if dataset.meta["latent_dim"] != student.head.latent_dim:
-            raise ValueError(
-                f"the dataset's latents have size {dataset.meta['latent_dim']} but the student expects "
-                f"{student.head.latent_dim}: collect the dataset with the student's teacher."
-            )
-        if dataset.discrete != student.discrete or dataset.meta["num_actions"] != student.head.num_actions:
-            raise ValueError(
-                f"the dataset holds {dataset.meta['num_actions']} {'discrete' if dataset.discrete else 'continuous'} "
-                f"actions, the student {student.head.num_actions} {'discrete' if student.discrete else 'continuous'}."
-            )
+        _check_fits(student, dataset)
         self.fingerprint = dataset_fingerprint(dataset)  # of the dataset given: online rounds grow it
         self.offline_size = len(dataset)
         self.train_rows, self.val_rows, self.val_episodes = episode_split(
@@ -251,6 +256,8 @@ class Distiller:
         self._allowed = torch.zeros(len(dataset), dtype=torch.bool)
         self._allowed[self.train_rows] = True
         self._val = dataset.rows(self.val_rows, [dataset.latent_key, dataset.label_key]) if len(self.val_rows) else None
+        # the held-out states, moved to the training device once (validation runs every epoch)
+        self._val_states = self._val.select(dataset.latent_key).to(self.device) if self._val is not None else None
         keys = self.loss_module.in_keys
         if self.stacked:  # the vmapped loss takes a [members, batch] tensordict
             self._data = dataset.reader(keys)
@@ -542,15 +549,12 @@ class Distiller:
         was_training = student.training
         student.eval()
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            rows = self._val.select(self.dataset.latent_key).to(self.device)
-            action = student.act_from_latent(rows).get(keys.ACTION).cpu()
+            action = student.act_from_latent(self._val_states.clone()).get(keys.ACTION).cpu()
         student.train(was_training)
-        label = self._val.get(self.dataset.label_key)
+        total, count = agreement(student.discrete, self._val.get(self.dataset.label_key), action)
         if student.discrete:
-            accuracy = float((action_index(action) == action_index(label)).float().mean())
-            return {"val_accuracy": accuracy, "val_fidelity": accuracy}
-        mse = float((action - label.to(action.dtype)).pow(2).mean())
-        return {"val_mse": mse, "val_fidelity": -mse}
+            return {"val_accuracy": total / count, "val_fidelity": total / count}
+        return {"val_mse": total / count, "val_fidelity": -total / count}
 
     def _finish(self) -> None:
         for student, seed, best in zip(self.students, self.seeds, self.best, strict=True):

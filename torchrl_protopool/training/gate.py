@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from torchrl_protopool.data.episodes import agreement
 from torchrl_protopool.modules.baselines import MLPHead
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import action_index
@@ -34,10 +35,9 @@ class LowFidelityWarning(UserWarning):
 
 
 def _error(discrete: bool, output: torch.Tensor, label: torch.Tensor) -> float:
-    """1 − accuracy (discrete) or MSE per step and dimension (continuous)."""
-    if discrete:
-        return float((output.argmax(-1) != action_index(label)).float().mean())
-    return float((output - label.to(output.dtype)).pow(2).mean())
+    """1 − accuracy (discrete: ``output`` holds logits) or MSE per step and dimension."""
+    total, count = agreement(discrete, label, output)
+    return 1 - total / count if discrete else total / count
 
 
 def reference_fidelity(
