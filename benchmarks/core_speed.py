@@ -3,7 +3,9 @@
 1. Distillation seconds per epoch on the demo's dataset (Shared-PW-Net M=8, K=2), against a
    minimal plain-PyTorch loop of the same model and loss written below (tensors in RAM, the
    same batch size, Adam): the physical limit of this machine for that arithmetic.
-2. Forward time of the student vs the teacher, batches of 1 and 256 (ratio student/teacher).
+2. Forward time of the student vs the teacher, batches of 1 and 256 (ratio student/teacher),
+   with the plain-tensor floor of the same arithmetic, and on the paper's Pong DQN when its
+   weights are found (``PROTOPOOL_TEACHERS_DIR``).
 3. Dataset collection frames/s (TorchRL Collector + labelling + memmap buffer) vs a plain
    gymnasium loop running the same teacher network (ratio).
 
@@ -36,7 +38,7 @@ from torchrl_protopool import (
     wrap_teacher,
 )
 from torchrl_protopool.evaluation import mean_se
-from torchrl_protopool.teachers import load_demo_teacher
+from torchrl_protopool.teachers import load_demo_teacher, load_named_teacher
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -62,15 +64,40 @@ def time_call(fn, repeats: int, device: torch.device | None = None) -> float:
     return sorted(times)[len(times) // 2]
 
 
-def forward_ratio(student, teacher, dataset, batch: int, repeats: int, device: torch.device) -> dict:
-    """Median forward time of student and teacher on ``batch`` observations on ``device``."""
-    obs = dataset.all_rows[:batch].select("observation").to_tensordict().to(device)
+def forward_ratio(student, teacher, obs, batch: int, repeats: int, device: torch.device, plain: bool = True) -> dict:
+    """Median forward time of student and teacher on the first ``batch`` rows of ``obs`` on
+    ``device``, as policies (tensordict in, action out: the collector's path); with ``plain``,
+    the same arithmetic as plain tensor calls too (``plain_ratio``: the floor for an MLP
+    teacher whose head is one linear layer, where the student's prototype head has a
+    projection MLP and the distances)."""
+    obs = obs[:batch].to(device)
     if batch == 1:
         obs = obs[0]
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         t_student = time_call(lambda: student(obs.clone()), repeats, device)
         t_teacher = time_call(lambda: teacher.actor(obs.clone()), repeats, device)
-    return {"batch": batch, "student_s": t_student, "teacher_s": t_teacher, "ratio": t_student / t_teacher}
+        row = {"batch": batch, "student_s": t_student, "teacher_s": t_teacher, "ratio": t_student / t_teacher}
+        if plain:
+            x = obs["observation"]
+            teacher_net, encoder_net = teacher.actor.module[0].module, student.encoder.module
+            row["plain_student_s"] = time_call(lambda: student.head(encoder_net(x))[0].argmax(-1), repeats, device)
+            row["plain_teacher_s"] = time_call(lambda: teacher_net(x).argmax(-1), repeats, device)
+            row["plain_ratio"] = row["plain_student_s"] / row["plain_teacher_s"]
+    return row
+
+
+def pong_forward(repeats: int, device: torch.device) -> list[dict] | None:
+    """The forward ratios on the paper's Pong DQN (a CNN encoder: most of the arithmetic is
+    the teacher's own), Shared-PW-Net P12-S3 as in Table 1; ``None`` without its weights."""
+    try:
+        teacher, env_factory = load_named_teacher("pong-dqn")
+    except (FileNotFoundError, ImportError):
+        return None
+    teacher.to(device)
+    student = SharedPWNet(teacher, 12, 3).eval().to(device)
+    obs = env_factory().rollout(256).select(*teacher.in_keys)  # random play: 256 real frames
+    sizes = ((1, repeats), (256, max(5, repeats // 30)))  # 256 frames take ~0.15 s on a CPU core
+    return [forward_ratio(student, teacher, obs, b, n, device, plain=False) for b, n in sizes]
 
 
 def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
@@ -155,7 +182,8 @@ def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset)
     # 2. forward passes, student and teacher on the device
     student.eval().to(device)
     teacher.actor.to(device)  # the student's encoder is the teacher's
-    forward = [forward_ratio(student, teacher, dataset, b, args.repeats, device) for b in (1, 256)]
+    obs = dataset.all_rows[:256].select("observation").to_tensordict()
+    forward = [forward_ratio(student, teacher, obs, b, args.repeats, device) for b in (1, 256)]
     student.to("cpu")
     teacher.actor.to("cpu")
 
@@ -178,6 +206,7 @@ def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset)
             "speedup": args.members * epoch_mean / stacked_mean,
         },
         "forward": forward,
+        "forward_pong": pong_forward(args.repeats, device),
         "collection": {
             "states": len(collected),
             "collector_fps": collect_fps,

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "torchrl_protopool"
-BASE = {"keys", "seeding", "checkpoint", "distributed", "locking"}
+BASE = {"keys", "seeding", "checkpoint", "distributed", "locking", "devices"}
 # each room and the rooms it may import (besides itself); the base modules import none
 ALLOWED: dict[str, set[str]] = {
     **{name: set() for name in BASE},

@@ -135,8 +135,10 @@ def test_cli_online(teacher, dataset, tmp_path):
     assert cli([*args, "--online", "1", "--online-frames", "100", "--eval-episodes", "1"]) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["online"][0]["dataset_size"] == len(dataset) + 100
-    # the default keeps a fresh student trained with the offline schedule on the aggregate
-    assert metrics["online_kept"] == {"keep": "retrain", "round": None, "retrain_epochs": 2}
+    # the default keeps, of the rounds' students and a fresh one trained on the aggregate, the most faithful
+    kept = metrics["online_kept"]
+    assert kept["keep"] == "faithful" and kept["retrain_epochs"] == 2
+    assert kept["round"] is None or kept["selection"]["kept"] == f"round {kept['round']}"
 
 
 def test_a_non_writing_rank_writes_nothing(dataset, teacher, tmp_path):
@@ -157,3 +159,64 @@ def test_a_non_writing_rank_writes_nothing(dataset, teacher, tmp_path):
     d.writer = False  # what world() gives a rank other than 0
     d.fit()
     assert len(d.rounds) == 1 and not (tmp_path / "rank1").exists()
+
+
+def _held_out_score(d, state):
+    """A candidate's accuracy on the held-out visited rows, computed here from scratch."""
+    student = SharedPWNet(d.teacher, 6, 2)
+    student.head.load_state_dict(state)
+    rows = d.dataset.rows(d.visited_val_rows, ["latent", keys.TEACHER_ACTION])
+    with torch.no_grad():
+        action = student.eval().act_from_latent(rows.select("latent")).get(keys.ACTION)
+    return (action.argmax(-1) == rows.get(keys.TEACHER_ACTION).argmax(-1)).float().mean().item()
+
+
+def test_keep_faithful_keeps_the_most_faithful_on_held_out_visited_states(teacher, dataset, tmp_path, monkeypatch):
+    # rigged: the retrained student and round 0's answer with constant logits; round 1's must be kept
+    class RiggedRetrain(Distiller):
+        def fit(self, resume=True, until_epoch=None):
+            history = super().fit(resume, until_epoch)
+            with torch.no_grad():
+                self.student.head.weight.zero_()
+            return history
+
+    monkeypatch.setattr(online_module, "Distiller", RiggedRetrain)
+    d = _distiller(teacher, dataset, tmp_path, keep="faithful", frames_per_round=400, val_fraction=0.3)
+    play = d._round
+
+    def rigged_round(r):
+        play(r)
+        if r == 0:
+            d.round_heads[0]["weight"].zero_()
+
+    d._round = rigged_round
+    d.fit()
+    held = d.visited_val_rows
+    assert len(held) and (held >= len(dataset)).all()  # visited states, from the rounds
+    assert not torch.isin(held, d.train_rows).any() and not torch.isin(d.student.head.prototype_index, held).any()
+    scores = {"round 0": d.round_heads[0], "round 1": d.round_heads[1]}
+    scores = {name: _held_out_score(d, state) for name, state in scores.items()}
+    assert d.selection["fidelity"]["round 0"] == pytest.approx(scores["round 0"])
+    assert d.selection["fidelity"]["round 1"] == pytest.approx(scores["round 1"])
+    assert scores["round 1"] > scores["round 0"] + 0.1 and scores["round 1"] > d.selection["fidelity"]["retrain"] + 0.1
+    assert d.selection["kept"] == "round 1" and d.kept_round == 1 and d.selection["states"] == len(held)
+    for name, value in d.student.head.state_dict().items():
+        assert torch.equal(value, d.round_heads[1][name]), name
+    assert json.loads((tmp_path / "online.json").read_text())[1]["held_out"]["accuracy"] == pytest.approx(
+        scores["round 1"]
+    )
+    assert json.loads((tmp_path / "online_kept.json").read_text())["kept"] == "round 1"
+    with pytest.raises(ValueError, match="val_fraction"):
+        _distiller(teacher, dataset, None, keep="faithful", val_fraction=0.0)
+
+
+def test_keep_faithful_resumes_in_the_middle_of_the_rounds(teacher, dataset, tmp_path):
+    whole = _distiller(teacher, dataset, tmp_path / "a", keep="faithful", frames_per_round=400)
+    whole.fit()
+    _distiller(teacher, dataset, tmp_path / "b", keep="faithful", frames_per_round=400).fit(until_round=1)
+    resumed = _distiller(teacher, dataset, tmp_path / "b", keep="faithful", frames_per_round=400)  # a new process
+    resumed.fit()
+    assert torch.equal(resumed.visited_val_rows, whole.visited_val_rows) and len(whole.visited_val_rows)
+    assert resumed.selection == whole.selection
+    for name, value in whole.student.head.state_dict().items():
+        assert torch.equal(value, resumed.student.head.state_dict()[name]), name

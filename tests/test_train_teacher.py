@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
+from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_protopool import make_env, wrap_teacher
 from torchrl_protopool.checkpoint import VERSION, load_checkpoint
@@ -10,10 +12,11 @@ from torchrl_protopool.teachers import (
     BUNDLED_TEACHERS,
     PPOConfig,
     bundled_teacher_path,
+    load_named_teacher,
     load_ppo_teacher,
     train_ppo_teacher,
 )
-from torchrl_protopool.teachers.ppo import _linear_lr_decay
+from torchrl_protopool.teachers.ppo import _linear_lr_decay, halfcheetah_config
 
 
 def test_ppo_trains_checkpoints_and_resumes(tmp_path):
@@ -71,4 +74,22 @@ def test_training_is_seeded_and_leaves_the_callers_random_stream_alone(tmp_path)
 def test_shipped_teachers_are_in_the_versioned_format():
     for name in BUNDLED_TEACHERS:
         ckpt = load_checkpoint(bundled_teacher_path(name), "teacher", required=("actor",))
-        assert ckpt.version == VERSION and PPOConfig(**ckpt.config).env_name in ("LunarLander-v3", "CarRacing-v3")
+        env_name = PPOConfig(**ckpt.config).env_name
+        assert ckpt.version == VERSION and env_name in ("LunarLander-v3", "CarRacing-v3", "HalfCheetah-v5")
+
+
+def test_the_halfcheetah_teacher_runs_forward():
+    """The shipped 6-d continuous teacher: split automatically, and it runs forward (a random
+    policy drifts around 0 in 100 steps; the teacher covers tens of metres' worth of reward)."""
+    pytest.importorskip("mujoco")
+    teacher, env_factory = load_named_teacher("halfcheetah-ppo")
+    assert (teacher.num_actions, teacher.latent_dim, teacher.discrete) == (6, 64, False)
+    assert (
+        PPOConfig(**load_checkpoint(bundled_teacher_path("halfcheetah-ppo"), "teacher").config) == halfcheetah_config()
+    )
+    env = env_factory()
+    env.set_seed(0)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(100, teacher.actor)
+    assert rollout["observation"].dtype == torch.float32  # MuJoCo's float64, cast for torch policies
+    assert float(rollout["next", "episode_reward"][-1]) > 50

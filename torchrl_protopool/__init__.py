@@ -4,10 +4,11 @@ The names below are the ones a run needs, in the order it uses them: an env and 
 (:func:`make_env`, :func:`load_named_teacher` or :func:`wrap_teacher` on your own actor), its
 dataset (:func:`collect_teacher_dataset`, :class:`TeacherDataset`), a student
 (:class:`SharedPWNet` or a baseline), its objective (:class:`PrototypeDistillationLoss`), the
-training loop (:class:`Distiller`, :class:`OnlineDistiller`), the evaluation
-(:func:`evaluate`) and the explanations (:mod:`torchrl_protopool.explain`). The layers'
-own helpers stay in their subpackages (``modules``, ``objectives``, ``data``, ``training``,
-``explain``, ``teachers``); the tensordict keys are in :mod:`torchrl_protopool.keys`.
+training loop (:class:`Distiller`, :class:`OnlineDistiller`; :class:`PoolSizeSearch` finds the
+size of the pool), the evaluation (:func:`evaluate`) and the explanations
+(:mod:`torchrl_protopool.explain`). The layers' own helpers stay in their subpackages
+(``modules``, ``objectives``, ``data``, ``training``, ``explain``, ``teachers``); the
+tensordict keys are in :mod:`torchrl_protopool.keys`.
 """
 
 from torchrl_protopool import keys
@@ -36,7 +37,9 @@ from torchrl_protopool.training import (
     NonFiniteLossError,
     OnlineConfig,
     OnlineDistiller,
+    PoolSizeSearch,
     PushSchedule,
+    SizeSearchConfig,
 )
 
 __version__ = "0.1.0"
@@ -71,6 +74,8 @@ __all__ = [  # noqa: RUF022 (in the order a run uses them, not alphabetical)
     "Distiller",
     "OnlineConfig",
     "OnlineDistiller",
+    "PoolSizeSearch",
+    "SizeSearchConfig",
     "NonFiniteLossError",
     "CheckpointError",
     # evaluation and explanations

@@ -23,6 +23,8 @@ import hashlib
 import json
 import os
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -35,9 +37,11 @@ __all__ = [
     "VERSION",
     "Checkpoint",
     "CheckpointError",
+    "atomic_path",
     "digest",
     "load_checkpoint",
     "save_checkpoint",
+    "write_text_atomic",
 ]
 
 FORMAT = "torchrl_protopool.checkpoint"
@@ -105,6 +109,28 @@ def save_checkpoint(path: str | Path, kind: Kind, config: dict[str, Any], state:
     payload = {"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "state": state}
     torch.save({**payload, "sha256": digest(config, state)}, tmp)
     os.replace(tmp, path)
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write the file to: renamed onto ``path`` when the
+    block ends without an error, removed otherwise, so that ``path`` only ever holds the old
+    file or the whole new one (a ``kill -9`` mid-write leaves at most the temporary, which the
+    next write of ``path`` replaces). The temporary, ``.NAME.tmp.SUFFIX``, keeps the suffix:
+    writers that pick the format from it (``savefig``, Pillow) still do."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """``Path(path).write_text(text)`` through :func:`atomic_path`: never half a file."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def _check_contents(ckpt: Checkpoint, raw: dict[str, Any], path: Path, what: str) -> None:

@@ -21,9 +21,10 @@ from torchrl.envs import ExplorationType
 
 from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.devices import resolve_device
 from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
-from torchrl_protopool.explain import plot_online_rounds
+from torchrl_protopool.explain import plot_online_rounds, plot_size_search
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.locking import RunLockedError, run_lock
 from torchrl_protopool.modules.policy import SpecMismatchError, StudentPolicy
@@ -32,10 +33,11 @@ from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, wrap_t
 from torchrl_protopool.pipeline import DemoConfig, format_table, run_demo, write_metrics
 from torchrl_protopool.runs import RUN_FILE, find_data, read_run, require, teacher_of, write_run
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
-from torchrl_protopool.teachers.ppo import PPOConfig, carracing_config, ppo_teacher_encoder, train_ppo_teacher
+from torchrl_protopool.teachers.ppo import ENV_PRESETS, PPOConfig, ppo_teacher_encoder, train_ppo_teacher
 from torchrl_protopool.training.distiller import DistillConfig, Distiller, dataset_fingerprint
 from torchrl_protopool.training.online import OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.schedules import PushSchedule
+from torchrl_protopool.training.sizing import SEARCH_FILE, PoolSizeSearch, SizeSearchConfig
 
 __all__ = ["build_parser", "main"]
 
@@ -99,16 +101,20 @@ def _train_teacher(args: argparse.Namespace) -> dict:
     overrides = {"seed": args.seed}
     overrides.update({"total_frames": args.frames} if args.frames else {})
     overrides.update({"num_envs": args.num_envs} if args.num_envs else {})
-    if args.env == "CarRacing-v3":
-        cfg = carracing_config(**overrides)
+    overrides.update({"frames_per_batch": args.frames_per_batch} if args.frames_per_batch else {})
+    overrides.update({"checkpoint_every": args.checkpoint_every} if args.checkpoint_every else {})
+    if args.env in ENV_PRESETS:
+        cfg = ENV_PRESETS[args.env](**overrides)
     else:
         cfg = PPOConfig(env_name=args.env, **{"total_frames": 1_500_000, **overrides})
-    actor, summary = train_ppo_teacher(cfg, args.out)
+    actor, summary = train_ppo_teacher(cfg, args.out, device=args.device)
     write_run(args.out, teacher=Path(args.out) / "teacher.pt", weights=None)
-    res = run_episodes(cfg.make_env, actor, args.eval_episodes, seed=args.seed + 10_000)
     teacher = wrap_teacher(actor, ppo_teacher_encoder(actor, cfg), env=cfg.make_env())
-    metrics = {"teacher": res, "train": summary, "latent_dim": teacher.latent_dim, "config": asdict(cfg)}
-    print(f"teacher return over {res['episodes']} episodes: {res['return_mean']:.2f} ± {res['return_se']:.2f}")
+    metrics = {"train": summary, "latent_dim": teacher.latent_dim, "config": asdict(cfg)}
+    if args.eval_episodes:  # 0: no evaluation
+        res = metrics["teacher"] = run_episodes(cfg.make_env, actor, args.eval_episodes, seed=args.seed + 10_000)
+        spread = f" ± {res['return_se']:.2f}" if res["return_se"] is not None else ""  # one episode: no error
+        print(f"teacher return over {res['episodes']} episodes: {res['return_mean']:.2f}{spread}")
     return metrics
 
 
@@ -140,6 +146,7 @@ def _exploration_kwargs(args: argparse.Namespace) -> dict:
 def _collect(args: argparse.Namespace) -> dict:
     spec = _teacher_spec(args.teacher)
     teacher, env_factory = load_named_teacher(spec, args.weights)
+    teacher.to(args.device)
     env_kwargs = {"from_pixels": True} if args.frame_size is not None else {}
     remote = args.workers > 1 or args.ray_address is not None or args.num_envs > 1  # these need a factory
     env = functools.partial(env_factory, **env_kwargs) if remote else env_factory(**env_kwargs)
@@ -156,6 +163,7 @@ def _collect(args: argparse.Namespace) -> dict:
         num_envs=args.num_envs,
         ray_address=args.ray_address,
         overwrite=args.overwrite,
+        device=args.device,
     )
     write_run(args.out, teacher=spec, weights=args.weights, data=Path(args.out) / "data")
     mean, se = mean_se(data.meta["teacher_returns"])
@@ -175,6 +183,26 @@ def _distill_inputs(args: argparse.Namespace) -> tuple[str, str | Path | None, P
     return teacher, args.weights if args.weights is not None else weights, data
 
 
+def _pool_size(
+    args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset, cfg: DistillConfig
+) -> tuple[int, int]:
+    """``(P, S)``: ``--prototypes``/``--slots`` (default 8, 2), or with ``--size auto`` the
+    smallest pool a search finds within tolerance of an MLP head (``size_search.json`` and
+    ``size_search.png`` in ``--out``; the search resumes unless ``--restart``)."""
+    if args.size != "auto":
+        return args.prototypes or 8, args.slots or 2
+    if args.prototypes is not None or args.slots is not None:
+        raise ValueError("--size auto searches the pool size that --prototypes/--slots fix: drop one or the other.")
+    sizing = SizeSearchConfig(max_prototypes=args.max_prototypes, epochs=args.search_epochs)
+    search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=args.out, device=args.device)
+    prototypes, slots = search.search(resume=not args.restart)
+    if world()[0] == 0:
+        plot_size_search(search.record, Path(args.out) / "size_search")
+        curve = Path(args.out) / SEARCH_FILE
+        print(f"pool size: P{prototypes}-S{slots} after {len(search.candidates)} candidate(s); curve: {curve}")
+    return prototypes, slots
+
+
 def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset: TeacherDataset) -> Distiller:
     cfg = DistillConfig(
         epochs=args.epochs,
@@ -186,8 +214,9 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
         seed=args.seed,
         val_fraction=args.val_fraction,
         push=PushSchedule(start=args.push_start, every=args.push_every),
+        collapse_guard=args.collapse_guard,
     )
-    student = SharedPWNet(teacher, args.prototypes, args.slots)
+    student = SharedPWNet(teacher, *_pool_size(args, teacher, dataset, cfg))
     student.check_env(env_factory())
     if not args.online:
         return Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger, device=args.device)
@@ -216,14 +245,20 @@ def _distill(args: argparse.Namespace) -> dict | None:
     distributed = init_from_env()
     teacher_spec, weights, data = _distill_inputs(args)
     teacher, env_factory = load_named_teacher(teacher_spec, weights)
+    teacher.to(args.device)
     dataset = TeacherDataset.load(data)
     distiller = _distiller(args, teacher, env_factory, dataset)
     history = distiller.fit(resume=not args.restart)
     if distributed and world()[0] != 0:
         return None  # rank 0 evaluates and writes
     out = Path(args.out)
-    write_run(out, teacher=teacher_spec, weights=weights, data=data, student=out / "student.pt")
+    search = json.loads((out / SEARCH_FILE).read_text()) if args.size == "auto" else None
+    # the size --size auto chose, and where its curve is
+    size = {"size": {**search["chosen"], "search": SEARCH_FILE, "plot": "size_search.png"}} if search else {}
+    write_run(out, teacher=teacher_spec, weights=weights, data=data, student=out / "student.pt", **size)
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
+    if search is not None:
+        metrics["size_search"] = {**size["size"], "reference": search["reference"], "candidates": search["candidates"]}
     if distiller.fidelity:  # the held-out fidelity against an MLP head's (see DistillConfig.gate)
         gate = metrics["fidelity_gate"] = distiller.fidelity[0]
         verdict = "ok" if gate["passed"] else "LOW"
@@ -236,6 +271,8 @@ def _distill(args: argparse.Namespace) -> dict | None:
         # which student the metrics are of: a round's, or the one retrained on the aggregate
         retrained = len(distiller.retrain_history)
         metrics["online_kept"] = {"keep": args.keep, "round": distiller.kept_round, "retrain_epochs": retrained}
+        if distiller.selection is not None:  # keep="faithful": each candidate's held-out fidelity
+            metrics["online_kept"]["selection"] = distiller.selection
         if any("return_mean" in r for r in distiller.rounds):  # the rounds ran evaluation episodes
             plot_online_rounds(distiller.rounds, out / "online_returns.png")
             print(f"online rounds: {out / 'online_returns.png'}")
@@ -275,6 +312,12 @@ def _run_inputs(args: argparse.Namespace, folder: Path, need_data: bool) -> tupl
     return teacher, weights, student, data
 
 
+def _loaded(spec: str, weights: str | Path | None, device: torch.device) -> tuple[Teacher, Any]:
+    """The named teacher on ``device``, and its env factory."""
+    teacher, env_factory = load_named_teacher(spec, weights)
+    return teacher.to(device), env_factory
+
+
 def _check_trained_on(student: StudentPolicy, dataset: TeacherDataset | None) -> None:
     """A student explained or evaluated against another dataset than its own points at rows
     that are not its prototypes' (or do not exist): say so instead."""
@@ -291,10 +334,9 @@ def _evaluate(args: argparse.Namespace) -> dict:
         beside = Path(args.student).parent if args.student else None
         folder = beside if beside is not None and (beside / RUN_FILE).is_file() else "runs/distill"
     teacher_spec, weights, student_path, data = _run_inputs(args, Path(folder), need_data=False)
-    teacher, env_factory = load_named_teacher(teacher_spec, weights)
-    student = StudentPolicy.load(student_path, teacher)
-    dataset = TeacherDataset.load(data)
-    _check_trained_on(student, dataset) if data is not None else None
+    teacher, env_factory = _loaded(teacher_spec, weights, args.device)
+    student = StudentPolicy.load(student_path, teacher, map_location=args.device)
+    dataset = TeacherDataset.load(data) if data is not None else None
     _check_trained_on(student, dataset)
     results = _evaluate_pair(teacher, env_factory, student, args, dataset)
     # what was evaluated: explain and evaluate --run read it like distill's
@@ -316,18 +358,21 @@ def _demo(args: argparse.Namespace) -> None:
 def _explain(args: argparse.Namespace) -> None:
     run_dir = Path(args.run_dir)
     teacher_spec, weights, student_path, data = _run_inputs(args, run_dir, need_data=True)
-    teacher, env_factory = load_named_teacher(teacher_spec, weights)
-    student = StudentPolicy.load(student_path, teacher)
+    teacher, env_factory = _loaded(teacher_spec, weights, args.device)
+    student = StudentPolicy.load(student_path, teacher, map_location=args.device)
     dataset = TeacherDataset.load(data)
     _check_trained_on(student, dataset)
     metrics_file = run_dir / "metrics.json"
     run_metrics = json.loads(metrics_file.read_text()) if metrics_file.exists() else None
+    search_file = run_dir / SEARCH_FILE  # written by distill --size auto
+    size_search = json.loads(search_file.read_text()) if search_file.is_file() else None
     page = write_report(
         Path(args.out) if args.out else run_dir / "report",
         student,
         dataset,
         env_factory,
         run_metrics=run_metrics,
+        size_search=size_search,
         action_names=ACTION_NAMES.get(teacher_spec),
         steps=args.steps,
     )
@@ -369,10 +414,22 @@ def _train_teacher_flags(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="agent steps (the collector's frames, after action repeat); default 1,500,000 "
-        "(CarRacing-v3: 375,000, i.e. 3M game frames at action repeat 8)",
+        "(CarRacing-v3: 375,000, i.e. 3M game frames at action repeat 8; HalfCheetah-v5: 1,000,000)",
     )
     p.add_argument(
         "--num-envs", type=POSITIVE_INT, default=None, help="default: 8 (CarRacing-v3: 4, in worker processes)"
+    )
+    p.add_argument(
+        "--frames-per-batch",
+        type=POSITIVE_INT,
+        default=None,
+        help="agent steps per PPO batch (default: 8192; CarRacing-v3: 2048; HalfCheetah-v5: 4096)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=POSITIVE_INT,
+        default=None,
+        help="batches between checkpoints, where a rerun resumes (default: 5; CarRacing-v3: 2)",
     )
     p.add_argument("--eval-episodes", type=COUNT, default=20)
 
@@ -404,8 +461,19 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
     _teacher_flags(p, None, "the teacher in the run.json of --data or of its parent, else demo")
     p.add_argument("--data", default="runs/collect", help="a run folder of collect, or its data folder")
     p.add_argument("--eval-episodes", type=COUNT, default=30)
-    p.add_argument("--prototypes", type=POSITIVE_INT, default=8)
-    p.add_argument("--slots", type=POSITIVE_INT, default=2)
+    p.add_argument("--prototypes", type=POSITIVE_INT, default=None, help="P, a fixed pool size (default: 8)")
+    p.add_argument("--slots", type=POSITIVE_INT, default=None, help="S, slots per action (default: 2)")
+    p.add_argument(
+        "--size",
+        choices=("auto",),
+        default=None,
+        help="auto: train the smallest pool (P doubling from the number of actions, S 2 or 3) within tolerance "
+        "of an MLP head on held-out episodes (curve in size_search.json / .png); default: --prototypes/--slots",
+    )
+    p.add_argument("--max-prototypes", type=POSITIVE_INT, default=64, help="with --size auto: the largest P tried")
+    p.add_argument(
+        "--search-epochs", type=POSITIVE_INT, default=30, help="with --size auto: each candidate's (compressed) epochs"
+    )
     p.add_argument("--init", choices=("kmeans", "random"), default="kmeans")
     p.add_argument("--distill", choices=("ce", "kl", "mse"), default=None, help="default: ce / mse")
     p.add_argument("--epochs", type=POSITIVE_INT, default=100)
@@ -416,6 +484,12 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
     # --projection-*: the names of earlier releases, kept for one more
     p.add_argument("--push-start", "--projection-start", type=COUNT, default=10, help="first push epoch")
     p.add_argument("--push-every", "--projection-every", type=POSITIVE_INT, default=2, help="epochs between pushes")
+    p.add_argument(
+        "--collapse-guard",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="at each push, re-seed prototypes no slot uses while slots share others (DistillConfig.collapse_guard)",
+    )
     p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
     _online_flags(p)
@@ -430,10 +504,11 @@ def _online_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--beta", type=float, default=0.5, help="round 0's chance of the teacher's action (×0.5 per round)")
     p.add_argument(
         "--keep",
-        choices=("best", "last", "retrain"),
-        default="retrain",
-        help="the student left after the rounds: the round agreeing most on its own states, the last, "
-        "or a fresh one trained on the aggregated dataset",
+        choices=("faithful", "retrain", "best", "last"),
+        default="faithful",
+        help="the student left after the rounds: of the rounds' and a fresh one trained on the aggregated dataset, "
+        "the most faithful on held-out visited episodes; the fresh one; the round agreeing most on its evaluation "
+        "episodes; or the last round's",
     )
 
 
@@ -498,7 +573,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error, not one line")
     parser.add_argument(
-        "--device", default=None, help="where students train, e.g. cpu, cuda, cuda:1 (default: cuda when available)"
+        "--device",
+        default=None,
+        help="where teachers and students act and train, e.g. cpu, cuda, cuda:1 (default: cuda when available); "
+        "envs step on the CPU",
     )
     sub = parser.add_subparsers(dest="command", required=True)
     for command in COMMANDS:
@@ -521,6 +599,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
+        args.device = resolve_device(args.device)
         with run_lock(_written_folder(args)):
             metrics = args.fn(args)
     except USER_ERRORS as err:

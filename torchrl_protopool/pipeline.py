@@ -7,7 +7,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.devices import resolve_device
 from torchrl_protopool.evaluation import evaluate
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
@@ -21,7 +23,7 @@ __all__ = ["DemoConfig", "format_table", "run_demo", "write_metrics"]
 def write_metrics(out_dir: Path, metrics: dict) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "metrics.json"
-    path.write_text(json.dumps(metrics, indent=2))
+    write_text_atomic(path, json.dumps(metrics, indent=2))
     return path
 
 
@@ -63,12 +65,15 @@ def run_demo(
 ) -> dict:
     """Run the whole job and write ``out_dir/{data,student,metrics.json,run.json}`` and the
     HTML report ``out_dir/report/index.html`` (``metrics["report"]``); returns metrics, with
-    the seconds of each stage under ``"stages"``. ``device``: where the student trains."""
+    the seconds of each stage under ``"stages"``. ``device``: where the teacher and the
+    student run (default: cuda when available, else cpu); the envs step on the CPU."""
     cfg = cfg or DemoConfig()
     out_dir = Path(out_dir)
     t0 = time.time()
     stages: dict[str, float] = {}
+    device = resolve_device(device)
     teacher, env_factory = load_named_teacher(cfg.teacher)
+    teacher.to(device)
     data_dir = out_dir / "data"
     dataset = _demo_dataset(cfg, teacher, env_factory, data_dir, progress)
     stages["collect_s"] = time.time() - t0

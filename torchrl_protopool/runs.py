@@ -21,6 +21,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.teachers import BUNDLED_TEACHERS, TEACHER_LOADERS
 
 __all__ = ["PATH_FIELDS", "RUN_FILE", "RunError", "find_data", "read_run", "require", "teacher_of", "write_run"]
@@ -64,7 +65,7 @@ def write_run(folder: str | Path, **fields: Any) -> Path:
     if teacher is not None and not _is_teacher_name(str(teacher)):
         record["teacher"] = _store(folder, teacher)
     path = folder / RUN_FILE
-    path.write_text(json.dumps(record, indent=2) + "\n")
+    write_text_atomic(path, json.dumps(record, indent=2) + "\n")  # the next command never reads half of one
     return path
 
 

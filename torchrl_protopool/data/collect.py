@@ -77,6 +77,7 @@ def collect_teacher_dataset(
     ray_address: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    device: torch.device | str | None = None,
     exploration: str | float | None = None,
 ) -> TeacherDataset:
     """Run the teacher with a TorchRL collector and store the states of its complete episodes.
@@ -143,6 +144,9 @@ def collect_teacher_dataset(
             ``"127.0.0.1:6379"`` or ``"auto"``; same dataset format.
         overwrite: replace a dataset already at ``path`` (otherwise a :class:`DatasetError`).
         progress: show a tqdm bar over episodes.
+        device: where the teacher acts and labels (default: where its parameters are; a
+            teacher elsewhere is refused: move it with ``teacher.to(device)``). The envs step
+            and the rows are stored on the CPU.
         exploration: deprecated: ``"deterministic"``, ``"sample"`` or a float epsilon; use
             ``exploration_type`` and ``epsilon``.
 
@@ -168,6 +172,7 @@ def collect_teacher_dataset(
     """
     exploration_type, epsilon = _acting_mode(exploration_type, epsilon, exploration, teacher)
     probe = _checked_env(env, episodes, num_envs, workers, ray_address, frame_size, path, overwrite)
+    device = _teacher_device(teacher, device)
     policy, collector_mode = _acting_policy(teacher, exploration_type, epsilon)
     num_envs = min(num_envs, episodes)  # an env more than the episodes asked would only play unkept ones
     scratch = Path(path) / ".scratch" if path is not None else None
@@ -176,7 +181,11 @@ def collect_teacher_dataset(
     rows, returns = _ScratchRows(scratch, episodes), []
     try:
         with isolated_rng(seed):
-            common = {"total_frames": max_frames, "exploration_type": collector_mode}
+            common = {
+                "total_frames": max_frames,
+                "exploration_type": collector_mode,
+                **{"policy_device": device, "env_device": "cpu", "storing_device": "cpu"},
+            }
             remote = workers > 1 or ray_address is not None
             if remote:
                 framed = _framed_factory(env, frame_size)
@@ -214,6 +223,21 @@ def collect_teacher_dataset(
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
     return dataset
+
+
+def _teacher_device(teacher: Teacher, device: torch.device | str | None) -> torch.device:
+    """``device``, checked to be the teacher's (the teacher's own when ``None``)."""
+    if device is None:
+        return teacher.device
+    device = torch.device(device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    if device != teacher.device:
+        raise ValueError(
+            f"the teacher is on {teacher.device} but device={str(device)!r} was asked: move it first with "
+            f"teacher.to({str(device)!r}), or leave device out to collect where it is."
+        )
+    return device
 
 
 def _acting_mode(
@@ -508,7 +532,7 @@ def _episodes(batches: Iterable[TensorDictBase], whole: bool, by_time: bool = Fa
 def _labelled(
     episode: TensorDictBase, index: int, teacher: Teacher, frame_size: tuple[int, int] | None
 ) -> TensorDictBase:
-    """The stored entries of one episode: numbered, labelled by the teacher, framed."""
+    """The stored entries of one episode: numbered, labelled by the teacher (on its device), framed."""
     episode[keys.EPISODE] = torch.full((len(episode),), index, dtype=torch.long)
     episode[keys.STEP] = episode["step_count"].reshape(-1)
     teacher.label(episode)

@@ -183,8 +183,7 @@ class _EpisodeTally:
         self.steps += int(kept.sum())
         if self.teacher is not None and kept.any():
             rows = batch[kept]
-            on_teacher = rows.copy().to(module_device(self.teacher.actor))
-            labels = self.teacher.label(on_teacher).get(self.teacher.teacher_action_key).cpu()
+            labels = self.teacher.label(rows.copy()).get(self.teacher.teacher_action_key)
             a, c = agreement(self.teacher.discrete, labels, rows.get(self.chosen_key))
             self.agree, self.count = self.agree + a, self.count + c
         ends = batch["next", "episode_reward"][..., 0]

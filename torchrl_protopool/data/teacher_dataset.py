@@ -553,13 +553,23 @@ def _content_problems(dataset: TeacherDataset, leaves: list[_Leaf]) -> list[str]
 
 
 def _swap_in(new: Path, target: Path) -> None:
-    """Put the folder ``new`` in place of ``target``: renames, then the old folder is deleted
-    (its files stay readable through any map of them until that map is dropped)."""
+    """Put the folder ``new`` in place of ``target`` (two renames); the old folder stays as
+    ``.NAME-old-*`` until :func:`_remove_leftovers` (its files stay readable through any map
+    of them until that map is dropped)."""
     old = target.with_name(f".{target.name}-old-{uuid.uuid4().hex[:8]}")
     if target.exists():
         os.replace(target, old)
     os.replace(new, target)
-    shutil.rmtree(old, ignore_errors=True)
+
+
+def _remove_leftovers(path: Path) -> None:
+    """Delete what a save of the dataset folder ``path`` writes on the way: the storage being
+    written (``.buffer-*``), the storage replaced (``.buffer-old-*``), ``meta.json``'s temporary.
+    A save removes its own once its ``meta.json`` is in place, and those of a killed save first."""
+    for leftover in path.glob(".buffer-*"):
+        shutil.rmtree(leftover, ignore_errors=True)
+    for leftover in path.glob(".meta-*.json"):
+        leftover.unlink(missing_ok=True)
 
 
 def _file_of(tensor: torch.Tensor) -> str | None:
@@ -797,19 +807,22 @@ class TeacherDataset:
         out = [action_index(c.get(self.label_key)) if self.discrete else c.get(self.label_key) for _, c in chunks]
         return torch.cat(out)
 
-    def grown(self, capacity: int, scratch_dir: str | Path | None = None) -> TeacherDataset:
+    def grown(self, capacity: int, scratch_dir: str | Path | None = None, size: int | None = None) -> TeacherDataset:
         """A copy of this dataset in a buffer with room for ``capacity`` rows, for
-        :meth:`append` (online distillation). Rows without a ``source`` get 0 (the teacher's
-        own episodes)."""
-        if capacity < len(self):
-            raise ValueError(f"capacity {capacity} is smaller than the dataset ({len(self)} rows).")
+        :meth:`append` (online distillation); with ``size``, of its first ``size`` rows only.
+        Rows without a ``source`` get 0 (the teacher's own episodes)."""
+        size = len(self) if size is None else size
+        if not 0 <= size <= len(self):
+            raise ValueError(f"size {size} is not in [0, {len(self)}] (the rows of the dataset).")
+        if capacity < size:
+            raise ValueError(f"capacity {capacity} is smaller than the dataset ({size} rows).")
         buffer = new_buffer(capacity, Path(scratch_dir) if scratch_dir is not None else None, 32)
-        for _, chunk in self.iter_chunks():
+        for _, chunk in self.iter_chunks(rows=(0, size)):
             chunk = chunk.to_tensordict()
             if "source" not in chunk.keys():
                 chunk["source"] = torch.zeros(len(chunk), dtype=torch.long)
             buffer.extend(chunk)
-        return TeacherDataset(buffer, {**self.meta, "capacity": capacity})
+        return TeacherDataset(buffer, {**self.meta, "size": size, "capacity": capacity})
 
     def first_episodes(self, episodes: int) -> TeacherDataset:
         """A copy holding only episodes ``0 .. episodes - 1`` (in memory)."""
@@ -853,6 +866,7 @@ class TeacherDataset:
         """
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
+        _remove_leftovers(path)
         if self._lies_in(path / STORAGE_DIR) and not self._read_only and self.buffer.storage.max_size == len(self):
             leaves = self._hashed_in_place(path)
         else:
@@ -866,6 +880,7 @@ class TeacherDataset:
         tmp = path / f".meta-{uuid.uuid4().hex[:8]}.json"
         tmp.write_text(json.dumps(meta, indent=2))
         os.replace(tmp, path / "meta.json")  # a reader sees the old meta.json or the new one, never half of one
+        _remove_leftovers(path)  # the old storage: only now that meta.json no longer names it
         self.path = path
 
     def _lies_in(self, folder: Path) -> bool:

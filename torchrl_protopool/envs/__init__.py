@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from torchrl.envs import EnvBase, GymEnv, TransformedEnv
+import torch
+from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
 from torchrl_protopool.envs.carracing import make_carracing
 from torchrl_protopool.envs.counters import keep_num_threads, with_counters
@@ -43,7 +44,13 @@ ENV_FACTORIES: dict[str, Callable[..., EnvBase]] = {
 
 
 def make_env(name: str, **kwargs) -> EnvBase:
-    """Build a registered env by name, or any gymnasium id wrapped the same way."""
+    """Build a registered env by name, or any gymnasium id wrapped the same way.
+
+    Float64 observations (MuJoCo's) are cast to float32, the dtype of every torch policy.
+    """
     if name in ENV_FACTORIES:
         return ENV_FACTORIES[name](**kwargs)
-    return with_counters(GymEnv(name, **kwargs))
+    env = GymEnv(name, **kwargs)
+    if any(spec.dtype == torch.float64 for spec in env.observation_spec.values(True, True)):
+        env = TransformedEnv(env, DoubleToFloat())
+    return with_counters(env)

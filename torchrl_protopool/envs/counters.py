@@ -26,6 +26,8 @@ def keep_num_threads() -> Iterator[None]:
 
 def with_counters(env: EnvBase) -> TransformedEnv:
     """Append the ``StepCounter`` and ``RewardSum`` every env of the project carries."""
-    env = TransformedEnv(env, StepCounter())
+    if not isinstance(env, TransformedEnv):
+        env = TransformedEnv(env)
+    env.append_transform(StepCounter())
     env.append_transform(RewardSum())
     return env

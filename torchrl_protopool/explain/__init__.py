@@ -5,6 +5,7 @@ from torchrl_protopool.explain.figures import (
     plot_assignment,
     plot_gallery,
     plot_online_rounds,
+    plot_size_search,
     plot_timeline,
     save_episode_video,
 )
@@ -19,6 +20,7 @@ __all__ = [
     "plot_assignment",
     "plot_gallery",
     "plot_online_rounds",
+    "plot_size_search",
     "plot_timeline",
     "prototype_head",
     "save_episode_video",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import torch
@@ -10,7 +11,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_protopool import keys
 from torchrl_protopool.data import TeacherDataset
-from torchrl_protopool.modules.policy import StudentPolicy
+from torchrl_protopool.modules.policy import StudentPolicy, module_device
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
 __all__ = ["explain_decisions", "explanation_to_dict", "prototype_head"]
@@ -48,8 +49,9 @@ def _head_outputs(
     student: StudentPolicy, head: PrototypeHead, td: TensorDictBase
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The student's greedy action on a [B] batch, and its head's output, similarities and
-    slot similarities, in eval mode (no Gumbel noise); the training mode is restored after."""
-    td = td.copy()
+    slot similarities, in eval mode (no Gumbel noise), computed where the student is and
+    returned on the CPU; the training mode is restored after."""
+    td = td.copy().to(student.device)
     was_training = student.training
     student.eval()
     if student.latent_key not in td.keys(include_nested=True):
@@ -59,7 +61,12 @@ def _head_outputs(
     student.train(was_training)
     output, sim, _, slot_sim, _ = head.eval()(td.get(student.latent_key))
     head.train(was_training)
-    return td.get(keys.ACTION), output, sim, slot_sim
+    return td.get(keys.ACTION).cpu(), output.cpu(), sim.cpu(), slot_sim.cpu()
+
+
+def _on_cpu(head: PrototypeHead) -> PrototypeHead:
+    """The head itself on the CPU, else a CPU copy: the tables index CPU datasets."""
+    return head if module_device(head).type == "cpu" else copy.deepcopy(head).cpu()
 
 
 def _attributions(
@@ -131,6 +138,7 @@ def explain_decisions(
     single = tensordict.batch_dims == 0
     td = tensordict.unsqueeze(0) if single else tensordict.reshape(-1)
     action, output, sim, slot_sim = _head_outputs(student, head, td)
+    head = _on_cpu(head)
     ranked = _attributions(head, output, slot_sim, student.discrete, top)
     states = TensorDict(
         {"action": action, "output": output, "similarity": sim, "slot_similarity": slot_sim, **ranked},

@@ -18,6 +18,7 @@ import torch
 from matplotlib import animation
 from tensordict import TensorDictBase
 
+from torchrl_protopool.checkpoint import atomic_path
 from torchrl_protopool.explain.explanation import prototype_head
 from torchrl_protopool.modules.policy import StudentPolicy
 
@@ -25,16 +26,23 @@ __all__ = [
     "plot_assignment",
     "plot_gallery",
     "plot_online_rounds",
+    "plot_size_search",
     "plot_timeline",
     "prototype_images",
     "save_episode_video",
 ]
 
 
+def _savefig(fig: plt.Figure, path: Path, **kwargs) -> None:
+    """``fig.savefig`` through a temporary beside ``path``: a kill never leaves half an image."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, **kwargs)
+
+
 def _save(fig: plt.Figure, stem: Path) -> None:
     stem.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(stem.with_suffix(".png"), dpi=110)
-    fig.savefig(stem.with_suffix(".svg"))
+    _savefig(fig, stem.with_suffix(".png"), dpi=110)
+    _savefig(fig, stem.with_suffix(".svg"))
     plt.close(fig)
 
 
@@ -160,7 +168,8 @@ def save_episode_video(
 
     anim = animation.FuncAnimation(fig, update, frames=len(steps), blit=False)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(path), writer=animation.PillowWriter(fps=fps))
+    with atomic_path(path) as tmp:
+        anim.save(str(tmp), writer=animation.PillowWriter(fps=fps))
     plt.close(fig)
     return len(steps)
 
@@ -175,5 +184,36 @@ def plot_online_rounds(rounds: list[dict], path: str | Path) -> None:
     ax.set_xlabel("DAgger round")
     ax.set_ylabel("student return (± SE)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _savefig(fig, Path(path), dpi=110)
     plt.close(fig)
+
+
+def plot_size_search(search: dict, stem: str | Path) -> list[tuple[str, float, float]]:
+    """The curve of a pool size search (``PoolSizeSearch``'s ``size_search.json``): per
+    candidate, smallest first, its held-out accuracy (or MSE) against the MLP head's (dashed)
+    and the tolerance's bound (dotted), filled where it is within tolerance, the chosen one
+    starred; and the seconds it trained.
+    Returns the drawn ``(label, value, seconds)`` per candidate, e.g. ``("P8-S2", 0.97, 4.1)``."""
+    metric = search["reference"]["metric"]
+    drawn = [(f"P{c['prototypes']}-S{c['slots']}", c[f"val_{metric}"], c["seconds"]) for c in search["candidates"]]
+    x = list(range(len(drawn)))
+    fig, (ax, ax_time) = plt.subplots(1, 2, figsize=(9, 3.2))
+    ax.plot(x, [v for _, v, _ in drawn], color="C0", zorder=1)
+    within = [c["within_tolerance"] for c in search["candidates"]]
+    ax.scatter(x, [v for _, v, _ in drawn], c=["C0" if w else "white" for w in within], edgecolors="C0", zorder=2)
+    ax.axhline(search["reference"]["value"], color="gray", linestyle="--", label="MLP head")
+    ax.axhline(search["reference"]["bound"], color="gray", linestyle=":", label="tolerance")
+    chosen = search.get("chosen")
+    if chosen is not None:
+        at = [label for label, _, _ in drawn].index(f"P{chosen['prototypes']}-S{chosen['slots']}")
+        ax.scatter([at], [drawn[at][1]], marker="*", s=200, color="C1", zorder=3, label="chosen")
+    ax.set_ylabel(f"held-out {metric}")
+    ax.legend(fontsize=8)
+    ax_time.bar(x, [t for _, _, t in drawn], color="C2")
+    ax_time.set_ylabel("seconds")
+    for a in (ax, ax_time):
+        a.set_xticks(x, [label for label, _, _ in drawn], rotation=45, fontsize=8)
+        a.set_xlabel("pool (prototypes P, slots S)")
+    fig.tight_layout()
+    _save(fig, Path(stem))
+    return drawn

@@ -16,11 +16,13 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
+from torchrl_protopool.checkpoint import atomic_path, write_text_atomic
 from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.explain.explanation import explain_decisions, explanation_to_dict
 from torchrl_protopool.explain.figures import (
     plot_assignment,
     plot_gallery,
+    plot_size_search,
     plot_timeline,
     prototype_images,
     save_episode_video,
@@ -83,7 +85,8 @@ def _episode(
 
 
 def _save_image(image: torch.Tensor, path: Path) -> None:
-    plt.imsave(path, image.numpy())
+    with atomic_path(path) as tmp:
+        plt.imsave(tmp, image.numpy())
 
 
 def _write_figures(
@@ -95,13 +98,13 @@ def _write_figures(
     names: list[str],
 ) -> dict:
     """The explanation and metrics as JSON, and the page's figures; returns the metrics."""
-    (out / "explanation.json").write_text(json.dumps(explanation_to_dict(expl)))
+    write_text_atomic(out / "explanation.json", json.dumps(explanation_to_dict(expl)))
     plot_assignment(student, out / "assignment", names)
     plot_gallery(expl, out / "gallery", names)
     plot_timeline(expl, out / "timeline", names)
     save_episode_video(frames, expl, out / "episode.gif")
     metrics = interpretability_metrics(student, dataset)
-    (out / "interpretability.json").write_text(json.dumps(metrics, indent=2))
+    write_text_atomic(out / "interpretability.json", json.dumps(metrics, indent=2))
     return metrics
 
 
@@ -136,6 +139,29 @@ def _metrics_section(metrics: dict, names: Sequence[str]) -> list[str]:
         summary,
         _table(proto_header, proto_rows, "metrics"),
         _table(["action", "slot orthogonality (max cosine)"], ortho_rows, "orthogonality"),
+    ]
+
+
+def _size_search_section(out: Path, search: dict) -> list[str]:
+    """The pool size search's curve (``size_search.json``): its plot and its table."""
+    plot_size_search(search, out / "size_search")
+    metric = search["reference"]["metric"]
+    rows = [
+        [f"P{c['prototypes']}-S{c['slots']}", _fmt(c[f"val_{metric}"]), "yes" if c["within_tolerance"] else "no"]
+        for c in search["candidates"]
+    ]
+    for row, c in zip(rows, search["candidates"], strict=True):
+        row += [c["epochs"], c["stopped"], f"{c['seconds']:.1f}"]
+    chosen = search.get("chosen")
+    size = f"P{chosen['prototypes']}-S{chosen['slots']}" if chosen else "none yet"
+    ref = search["reference"]
+    reference = f"{metric} {_fmt(ref['value'])}, within tolerance from {_fmt(ref['bound'])}"
+    header = ["pool", f"held-out {metric}", "within tolerance", "epochs", "stopped", "seconds"]
+    return [
+        "<h2>Pool size search</h2>",
+        f"<p>chosen: <b>{size}</b>; MLP head on the same latents: {html.escape(reference)}</p>",
+        '<img src="size_search.png" alt="pool size search">',
+        _table(header, rows, "size-search"),
     ]
 
 
@@ -179,6 +205,7 @@ def write_report(
     env_factory: Callable[..., EnvBase],
     *,
     run_metrics: dict | None = None,
+    size_search: dict | None = None,
     action_names: Sequence[str] | None = None,
     steps: int = 400,
     decisions: int = 5,
@@ -186,8 +213,9 @@ def write_report(
 ) -> Path:
     """Write ``out_dir/index.html`` with its images beside it: the assignment matrix, the
     prototype gallery, the interpretability metrics, the run's reward/fidelity table
-    (``run_metrics``, e.g. ``metrics.json`` of ``protopool demo``), a timeline and a GIF of
-    one evaluation episode, and a few of its decisions explained. Returns the HTML path.
+    (``run_metrics``, e.g. ``metrics.json`` of ``protopool demo``), the pool size search's
+    curve (``size_search``), a timeline and a GIF of one evaluation episode, and a few of its
+    decisions explained. Returns the HTML path.
 
     Args:
         out_dir: the folder to write the page, its images and ``explanation.json`` /
@@ -197,6 +225,9 @@ def write_report(
         env_factory: builds the evaluation env; called with ``from_pixels=True`` when the
             plain env renders no ``"pixels"``.
         run_metrics: per policy, ``return_mean``, ``return_se``, ``episodes`` and ``fidelity``.
+        size_search: the record of the search that chose the student's pool size
+            (``size_search.json`` of :class:`~torchrl_protopool.training.PoolSizeSearch`):
+            its curve, plotted and tabled.
         action_names: figure labels per action (e.g. :data:`ACTION_NAMES`).
         steps: the most steps of the explained episode.
         decisions: how many of its decisions to explain in full.
@@ -213,6 +244,9 @@ def write_report(
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # every file is written whole and the page last: an earlier report's page would show this
+    # one's files as its own until the new page replaces it, so a killed run leaves no page
+    (out / "index.html").unlink(missing_ok=True)
     n = student.head.num_actions
     names = list(action_names) if action_names is not None else [f"action {a}" for a in range(n)]
     rollout, frames = _episode(student, env_factory, steps, seed)
@@ -223,6 +257,8 @@ def write_report(
     parts.append(f"</head><body><h1>Prototype student report: {html.escape(type(student).__name__)}</h1>")
     if run_metrics:
         parts += _run_section(run_metrics)
+    if size_search:
+        parts += _size_search_section(out, size_search)
     parts += ["<h2>Prototype assignment</h2>", '<img src="assignment.png" alt="assignment matrix">']
     parts += ["<h2>Prototypes: the real training states they were pushed onto</h2>"]
     parts += ['<img src="gallery.png" alt="prototype gallery">']
@@ -232,5 +268,5 @@ def write_report(
     parts += _decisions_section(out, expl, frames, names, decisions)
     parts.append("</body></html>")
     page = out / "index.html"
-    page.write_text("\n".join(parts))
+    write_text_atomic(page, "\n".join(parts))
     return page

@@ -86,19 +86,35 @@ class Teacher:
     def in_keys(self) -> list[NestedKey]:
         return list(self.encoder.in_keys)
 
+    @property
+    def device(self) -> torch.device:
+        """Where the actor's parameters are (CPU for an actor without any)."""
+        for tensor in (*self.actor.parameters(), *self.actor.buffers()):
+            return tensor.device
+        return torch.device("cpu")
+
+    def to(self, device: torch.device | str) -> Teacher:
+        """Move the actor and its encoder (a separate module when one was given) to ``device``."""
+        self.actor.to(device)
+        self.encoder.to(device)
+        return self
+
     @torch.no_grad()
     def label(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the teacher's deterministic answer on each state of ``tensordict``:
         ``teacher_action_key`` (and ``teacher_logits_key`` for discrete teachers) plus
-        ``latent_key``. The input's own ``"action"`` (what was executed) is kept."""
+        ``latent_key``. The input's own ``"action"`` (what was executed) is kept. Only the
+        actor's inputs go to the teacher's device; its answers come back to the input's."""
         td = tensordict.select(*self.actor.in_keys, strict=False).copy()
+        home = next(iter(td.values(True, True))).device
+        td = td.to(self.device)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             self.actor(td)
             self.encoder(td)
-        tensordict.set(self.teacher_action_key, td.get(keys.ACTION))
+        tensordict.set(self.teacher_action_key, td.get(keys.ACTION).to(home))
         if self.logits_key is not None:
-            tensordict.set(self.teacher_logits_key, td.get(self.logits_key))
-        tensordict.set(self.latent_key, td.get(self.latent_key))
+            tensordict.set(self.teacher_logits_key, td.get(self.logits_key).to(home))
+        tensordict.set(self.latent_key, td.get(self.latent_key).to(home))
         return tensordict
 
 
@@ -212,8 +228,9 @@ def _probe_actions(actor: TensorDictModuleBase, env: EnvBase) -> None:
     hold: TorchRL envs accept, say, integer actions where they expect one-hot ones, and then
     play garbage (measured: a CartPole teacher scoring 9 instead of 500)."""
     spec = env.action_spec
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        action = actor(env.reset()).get(keys.ACTION)
+    device = next(iter((*actor.parameters(), *actor.buffers())), torch.empty(0)).device
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(env.reset().to(device)).get(keys.ACTION).cpu()
     if spec.is_in(action):
         return
     fix = ""

@@ -59,7 +59,13 @@ TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., E
     "pong-dqn": load_pong_dqn,
 }
 #: ``train-teacher`` checkpoints shipped in ``teachers/assets``, by name
-BUNDLED_TEACHERS = {"demo": "lunarlander_ppo.pt", "carracing-ppo": "carracing_ppo.pt"}
+BUNDLED_TEACHERS = {
+    "demo": "lunarlander_ppo.pt",
+    "carracing-ppo": "carracing_ppo.pt",
+    # MuJoCo HalfCheetah-v5 (6-d actions, needs gymnasium[mujoco]): halfcheetah_config(), seed 0;
+    # 1,207.2 ± 15.6 over 10 deterministic episodes (seeds from 10,000)
+    "halfcheetah-ppo": "halfcheetah_ppo.pt",
+}
 
 
 def bundled_teacher_path(name: str) -> Path:
@@ -118,7 +124,7 @@ def _known_names() -> str:
 def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Resolve a teacher by name: a third-party loader name (``lunarlander-ac``,
     ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to :func:`default_weights`, under
-    ``$PROTOPOOL_TEACHERS_DIR``), a project-trained one (``demo``, ``carracing-ppo``:
+    ``$PROTOPOOL_TEACHERS_DIR``), a project-trained one (``demo``, ``carracing-ppo``, ``halfcheetah-ppo``:
     :data:`BUNDLED_TEACHERS`, or the ``train-teacher`` checkpoint ``weights``), or the path
     of a ``train-teacher`` checkpoint (``teacher.pt``).
 

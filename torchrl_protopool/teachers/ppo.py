@@ -16,6 +16,7 @@ import functools
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -36,16 +37,19 @@ from torchrl.record.loggers import CSVLogger
 from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
-from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint, write_text_atomic
+from torchrl_protopool.devices import resolve_device
 from torchrl_protopool.envs import make_env
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.seeding import isolated_rng
 
 __all__ = [
+    "ENV_PRESETS",
     "PPOConfig",
     "build_actor_critic",
     "build_ppo_actor",
     "carracing_config",
+    "halfcheetah_config",
     "load_ppo_teacher",
     "ppo_teacher_encoder",
     "train_ppo_teacher",
@@ -126,6 +130,33 @@ def carracing_config(**overrides) -> PPOConfig:
         train_protocol="train",
     )
     return PPOConfig(**{**defaults, **overrides})
+
+
+def halfcheetah_config(**overrides) -> PPOConfig:
+    """PPO settings for MuJoCo's ``HalfCheetah-v5`` (6 action dimensions, 17-d observations;
+    needs ``gymnasium[mujoco]``): 1M agent steps on 8 envs, batches of 4,096 steps, 5 epochs
+    of minibatches of 256, gamma 0.99, lambda 0.95, no entropy bonus. The shipped
+    ``halfcheetah-ppo`` teacher was trained with these on 2 CPU cores (about 25 minutes)."""
+    defaults = dict(
+        env_name="HalfCheetah-v5",
+        total_frames=1_000_000,
+        num_envs=8,
+        frames_per_batch=4096,
+        ppo_epochs=5,
+        minibatch_size=256,
+        lr=3e-4,
+        gamma=0.99,
+        lmbda=0.95,
+        entropy_coeff=0.0,
+    )
+    return PPOConfig(**{**defaults, **overrides})
+
+
+#: the PPO settings ``train-teacher`` uses per env (others: :class:`PPOConfig`'s, 1.5M steps)
+ENV_PRESETS: dict[str, Callable[..., PPOConfig]] = {
+    "CarRacing-v3": carracing_config,
+    "HalfCheetah-v5": halfcheetah_config,
+}
 
 
 def build_actor_critic(env: EnvBase, cfg: PPOConfig) -> tuple[TensorDictModuleBase, TensorDictModuleBase]:
@@ -241,6 +272,7 @@ class _Run:
     advantage: GAE
     optim: torch.optim.Optimizer
     n_batches: int
+    device: torch.device  # where the networks act and train; the envs step on the CPU
     start_batch: int = 0
     wall_s: float = 0.0  # the training time of the earlier sessions of a resumed run
     recent: list[float] = field(default_factory=list)  # the last 100 training episodes' returns
@@ -250,14 +282,16 @@ class _Run:
         return self.out_dir / "checkpoint.pt"
 
 
-def _build_run(cfg: PPOConfig, out_dir: Path, workers: int) -> _Run:
-    """The envs of this process, the actor and critic, the PPO loss, GAE and Adam."""
+def _build_run(cfg: PPOConfig, out_dir: Path, workers: int, device: torch.device) -> _Run:
+    """The envs of this process, the actor and critic on ``device``, the PPO loss, GAE and Adam."""
     env = SerialEnv(cfg.num_envs // workers, cfg.make_train_env)  # in the workers: one per worker
     actor, critic = build_actor_critic(env, cfg)
     with torch.no_grad():  # a dry run on a fake batch: shape errors show here, not in the collector
         td = env.fake_tensordict()
         actor(td)
         critic(td)
+    # before the loss is built: ClipPPOLoss keeps its own references to the parameters
+    actor, critic = actor.to(device), critic.to(device)
     loss_actor, loss_critic = actor, critic
     if cfg.arch == "carracing_cnn":
         from torchrl_protopool.teachers.carracing import carracing_loss_networks
@@ -275,7 +309,7 @@ def _build_run(cfg: PPOConfig, out_dir: Path, workers: int) -> _Run:
     advantage = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=critic, average_gae=False)
     optim = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     n_batches = math.ceil(cfg.total_frames / cfg.frames_per_batch)
-    return _Run(cfg, out_dir, env, actor, critic, loss_module, advantage, optim, n_batches)
+    return _Run(cfg, out_dir, env, actor, critic, loss_module, advantage, optim, n_batches, device)
 
 
 #: the settings a run cannot change when it resumes (the envs and the networks' shapes)
@@ -286,7 +320,9 @@ def _restore(run: _Run) -> None:
     """Resume from ``out_dir/checkpoint.pt`` when it exists, refusing changed settings."""
     if not run.checkpoint_path.exists():
         return
-    ckpt = load_checkpoint(run.checkpoint_path, "ppo_trainer", required=("actor", "critic", "optim", "batch"))
+    ckpt = load_checkpoint(
+        run.checkpoint_path, "ppo_trainer", required=("actor", "critic", "optim", "batch"), map_location=run.device
+    )
     saved, cfg = ckpt.config, run.cfg
     # checkpoints from before train_protocol existed lack it: they trained on the default env
     changed = [
@@ -325,6 +361,11 @@ def _build_collector(run: _Run, workers: int) -> Collector | MultiSyncCollector:
         frames_per_batch=cfg.frames_per_batch,
         total_frames=(run.n_batches - run.start_batch) * cfg.frames_per_batch,
         auto_register_policy_transforms=False,
+        # the policy acts on the training device, the envs step on the CPU, and the batch is
+        # handed over where the update runs
+        policy_device=run.device,
+        env_device="cpu",
+        storing_device=run.device,
     )
     if cfg.parallel:
         if not run.env.is_closed:
@@ -406,8 +447,10 @@ def _train_batches(run: _Run, workers: int, progress: bool) -> float:
     return time.time() - t0
 
 
-def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True) -> tuple[TensorDictModuleBase, dict]:
-    """Train (or resume training) a PPO teacher; returns the actor and a summary dict.
+def train_ppo_teacher(
+    cfg: PPOConfig, out_dir: str | Path, progress: bool = True, device: torch.device | str | None = None
+) -> tuple[TensorDictModuleBase, dict]:
+    """Train (or resume training) a PPO teacher; returns the actor (on ``device``) and a summary dict.
 
     Writes ``out_dir/checkpoint.pt`` (everything needed to resume), ``out_dir/teacher.pt``
     (the actor and its config only: small enough to ship) and CSV logs. The learning rate
@@ -417,12 +460,21 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
     (``cfg.seed + batch`` from a resumed batch on) and restores the caller's generator
     afterwards, so the same settings give the same run and the caller's ``torch.rand``
     stream is untouched.
+
+    Args:
+        cfg: the PPO settings (the run's identity: a resume refuses other envs or networks).
+        out_dir: where checkpoints, the teacher and the logs go; a run there is resumed.
+        progress: show a tqdm bar over batches.
+        device: where the actor acts and the networks train (default: cuda when available,
+            else cpu); the envs step on the CPU. It is not part of the run's identity: a run
+            may resume on another device, and the checkpoints load anywhere (``map_location``).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     workers = _collector_workers(cfg)
+    device = resolve_device(device)
     with run_lock(out_dir), isolated_rng(cfg.seed):
-        run = _build_run(cfg, out_dir, workers)
+        run = _build_run(cfg, out_dir, workers, device)
         _restore(run)
         # a resumed run continues on a stream of its own, since the one it stopped in is lost
         with isolated_rng(cfg.seed + run.start_batch if run.start_batch else None):
@@ -433,5 +485,5 @@ def train_ppo_teacher(cfg: PPOConfig, out_dir: str | Path, progress: bool = True
         "wall_s": run.wall_s + elapsed,
         "train_return_mean100": sum(run.recent) / len(run.recent) if run.recent else None,
     }
-    (out_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    write_text_atomic(out_dir / "train_summary.json", json.dumps(summary, indent=2))
     return run.actor.eval(), summary

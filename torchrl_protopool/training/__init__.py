@@ -1,11 +1,13 @@
 """Training: the distillation loop, online (DAgger) distillation, prototype init and push."""
 
+from torchrl_protopool.training.collapse import assignment_collapse, reseed_collapsed, worst_fit_states
 from torchrl_protopool.training.distiller import DistillConfig, Distiller, NonFiniteLossError
 from torchrl_protopool.training.gate import FidelityGate, LowFidelityWarning, reference_fidelity
 from torchrl_protopool.training.init import align_assignment, init_prototypes, kmeans_centroids
 from torchrl_protopool.training.online import MixturePolicy, OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.push import nearest_states, project_prototypes, push_prototypes
 from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSchedule, PushSchedule
+from torchrl_protopool.training.sizing import PoolSizeSearch, SizeSearchConfig
 
 __all__ = [
     "DistillConfig",
@@ -17,13 +19,18 @@ __all__ = [
     "NonFiniteLossError",
     "OnlineConfig",
     "OnlineDistiller",
+    "PoolSizeSearch",
     "ProjectionSchedule",
     "PushSchedule",
+    "SizeSearchConfig",
     "align_assignment",
+    "assignment_collapse",
     "init_prototypes",
     "kmeans_centroids",
     "nearest_states",
     "project_prototypes",
     "push_prototypes",
     "reference_fidelity",
+    "reseed_collapsed",
+    "worst_fit_states",
 ]

@@ -23,12 +23,14 @@ from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_protopool.data import TeacherDataset, episode_split
 from torchrl_protopool.data.episodes import agreement
+from torchrl_protopool.devices import resolve_device
 from torchrl_protopool.distributed import average_gradients, world
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.objectives.distillation import Distill, PrototypeDistillationLoss
 from torchrl_protopool.seeding import isolated_rng
+from torchrl_protopool.training.collapse import reseed_collapsed
 from torchrl_protopool.training.gate import FidelityGate, reference_fidelity
 from torchrl_protopool.training.init import align_assignment, init_prototypes
 from torchrl_protopool.training.push import push_prototypes
@@ -39,6 +41,8 @@ __all__ = ["DistillConfig", "Distiller", "NonFiniteLossError"]
 
 #: the settings a resumed run may change: more epochs continue the same run
 RESUMABLE_CHANGES = ("epochs", "gate")
+#: settings that checkpoints written before they existed do not record, and the value those runs had
+ADDED_SETTINGS = {"collapse_guard": False}
 
 
 def dataset_fingerprint(dataset: TeacherDataset) -> str:
@@ -85,6 +89,15 @@ class DistillConfig:
     criterion when there is a held-out set.
     ``push`` is when prototypes are pushed onto real states (:class:`PushSchedule`; the
     name ``projection`` is still read from older configs).
+    ``collapse_guard``: after each push, when some slots hold the same prototype while other
+    prototypes are held by none (:func:`~torchrl_protopool.training.assignment_collapse`),
+    re-seed those unused prototypes on the training states the student fits worst and point
+    the duplicate slots at them (:func:`~torchrl_protopool.training.reseed_collapsed`;
+    the history's ``reseeded`` counts them per epoch). Measured on the TD3 teacher (P8-S2 and
+    P4-S2, 20 seeds each, aligned assignment): collapsed kept students went from 4 and 10 of 20
+    to none, the held-out MSE of the seeds it changed fell 10% and 7%; with random initial
+    logits, the 6 of 40 seeds with both action dimensions on the same prototypes went from
+    returns between −322 and −227 to 149–273 (the design notes have the table).
     """
 
     epochs: int = 100
@@ -103,6 +116,8 @@ class DistillConfig:
     val_fraction: float = 0.1
     gumbel: GumbelSchedule = field(default_factory=GumbelSchedule)
     push: PushSchedule = field(default_factory=PushSchedule)
+    # at each push, repair an assignment collapse (slots sharing prototypes while others are unused)
+    collapse_guard: bool = True
     # after fit, the held-out fidelity against an MLP head's on the same latents (a warning)
     gate: FidelityGate = field(default_factory=FidelityGate)
     #: deprecated name of ``push`` (kept for one release)
@@ -173,6 +188,9 @@ class Distiller:
             when they take at most half the memory free there,
             :func:`~torchrl_protopool.data.teacher_dataset.in_memory_limit`), or stream every
             batch from the dataset's memory maps (``False``). The batches are the same either way.
+        split: ``(training rows, held-out rows, held-out episodes)`` instead of
+            :func:`~torchrl_protopool.data.episode_split`'s by ``config.val_fraction``: rows in
+            neither are never trained on (e.g. states kept aside to compare this student with others).
 
     Examples:
         >>> distiller = Distiller(student, dataset, DistillConfig(epochs=30), out_dir="runs/s0")
@@ -195,6 +213,7 @@ class Distiller:
         progress: bool = True,
         device: torch.device | str | None = None,
         in_memory: bool | None = None,
+        split: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None,
     ) -> None:
         self.dataset = dataset
         self.config = config or DistillConfig()
@@ -204,7 +223,7 @@ class Distiller:
         _check_fits(student, dataset)
         self.fingerprint = dataset_fingerprint(dataset)  # of the dataset given: online rounds grow it
         self.offline_size = len(dataset)
-        self.train_rows, self.val_rows, self.val_episodes = episode_split(
+        self.train_rows, self.val_rows, self.val_episodes = split or episode_split(
             dataset, self.config.val_fraction, self.config.seed
         )
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
@@ -217,7 +236,7 @@ class Distiller:
                 f"the loss module trains {self.loss_module.num_members or 1} students, the distiller "
                 f"{len(self.seeds)} seeds: build it from the list of students."
             )
-        self.device = torch.device(device if device is not None else "cuda" if torch.cuda.is_available() else "cpu")
+        self.device = resolve_device(device)
         self.home = next(iter(student.encoder.parameters()), torch.empty(0)).device
         for s in self.students:
             s.head.to(self.device)
@@ -271,9 +290,10 @@ class Distiller:
 
     def _reset_state(self) -> None:
         cfg = self.config
-        # foreach: one kernel per step for all the head's parameters (they are small and many)
+        # fused: one kernel per step for all the head's parameters (they are small and many);
+        # measured on a 1-thread CPU step of batch 32: 1.65 ms fused vs 2.15 ms foreach
         self.optimizer = torch.optim.Adam(
-            self.loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True
+            self.loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
         )
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=cfg.lr_gamma)
         self.history: list[dict] = []
@@ -344,7 +364,7 @@ class Distiller:
         changed += [
             f"distill.{k}"
             for k in sorted(set(old) | set(new))
-            if k not in RESUMABLE_CHANGES and old.get(k) != new.get(k)
+            if k not in RESUMABLE_CHANGES and old.get(k, ADDED_SETTINGS.get(k)) != new.get(k)
         ]
         if changed:
             details = "; ".join(f"{k}: {_lookup(saved, k)!r} → {_lookup(ours, k)!r}" for k in changed)
@@ -469,7 +489,8 @@ class Distiller:
         Returns:
             One dict per epoch trained so far: the loss terms and ``loss`` (averaged over
             the members when several seeds train), ``member_loss`` (each member's total),
-            ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``pushed``.
+            ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``pushed``, ``reseeded``
+            (per member, the prototypes the collapse guard re-seeded after that epoch's push).
         """
         lock = self.out_dir if self.writer else None  # one writer per run folder
         with run_lock(lock), isolated_rng():  # every epoch seeds itself: the caller's stream is left alone
@@ -508,16 +529,21 @@ class Distiller:
         self.scheduler.step()
         self._from_stacked()
         pushed = e in self.push_epochs
+        reseeded = [self.push(student.head) if pushed else 0 for student in self.students]
         if pushed:
-            for student in self.students:
-                push_prototypes(student.head, self.dataset, allowed=self._allowed)
             self._to_stacked()
         for i, (student, stats) in enumerate(zip(self.students, members, strict=True)):
             stats.update(self.validation_fidelity(student))
             self._keep_if_best(i, e, pushed, stats)
         stats = {k: sum(m[k] for m in members) / len(members) for k in members[0]}
         stats.update(
-            member_loss=[m["loss"] for m in members], epoch=e, lr=lr, gumbel_scale=scale, gumbel_tau=tau, pushed=pushed
+            member_loss=[m["loss"] for m in members],
+            epoch=e,
+            lr=lr,
+            gumbel_scale=scale,
+            gumbel_tau=tau,
+            pushed=pushed,
+            reseeded=reseeded,
         )
         self.history.append(stats)
         self.epoch += 1
@@ -528,6 +554,16 @@ class Distiller:
         if self.checkpoint_path is not None and self.writer:
             self._save()
         return stats
+
+    def push(self, head: PrototypeHead) -> int:
+        """Push ``head``'s prototypes onto their nearest training states, then (with
+        ``config.collapse_guard``) repair an assignment collapse
+        (:func:`~torchrl_protopool.training.reseed_collapsed`); returns how many
+        prototypes the guard re-seeded."""
+        push_prototypes(head, self.dataset, allowed=self._allowed)
+        if not self.config.collapse_guard:
+            return 0
+        return reseed_collapsed(head, self.dataset, allowed=self._allowed)
 
     def _keep_if_best(self, i: int, e: int, pushed: bool, stats: dict) -> None:
         """Keep member ``i``'s head if epoch ``e`` is its best so far in the allowed window:
@@ -572,23 +608,33 @@ class Distiller:
             if self.fidelity:
                 (self.out_dir / "fidelity.json").write_text(json.dumps(self.fidelity, indent=2))
 
+    def reference_error(self) -> float | None:
+        """The held-out error of the fidelity gate's reference
+        (:func:`~torchrl_protopool.training.gate.reference_fidelity`: 1 − accuracy, or MSE, of
+        an MLP head trained for ``config.gate.epochs`` on the latents of at most 50,000 training
+        states), scored on the held-out episodes; ``None`` without them. Seeded from
+        ``config.seed`` on a random stream of its own: the same value on every call."""
+        if self._val is None:
+            return None
+        with isolated_rng(self.config.seed + 7):
+            # at most 50,000 training states: the reference must cost seconds, not an epoch of the run
+            rows = self.train_rows[torch.randperm(len(self.train_rows))[:50_000]].sort().values
+            train = self.dataset.rows(rows, [self.dataset.latent_key, self.dataset.label_key])
+            key = (self.dataset.latent_key, self.dataset.label_key)
+            return reference_fidelity(
+                self.student,
+                (train.get(key[0]), train.get(key[1])),
+                (self._val.get(key[0]), self._val.get(key[1])),
+                epochs=self.config.gate.epochs,
+            )
+
     def _gate(self) -> list[dict]:
         """Per student, the fidelity gate's report (:mod:`~torchrl_protopool.training.gate`),
         warning for those far below the reference; empty without held-out episodes."""
         gate = self.config.gate
         if self._val is None or not gate.enabled:
             return []
-        torch.manual_seed(self.config.seed + 7)  # inside fit()'s isolated_rng
-        # at most 50,000 training states: the reference must cost seconds, not an epoch of the run
-        rows = self.train_rows[torch.randperm(len(self.train_rows))[:50_000]].sort().values
-        train = self.dataset.rows(rows, [self.dataset.latent_key, self.dataset.label_key])
-        key = (self.dataset.latent_key, self.dataset.label_key)
-        reference = reference_fidelity(
-            self.student,
-            (train.get(key[0]), train.get(key[1])),
-            (self._val.get(key[0]), self._val.get(key[1])),
-            epochs=gate.epochs,
-        )
+        reference = self.reference_error()
         reports = []
         for student in self.students:
             fidelity = self.validation_fidelity(student)["val_fidelity"]

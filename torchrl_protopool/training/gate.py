@@ -101,7 +101,8 @@ class FidelityGate:
             report["message"] = (
                 f"the student's held-out {what} is {shown[0]:.4g} against {shown[1]:.4g} for an MLP head on the "
                 "same latents: it is far less faithful than it could be. Give it more prototypes or slots "
-                "(SharedPWNet(teacher, num_prototypes, num_slots)), or follow it with online rounds (--online)."
+                "(SharedPWNet(teacher, num_prototypes, num_slots)), let the size search pick them (--size auto, "
+                "PoolSizeSearch), or follow it with online rounds (--online)."
             )
         return report
 

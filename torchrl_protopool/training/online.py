@@ -11,6 +11,8 @@ few more epochs; prototypes are still pushed onto stored (real) states only.
 from __future__ import annotations
 
 import json
+import math
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,16 +25,19 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 from torchrl_protopool import keys
+from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.data import TeacherDataset
-from torchrl_protopool.data.episodes import run_episodes
+from torchrl_protopool.data.episodes import agreement, fidelity_summary, run_episodes
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
 from torchrl_protopool.training.distiller import DistillConfig, Distiller
-from torchrl_protopool.training.push import push_prototypes
 
 __all__ = ["MixturePolicy", "OnlineConfig", "OnlineDistiller"]
+
+#: the choices of ``OnlineConfig.keep``
+KEEP = ("faithful", "retrain", "best", "last")
 
 
 @dataclass
@@ -46,11 +51,18 @@ class OnlineConfig:
     ``eval_episodes`` episodes (0: none) measure the student's return and its agreement with
     the teacher on its own states.
 
-    ``keep``: the student :meth:`OnlineDistiller.fit` leaves in the policy. ``"retrain"``
-    (the default): after the rounds, a fresh student (re-initialised from the seed, k-means on
+    ``keep``: the student :meth:`OnlineDistiller.fit` leaves in the policy. ``"faithful"``
+    (the default): ``val_fraction`` of each round's episodes (whole episodes, seeded; none of
+    a round of one episode) are held out, never trained on nor pushed onto; after the rounds
+    a fresh student is retrained as with ``"retrain"`` (on the rest), and of the rounds'
+    students and the retrained one, the one that agrees most with the teacher on all the
+    held-out visited states is kept (each round's report gets its student's ``held_out`` fidelity,
+    :attr:`OnlineDistiller.selection` and ``online_kept.json`` say which was kept and why): the
+    retrained student is not always the most faithful.
+    ``"retrain"``: after the rounds, a fresh student (re-initialised from the seed, k-means on
     the aggregate) trains with the whole offline schedule on the aggregated dataset, as DAgger
     trains its final policy on all the data; the rounds' students only choose which states
-    get labelled. It is the only choice that closed the gap to the teacher in the benchmark
+    get labelled. It closed the gap to the teacher in the benchmark
     (docs/benchmarks.md). ``"best"`` (needs ``eval_episodes`` > 0): the round whose
     evaluation agreed most with the teacher on the student's own states, as DAgger returns the
     best policy of its sequence (the teacher labels those evaluation states only to measure;
@@ -65,7 +77,8 @@ class OnlineConfig:
     beta_decay: float = 0.5
     epochs_per_round: int = 4
     eval_episodes: int = 10
-    keep: Literal["retrain", "best", "last"] = "retrain"
+    keep: Literal["faithful", "retrain", "best", "last"] = "faithful"
+    val_fraction: float = 0.1
 
     def beta_at(self, r: int) -> float:
         return self.beta * self.beta_decay**r
@@ -109,8 +122,9 @@ class OnlineDistiller(Distiller):
             ``out_dir/online`` after each round, with the checkpoint, so an interrupted run
             resumes at the last finished round; ``online.json`` reports each round (student
             return and fidelity on its own states, dataset size; plot it with
-            :func:`~torchrl_protopool.explain.plot_online_rounds`). Under ``torch.distributed``
-            only rank 0 writes.
+            :func:`~torchrl_protopool.explain.plot_online_rounds`); with ``keep="faithful"``,
+            ``online_kept.json`` gives every candidate's held-out fidelity and the one kept.
+            Under ``torch.distributed`` only rank 0 writes.
         **kwargs: the other :class:`Distiller` keywords.
 
     Examples:
@@ -141,12 +155,19 @@ class OnlineDistiller(Distiller):
         if kwargs.get("seeds") is not None and len(list(kwargs["seeds"])) > 1:
             raise ValueError("online distillation trains one student: give one seed (each would drive its own env).")
         online = online or OnlineConfig()
-        if online.keep not in ("best", "last", "retrain"):
-            raise ValueError(f"OnlineConfig.keep must be 'best', 'last' or 'retrain', got {online.keep!r}.")
+        if online.keep not in KEEP:
+            raise ValueError(f"OnlineConfig.keep must be one of {', '.join(map(repr, KEEP))}, got {online.keep!r}.")
+        if online.keep == "faithful" and not 0.0 < online.val_fraction < 1.0:
+            raise ValueError(
+                f"OnlineConfig.keep='faithful' compares students on held-out visited states: set val_fraction in "
+                f"(0, 1), got {online.val_fraction}; or keep='retrain'."
+            )
         if online.keep == "best" and online.eval_episodes < 1:
             raise ValueError(
                 "OnlineConfig.keep='best' picks a round by its evaluation: set eval_episodes ≥ 1, or keep='last'."
             )
+        #: dataset rows of the rounds' held-out episodes (``keep="faithful"``): never trained on
+        self.visited_val_rows = torch.empty(0, dtype=torch.long)
         super().__init__(student, dataset, config, **kwargs)
         self.teacher, self.env_factory = teacher, env_factory
         self.online = online
@@ -154,8 +175,12 @@ class OnlineDistiller(Distiller):
         self.offline_size = len(dataset)
         # (agreement on own states, round, head state) of the best round so far
         self.best_round: tuple[float, int, dict] | None = None
-        #: the epochs of the final student's training (``keep="retrain"``)
+        #: the epochs of the final student's training (``keep="retrain"`` or ``"faithful"``)
         self.retrain_history: list[dict] = []
+        #: each round's student (``keep="faithful"``), a candidate against the retrained one
+        self.round_heads: list[dict] = []
+        #: after :meth:`fit` with ``keep="faithful"``: each candidate's held-out fidelity and the kept one
+        self.selection: dict | None = None
 
     @property
     def capacity(self) -> int:
@@ -165,15 +190,32 @@ class OnlineDistiller(Distiller):
         return {**super()._config(), "online": asdict(self.online)}
 
     def _state(self) -> dict:
-        return {**super()._state(), "rounds": self.rounds, "best_round": self.best_round}
+        return {
+            **super()._state(),
+            "rounds": self.rounds,
+            "best_round": self.best_round,
+            "visited_val_rows": self.visited_val_rows,
+            "round_heads": self.round_heads,
+        }
+
+    def _use_dataset(self, dataset: TeacherDataset) -> None:
+        """As :meth:`Distiller._use_dataset`, less the rounds' held-out visited rows."""
+        super()._use_dataset(dataset)
+        if len(self.visited_val_rows):
+            self.train_rows = self.train_rows[~torch.isin(self.train_rows, self.visited_val_rows)]
+            self._allowed[self.visited_val_rows] = False
 
     def _restore(self, path: Path) -> dict:
         ckpt = super()._restore(path)
         self.rounds = ckpt.get("rounds", [])
         self.best_round = ckpt.get("best_round")
+        self.visited_val_rows = ckpt.get("visited_val_rows", self.visited_val_rows)
+        self.round_heads = ckpt.get("round_heads", [])
         if self.rounds:  # the dataset as it was after the last finished round
             snapshot = TeacherDataset.load(self.out_dir / "online")
-            self._use_dataset(snapshot.grown(self.capacity))
+            # the snapshot is saved before the checkpoint: a kill between the two leaves the rows
+            # of a round this checkpoint does not count, which the round collects again
+            self._use_dataset(snapshot.grown(self.capacity, size=self.rounds[-1]["dataset_size"]))
         return ckpt
 
     def fit(self, resume: bool = True, until_epoch: int | None = None, until_round: int | None = None) -> list[dict]:
@@ -196,8 +238,10 @@ class OnlineDistiller(Distiller):
             self._round(len(self.rounds))
         if len(self.rounds) < self.online.rounds:
             return
-        if self.online.keep == "retrain":
+        if self.online.keep in ("retrain", "faithful"):
             self._retrain(resume)
+        if self.online.keep == "faithful":
+            self._keep_most_faithful()
         elif self.online.keep == "best" and self.best_round is not None:
             self.student.head.load_state_dict(self.best_round[2])
             self.student.eval()
@@ -206,7 +250,9 @@ class OnlineDistiller(Distiller):
 
     def _retrain(self, resume: bool) -> None:
         """Train the student afresh on the aggregated dataset (its own checkpoint in
-        ``out_dir/retrain``, so an interruption there resumes there)."""
+        ``out_dir/retrain``, so an interruption there resumes there); with
+        ``keep="faithful"`` on this run's training rows only, validated on its held-out
+        teacher episodes, so that the held-out visited states stay unseen."""
         final = Distiller(
             self.student,
             self.dataset,
@@ -214,15 +260,68 @@ class OnlineDistiller(Distiller):
             out_dir=self.out_dir / "retrain" if self.out_dir is not None else None,
             logger=None,
             progress=self.progress,
+            split=(self.train_rows, self.val_rows, self.val_episodes) if self.online.keep == "faithful" else None,
         )
         self.retrain_history = final.fit(resume=resume)
         if self.out_dir is not None and self.writer:
             self.student.save(self.out_dir / "student.pt")
 
+    @torch.no_grad()
+    def held_out_fidelity(self, head_state: dict | None = None) -> dict[str, float]:
+        """The student's (or, given, that head state's) agreement with the teacher on the
+        rounds' held-out visited states, acting as a policy does: ``{"accuracy" | "mse": …,
+        "states": n}`` (``n = 0`` before any). The student's own head is left as it was."""
+        if not len(self.visited_val_rows):
+            return fidelity_summary(self.teacher, 0.0, 0)
+        own = {k: v.clone() for k, v in self.student.head.state_dict().items()}
+        if head_state is not None:
+            self.student.head.load_state_dict(head_state)
+        rows = self.dataset.rows(self.visited_val_rows, [self.dataset.latent_key, self.dataset.label_key])
+        states = rows.select(self.dataset.latent_key).to(next(self.student.head.parameters()).device)
+        was_training = self.student.training
+        self.student.eval()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.student.act_from_latent(states).get(keys.ACTION).cpu()
+        self.student.train(was_training)
+        self.student.head.load_state_dict(own)
+        total, count = agreement(self.teacher.discrete, rows.get(self.dataset.label_key), action)
+        return fidelity_summary(self.teacher, total, count)
+
+    def _keep_most_faithful(self) -> None:
+        """Of the retrained student (now in the policy) and the rounds', keep the one most
+        faithful on the held-out visited states (ties go to the retrained one); record every
+        candidate's fidelity in :attr:`selection` and the rounds' reports."""
+        if not len(self.visited_val_rows):
+            warnings.warn(
+                "keep='faithful' found no held-out visited states (every round collected a single episode): the "
+                "retrained student is kept. Collect more frames per round (OnlineConfig.frames_per_round).",
+                stacklevel=3,
+            )
+            return
+        metric = "accuracy" if self.teacher.discrete else "mse"
+        sign = 1.0 if self.teacher.discrete else -1.0  # higher is better
+        scores = {"retrain": self.held_out_fidelity()}
+        for r, state in enumerate(self.round_heads):
+            scores[f"round {r}"] = self.rounds[r]["held_out"] = self.held_out_fidelity(state)
+        kept = max(scores, key=lambda name: sign * scores[name][metric])  # the first of equals: the retrained one
+        kept_round = None if kept == "retrain" else int(kept.removeprefix("round "))
+        if kept_round is not None:
+            self.student.head.load_state_dict(self.round_heads[kept_round])
+        self.student.eval()
+        fidelity = {name: score[metric] for name, score in scores.items()}
+        self.selection = {"metric": metric, "states": len(self.visited_val_rows), "fidelity": fidelity}
+        self.selection.update(kept=kept, round=kept_round)
+        if self.out_dir is not None and self.writer:
+            self.student.save(self.out_dir / "student.pt")
+            write_text_atomic(self.out_dir / "online.json", json.dumps(self.rounds, indent=2))
+            write_text_atomic(self.out_dir / "online_kept.json", json.dumps(self.selection, indent=2))
+
     @property
     def kept_round(self) -> int | None:
         """The round whose student :meth:`fit` left in the policy (``None`` before any, and
-        with ``keep="retrain"``: that student is none of the rounds')."""
+        when it is the retrained one: that student is none of the rounds')."""
+        if self.online.keep == "faithful":
+            return (self.selection or {}).get("round")
         if not self.rounds or self.online.keep == "retrain":
             return None
         if self.online.keep == "best" and self.best_round is not None:
@@ -257,36 +356,57 @@ class OnlineDistiller(Distiller):
 
     def _round(self, r: int) -> None:
         cfg, on = self.config, self.online
-        self.dataset.append(self.collect_round(r))
+        batch, first_row = self.collect_round(r), len(self.dataset)
+        self.dataset.append(batch)
+        if on.keep == "faithful":
+            self._hold_out_episodes(r, batch.get(keys.EPISODE).reshape(-1), first_row)
         self._use_dataset(self.dataset)
         head = self.student.head.to(self.device)  # the offline phase left it on its encoder's device
         self.student.train()
         base = cfg.epochs + r * (on.epochs_per_round + 1)  # epoch numbers continue: distinct seeds
-        losses = []
+        losses, reseeded = [], 0
         for i in range(on.epochs_per_round + 1):
             frozen = i == on.epochs_per_round
             if self.has_prototypes:
                 head.freeze_representation(frozen)
             losses.append(self._train_epoch(base + i)[0]["loss"])
             if self.movable_prototypes and i == on.epochs_per_round - 1:
-                push_prototypes(head, self.dataset)
+                reseeded = self.push(head)  # onto training rows only, never held-out ones
         head.to(self.home)
         self.student.eval()
         report = {"round": r, "beta": on.beta_at(r), "dataset_size": len(self.dataset), "loss": losses[-1]}
+        report["reseeded"] = reseeded
+        if on.keep == "faithful":
+            self.round_heads.append({k: v.clone() for k, v in head.state_dict().items()})
         if on.eval_episodes > 0:
             seed = cfg.seed + 30_000 + 1_000 * r
             res = run_episodes(self.env_factory, self.student, on.eval_episodes, seed=seed, teacher=self.teacher)
             report.update(return_mean=res["return_mean"], return_se=res["return_se"], fidelity=res["fidelity"])
-            agreement = res["fidelity"]["accuracy" if self.teacher.discrete else "mse"]
-            agreement = agreement if self.teacher.discrete else -agreement  # higher is better
-            if self.best_round is None or agreement > self.best_round[0]:
+            score = res["fidelity"]["accuracy" if self.teacher.discrete else "mse"]
+            score = score if self.teacher.discrete else -score  # higher is better
+            if self.best_round is None or score > self.best_round[0]:
                 state = {k: v.clone() for k, v in head.state_dict().items()}
-                self.best_round = (agreement, r, state)
+                self.best_round = (score, r, state)
         self.rounds.append(report)
         # the kept model is now the latest: the offline best epoch must not come back on resume
         self.best = [None] * len(self.seeds)
         if self.out_dir is not None and self.writer:
-            self.dataset.save(self.out_dir / "online")
-            self._save()
-            self.student.save(self.out_dir / "student.pt")
-            (self.out_dir / "online.json").write_text(json.dumps(self.rounds, indent=2))
+            self._save_round()
+
+    def _hold_out_episodes(self, r: int, episode: torch.Tensor, first_row: int) -> None:
+        """Hold out ``ceil(val_fraction · episodes)`` whole episodes of round ``r`` (the
+        rows from ``first_row``), drawn with the seed and the round; none of a one-episode round."""
+        ids = torch.unique(episode)
+        held = min(math.ceil(self.online.val_fraction * len(ids)), len(ids) - 1)
+        generator = torch.Generator().manual_seed(self.config.seed * 1_000_003 + 600_000 + r)
+        chosen = ids[torch.randperm(len(ids), generator=generator)[:held]]
+        rows = first_row + torch.isin(episode, chosen).nonzero().reshape(-1)
+        self.visited_val_rows = torch.cat([self.visited_val_rows, rows])
+
+    def _save_round(self) -> None:
+        """The round's files, each written whole, the checkpoint last: killed before it, a rerun
+        does the round again (to the same results) and rewrites them; killed after, it goes on."""
+        self.dataset.save(self.out_dir / "online")
+        self.student.save(self.out_dir / "student.pt")
+        write_text_atomic(self.out_dir / "online.json", json.dumps(self.rounds, indent=2))
+        self._save()

@@ -1,0 +1,408 @@
+"""Automatic pool sizing: the smallest Shared-PW-Net pool about as faithful as an MLP head.
+
+:class:`PoolSizeSearch` tries pool sizes smallest first (by default ``P`` doubling from the
+number of actions, each with ``S`` = 2 then 3 slots per action), each candidate trained by the
+ordinary :class:`~torchrl_protopool.training.Distiller` on the distillation schedule
+compressed to a few epochs, and stops at the first candidate whose held-out fidelity is within
+a tolerance of the fidelity gate's reference (an MLP head on the same latents, scored on the
+same held-out episodes; measured once). That size is then trained with the full schedule: the
+candidates' weights are not kept, because they come from a shorter schedule and may stop early,
+and the full run is an ordinary distillation run (its checkpoint, resume, fidelity gate and
+``student.pt`` where they always are).
+
+Candidates of different sizes have parameters of different shapes, so they cannot share the
+vmapped forward that trains several seeds of one student together: they train one after the
+other. After each one, ``size_search.json`` is rewritten atomically (the reference, then per
+candidate ``prototypes``, ``slots``, ``val_accuracy`` or ``val_mse``, ``reference``,
+``within_tolerance``, ``seconds``, ``epochs`` and why it stopped), so a search killed half-way
+resumes at the candidate it was in (from that candidate's own checkpoint), and ends as an
+uninterrupted search does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torchrl.record.loggers import Logger
+from tqdm.auto import tqdm
+
+from torchrl_protopool.checkpoint import CheckpointError
+from torchrl_protopool.data import TeacherDataset
+from torchrl_protopool.distributed import world
+from torchrl_protopool.locking import run_lock
+from torchrl_protopool.modules.shared_pwnet import SharedPWNet
+from torchrl_protopool.modules.teacher import Teacher
+from torchrl_protopool.seeding import isolated_rng
+from torchrl_protopool.training.distiller import DistillConfig, Distiller, dataset_fingerprint
+from torchrl_protopool.training.gate import FidelityGate, LowFidelityWarning
+
+__all__ = ["SEARCH_FILE", "PoolSizeSearch", "SizeSearchConfig"]
+
+#: the search's record in its run folder (the curve, rewritten after every candidate)
+SEARCH_FILE = "size_search.json"
+
+
+def _search_tolerance() -> FidelityGate:
+    return FidelityGate(ratio=2.0, accuracy_gap=0.02, mse_gap=0.01)
+
+
+@dataclass(frozen=True)
+class SizeSearchConfig:
+    """Which pool sizes :class:`PoolSizeSearch` tries, and how it judges them.
+
+    The candidates, smallest first, are every ``P`` of ``prototypes`` (default: doubling from
+    the number of actions, at least 2, up to ``max_prototypes``), each with every ``S`` of
+    ``slots``. A candidate trains the distillation schedule compressed to ``epochs`` (see
+    :meth:`PoolSizeSearch.candidate_config`) and stops early once it is within tolerance, or
+    when its held-out fidelity, still short of it, has not improved for ``patience`` epochs.
+
+    A candidate is within tolerance when ``tolerance``, a
+    :class:`~torchrl_protopool.training.FidelityGate`, passes it against the reference: its
+    held-out error (1 − accuracy, or MSE) is at most ``max(ratio × the reference's,
+    the reference's + gap)``. The default (ratio 2, gaps 0.02 of accuracy and 0.01 of MSE) is
+    tighter than the warning gate's (5, 0.05, 0.01), so a size that passes the search passes
+    the warning too; the MSE gap is the gate's, the one that separates the measured failing
+    TD3 student (0.0117) from the working one (0.0090).
+
+    Examples:
+        >>> SizeSearchConfig(max_prototypes=16).candidates(num_actions=4)
+        [(4, 2), (4, 3), (8, 2), (8, 3), (16, 2), (16, 3)]
+    """
+
+    slots: tuple[int, ...] = (2, 3)
+    prototypes: tuple[int, ...] | None = None
+    max_prototypes: int = 64
+    epochs: int = 30
+    patience: int = 5
+    tolerance: FidelityGate = field(default_factory=_search_tolerance)
+
+    def __post_init__(self) -> None:
+        sizes = [*self.slots, *(self.prototypes or ()), self.max_prototypes, self.epochs, self.patience]
+        if not self.slots or self.prototypes == () or min(sizes) < 1:
+            raise ValueError(f"the size search needs sizes, epochs and patience of at least 1, got {self}.")
+
+    def candidates(self, num_actions: int) -> list[tuple[int, int]]:
+        """The ``(P, S)`` tried for a teacher with ``num_actions`` actions, smallest first."""
+        if self.prototypes is not None:
+            sizes = sorted(set(self.prototypes))
+        else:
+            start = max(2, num_actions)
+            if start > self.max_prototypes:
+                raise ValueError(f"max_prototypes={self.max_prototypes} is below the start of the search ({start}).")
+            sizes = [start * 2**i for i in range(64) if start * 2**i <= self.max_prototypes]
+        return [(p, s) for p in sizes for s in sorted(set(self.slots))]
+
+
+def _write_json(path: Path, record: dict) -> None:
+    """Write ``record`` through a temporary file: a killed search leaves the previous one."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
+
+
+class PoolSizeSearch:
+    """Find the smallest Shared-PW-Net pool within tolerance of an MLP head, then train it.
+
+    :meth:`search` trains the candidates of ``sizing`` in order (see
+    :class:`SizeSearchConfig`) and returns the first within tolerance, or, when none is,
+    the most faithful one with a :class:`~torchrl_protopool.training.LowFidelityWarning`;
+    :meth:`fit` searches, then trains the chosen size with the full ``config``. Neither
+    touches the caller's ``torch`` random state.
+
+    Args:
+        teacher: the wrapped teacher the students are built on.
+        dataset: its dataset; ``config.val_fraction`` of its episodes are held out to judge
+            the candidates (it must be above 0).
+        config: the full run's settings; the candidates train them compressed
+            (:meth:`candidate_config`).
+        sizing: the candidates and the tolerance (default: :class:`SizeSearchConfig`).
+
+    Keyword Args:
+        out_dir: the run folder: ``size_search.json``, each candidate's run under
+            ``size_search/P<P>-S<S>/`` and the final run's files (``student.pt``, ...).
+        logger: the final run's logger (as :class:`Distiller`'s); the candidates log nothing.
+        progress: a tqdm bar over the candidates, and the final run's.
+        device: where the heads train (as :class:`Distiller`'s).
+        in_memory: as :class:`Distiller`'s.
+
+    Attributes:
+        reference: the reference's held-out metric (``"accuracy"`` or ``"mse"``), ``value``
+            and ``error``, once measured.
+        candidates: one record per finished candidate (the rows of ``size_search.json``).
+        chosen: the chosen ``(P, S)``, once the search is over.
+        distiller: the final run's :class:`Distiller`, after :meth:`fit`.
+
+    Examples:
+        >>> config = DistillConfig(epochs=4, freeze_last=1, val_fraction=0.5)
+        >>> sizing = SizeSearchConfig(prototypes=(4,), slots=(2,), epochs=2)
+        >>> search = PoolSizeSearch(teacher, dataset, config, sizing, out_dir="runs/auto", progress=False)
+        >>> search.search()
+        (4, 2)
+        >>> [c["prototypes"] for c in search.candidates], search.reference["metric"]
+        ([4], 'accuracy')
+    """
+
+    def __init__(
+        self,
+        teacher: Teacher,
+        dataset: TeacherDataset,
+        config: DistillConfig | None = None,
+        sizing: SizeSearchConfig | None = None,
+        *,
+        out_dir: str | Path | None = None,
+        logger: str | Logger | None = "csv",
+        progress: bool = True,
+        device: torch.device | str | None = None,
+        in_memory: bool | None = None,
+    ) -> None:
+        self.teacher, self.dataset = teacher, dataset
+        self.config = config or DistillConfig()
+        self.sizing = sizing or SizeSearchConfig()
+        if self.config.val_fraction <= 0:
+            raise ValueError("the size search judges candidates on held-out episodes: set val_fraction above 0.")
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.logger, self.progress, self.device, self.in_memory = logger, progress, device, in_memory
+        self.writer = world()[0] == 0  # under torch.distributed rank 0 alone writes
+        self.reference: dict | None = None
+        self.candidates: list[dict] = []
+        self.chosen: tuple[int, int] | None = None
+        self.distiller: Distiller | None = None
+
+    @property
+    def path(self) -> Path | None:
+        """``out_dir/size_search.json``."""
+        return self.out_dir / SEARCH_FILE if self.out_dir is not None else None
+
+    def candidate_config(self) -> DistillConfig:
+        """The candidates' settings: ``config`` with its schedule compressed to
+        ``sizing.epochs`` (when shorter): ``freeze_last``, the push schedule, the Gumbel
+        warm-up and temperature steps scaled by ``sizing.epochs / config.epochs``, the LR
+        decay raised to its inverse (the same decay over the run); the gate off (the search
+        measures the reference once, and judges the candidates itself)."""
+        cfg = dataclasses.replace(self.config, gate=dataclasses.replace(self.config.gate, enabled=False))
+        if self.sizing.epochs >= cfg.epochs:
+            return cfg
+        f = self.sizing.epochs / cfg.epochs
+        push, gumbel = cfg.push, cfg.gumbel
+        return dataclasses.replace(
+            cfg,
+            epochs=self.sizing.epochs,
+            freeze_last=min(round(cfg.freeze_last * f), self.sizing.epochs - 1),
+            lr_gamma=cfg.lr_gamma ** (1 / f),
+            push=dataclasses.replace(
+                push,
+                start=round(push.start * f),
+                every=max(1, round(push.every * f)),
+                stop=None if push.stop is None else round(push.stop * f),
+            ),
+            gumbel=dataclasses.replace(
+                gumbel, warmup=round(gumbel.warmup * f), tau_every=max(1, round(gumbel.tau_every * f))
+            ),
+        )
+
+    def _settings(self) -> dict:
+        """What a resumed search must share with the one that wrote ``size_search.json``."""
+        settings = {
+            "search": asdict(self.sizing),
+            "candidate": self.candidate_config().to_dict(),
+            "dataset": dataset_fingerprint(self.dataset),
+        }
+        return json.loads(json.dumps(settings))  # tuples as lists, as read back from the file
+
+    @property
+    def record(self) -> dict:
+        """What ``size_search.json`` holds: ``settings``, ``reference``, ``candidates`` and
+        ``chosen`` (``{"prototypes": P, "slots": S}``, or ``None`` before the search ends)."""
+        chosen = None if self.chosen is None else dict(zip(("prototypes", "slots"), self.chosen, strict=True))
+        return {
+            "settings": self._settings(),
+            "reference": self.reference,
+            "candidates": self.candidates,
+            "chosen": chosen,
+        }
+
+    def _save(self) -> None:
+        if self.path is not None and self.writer:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            _write_json(self.path, self.record)
+
+    def _restore(self) -> None:
+        """Take up the search ``size_search.json`` records, refusing one of other settings."""
+        try:
+            saved = json.loads(self.path.read_text())
+        except json.JSONDecodeError as err:
+            raise CheckpointError(
+                f"{self.path} is not valid JSON ({err}): start over (resume=False, `--restart`)."
+            ) from err
+        ours = self._settings()
+        changed = sorted(k for k in ours if saved.get("settings", {}).get(k) != ours[k])
+        if changed:
+            raise CheckpointError(
+                f"{self.path} records a size search with other {', '.join(changed)} settings: search with the same "
+                "ones, start over (resume=False, `--restart`), or use another out_dir."
+            )
+        self.reference, self.candidates = saved["reference"], saved["candidates"]
+        chosen = saved.get("chosen")
+        self.chosen = None if chosen is None else (chosen["prototypes"], chosen["slots"])
+
+    def search(self, resume: bool = True, until_candidate: int | None = None) -> tuple[int, int] | None:
+        """Train the candidates not finished yet, smallest first, until one is within tolerance.
+
+        Args:
+            resume: take up the search ``size_search.json`` records, and the candidate it was
+                in from that candidate's checkpoint; ``False`` starts afresh.
+            until_candidate: stop after this many candidates in total (as an interruption
+                would); call :meth:`search` again to continue.
+
+        Returns:
+            The chosen ``(P, S)``, or ``None`` when ``until_candidate`` stopped it first.
+        """
+        with run_lock(self.out_dir if self.writer else None):
+            if resume and self.path is not None and self.path.is_file():
+                self._restore()
+            else:
+                self.reference, self.candidates, self.chosen = None, [], None
+            queue = self.sizing.candidates(self.teacher.num_actions)
+            bar = tqdm(total=len(queue), initial=len(self.candidates), desc="size search", disable=not self.progress)
+            while self.chosen is None and (until_candidate is None or len(self.candidates) < until_candidate):
+                record = self._train_candidate(*queue[len(self.candidates)], resume)
+                self.candidates.append(record)
+                if record["within_tolerance"] or len(self.candidates) == len(queue):
+                    self.chosen = self._choice()
+                self._save()
+                bar.update(1)
+                bar.set_postfix(size=f"P{record['prototypes']}-S{record['slots']}", within=record["within_tolerance"])
+            bar.close()
+        return self.chosen
+
+    def fit(self, resume: bool = True) -> Distiller:
+        """Search (:meth:`search`), then train the chosen size with the full ``config`` in
+        ``out_dir``, as a :class:`Distiller` run (resumed from its checkpoint with ``resume``).
+
+        Returns:
+            The final run's :class:`Distiller` (also :attr:`distiller`): its ``student``, its
+            ``history`` and its fidelity gate's report.
+        """
+        with run_lock(self.out_dir if self.writer else None):
+            self.distiller = Distiller(
+                self._student(*self.search(resume)),
+                self.dataset,
+                self.config,
+                out_dir=self.out_dir,
+                logger=self.logger,
+                progress=self.progress,
+                device=self.device,
+                in_memory=self.in_memory,
+            )
+            self.distiller.fit(resume=resume)
+        return self.distiller
+
+    def _student(self, prototypes: int, slots: int) -> SharedPWNet:
+        with isolated_rng():  # its initial weights draw from torch's generator (the Distiller re-draws them)
+            return SharedPWNet(self.teacher, prototypes, slots)
+
+    def _train_candidate(self, prototypes: int, slots: int, resume: bool) -> dict:
+        """Train one candidate epoch by epoch until :meth:`_stop` says why it stops."""
+        folder = self.out_dir / "size_search" / f"P{prototypes}-S{slots}" if self.out_dir is not None else None
+        distiller = Distiller(
+            self._student(prototypes, slots),
+            self.dataset,
+            self.candidate_config(),
+            out_dir=folder,
+            logger=None,
+            progress=False,
+            device=self.device,
+            in_memory=self.in_memory,
+        )
+        if self.reference is None:
+            self._measure_reference(distiller)
+        start = time.perf_counter()
+        distiller.fit(resume=resume, until_epoch=0)  # restores the candidate's checkpoint, or initialises it
+        while (stopped := self._stop(distiller)) is None:
+            distiller.fit(until_epoch=distiller.epoch + 1)
+        kept = self._kept_values(distiller)
+        fidelity = max(kept or [h["val_fidelity"] for h in distiller.history])
+        metric = "val_accuracy" if self.teacher.discrete else "val_mse"
+        return {
+            "prototypes": prototypes,
+            "slots": slots,
+            metric: fidelity if self.teacher.discrete else -fidelity,
+            "reference": self.reference["value"],
+            "within_tolerance": bool(kept) and self._within(max(kept)),
+            "seconds": time.perf_counter() - start,
+            "epochs": distiller.epoch,
+            "stopped": stopped,
+        }
+
+    def _measure_reference(self, distiller: Distiller) -> None:
+        """The reference's held-out error, measured once for the whole search (and saved)."""
+        error = distiller.reference_error()
+        discrete, tolerance = self.teacher.discrete, self.sizing.tolerance
+        worst = max(tolerance.ratio * error, error + (tolerance.accuracy_gap if discrete else tolerance.mse_gap))
+        self.reference = {
+            "metric": "accuracy" if discrete else "mse",
+            "value": 1 - error if discrete else error,
+            "error": error,
+            "bound": 1 - worst if discrete else worst,  # the least accuracy / most MSE within tolerance
+            "model": "MLP head (50, 50) on the same latents",
+        }
+        self._save()
+
+    def _within(self, fidelity: float) -> bool:
+        """Whether a held-out ``val_fidelity`` is within tolerance of the reference."""
+        discrete = self.teacher.discrete
+        error = 1 - fidelity if discrete else -fidelity
+        return self.sizing.tolerance.judge(discrete, error, self.reference["error"])["passed"]
+
+    @staticmethod
+    def _kept_values(distiller: Distiller) -> list[float]:
+        """The held-out fidelities of the epochs whose model the run may keep (after the last
+        push, as :class:`Distiller` keeps them: their prototypes are real states), and of the
+        last epoch once the schedule is done."""
+        history = distiller.history
+        kept = [h["val_fidelity"] for h in history if h["epoch"] >= distiller.best_from and not h["pushed"]]
+        done = distiller.epoch >= distiller.config.epochs
+        return kept or ([history[-1]["val_fidelity"]] if done else [])
+
+    def _stop(self, distiller: Distiller) -> str | None:
+        """Why a candidate stops after the epochs it has trained, or ``None`` to train on:
+        within tolerance at a keepable epoch, its schedule done, or no improvement of its best
+        held-out fidelity (short of the tolerance) for ``patience`` epochs."""
+        kept = self._kept_values(distiller)
+        if kept and self._within(max(kept)):
+            return "within tolerance"
+        if distiller.epoch >= distiller.config.epochs:
+            return "schedule done"
+        values = [h["val_fidelity"] for h in distiller.history]
+        if (
+            values
+            and len(values) - 1 - values.index(max(values)) >= self.sizing.patience
+            and not self._within(max(values))
+        ):
+            return "no improvement"
+        return None
+
+    def _choice(self) -> tuple[int, int]:
+        """The first candidate within tolerance, else the most faithful one (with a warning)."""
+        within = [c for c in self.candidates if c["within_tolerance"]]
+        if within:
+            return within[0]["prototypes"], within[0]["slots"]
+        best = max(self.candidates, key=lambda c: c["val_accuracy"] if "val_accuracy" in c else -c["val_mse"])
+        metric = self.reference["metric"]
+        warnings.warn(
+            LowFidelityWarning(
+                f"no pool up to P{self.candidates[-1]['prototypes']}-S{self.candidates[-1]['slots']} came within "
+                f"tolerance of the MLP head's held-out {metric} ({self.reference['value']:.4g}): chose the most "
+                f"faithful, P{best['prototypes']}-S{best['slots']} ({best['val_' + metric]:.4g}). Allow larger pools "
+                "(max_prototypes, --max-prototypes), train candidates longer, or follow with online rounds (--online)."
+            ),
+            stacklevel=3,
+        )
+        return best["prototypes"], best["slots"]
