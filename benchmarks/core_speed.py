@@ -114,38 +114,42 @@ def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def plain_step(head: torch.nn.Module, latent: torch.Tensor, label: torch.Tensor, opt: torch.optim.Optimizer) -> None:
+    """One step of the bare loop: ``head(latent)``, the five loss terms written out, Adam."""
+    out, sim, _, _, assign = head(latent)
+    assign = assign[0]
+    present = assign.sum(-1).clamp(max=1.0)[label]
+    unit = torch.nn.functional.normalize(assign, dim=1)
+    cos = torch.einsum("nmk,nml->nkl", unit, unit)
+    loss = (
+        torch.nn.functional.cross_entropy(out, label)
+        + (cos.sum() - cos.diagonal(dim1=1, dim2=2).sum()) / 8
+        - 0.008 * (sim * present).max(-1).values.mean()
+        + 0.0008 * (sim * (1 - present)).max(-1).values.mean()
+        + 1e-5 * (head.weight * (1.0 - head.own_slots)).abs().sum()
+    )
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+
+
 def plain_epoch_times(
     teacher: Teacher, dataset: TeacherDataset, epochs: int, batch: int, device: torch.device
 ) -> tuple[float, float | None]:
-    """Epoch times of the same head and loss terms in a bare loop: the latents and labels
-    as tensors on ``device``, ``randperm`` batches, ``head(latent)``, the five terms written
-    out, Adam."""
+    """Epoch times of the same head and loss terms in a bare loop (:func:`plain_step`): the
+    latents and labels as tensors on ``device``, ``randperm`` batches, fused Adam as the
+    library's."""
     torch.manual_seed(0)
     head = SharedPWNet(teacher, 8, 2).head.train().to(device)
     latents = dataset.latents(torch.arange(len(dataset))).to(device)
     labels = dataset.labels().to(device)
-    off_action = 1.0 - head.own_slots
-    opt = torch.optim.Adam(head.parameters(), lr=0.01, weight_decay=1e-8, foreach=True)
+    opt = torch.optim.Adam(head.parameters(), lr=0.01, weight_decay=1e-8, fused=True)
     times = []
     for _ in range(epochs):
         sync(device)
         t0 = time.perf_counter()
         for idx in torch.randperm(len(dataset), device=device).split(batch):
-            out, sim, _, _, assign = head(latents[idx])
-            assign = assign[0]
-            present = assign.sum(-1).clamp(max=1.0)[labels[idx]]
-            unit = torch.nn.functional.normalize(assign, dim=1)
-            cos = torch.einsum("nmk,nml->nkl", unit, unit)
-            loss = (
-                torch.nn.functional.cross_entropy(out, labels[idx])
-                + (cos.sum() - cos.diagonal(dim1=1, dim2=2).sum()) / 8
-                - 0.008 * (sim * present).max(-1).values.mean()
-                + 0.0008 * (sim * (1 - present)).max(-1).values.mean()
-                + 1e-5 * (head.weight * off_action).abs().sum()
-            )
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+            plain_step(head, latents[idx], labels[idx], opt)
         sync(device)
         times.append(time.perf_counter() - t0)
     return mean_se(times)
