@@ -20,7 +20,7 @@ from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
-from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, write_text_atomic
 from torchrl_protopool.data import TeacherDataset, episode_split
 from torchrl_protopool.data.episodes import agreement
 from torchrl_protopool.devices import resolve_device
@@ -604,9 +604,9 @@ class Distiller:
         self._to_stacked()
         self.fidelity = self._gate()
         if self.out_dir is not None and self.writer:
-            (self.out_dir / "history.json").write_text(json.dumps(self.history, indent=2))
+            write_text_atomic(self.out_dir / "history.json", json.dumps(self.history, indent=2))
             if self.fidelity:
-                (self.out_dir / "fidelity.json").write_text(json.dumps(self.fidelity, indent=2))
+                write_text_atomic(self.out_dir / "fidelity.json", json.dumps(self.fidelity, indent=2))
 
     def reference_error(self) -> float | None:
         """The held-out error of the fidelity gate's reference

@@ -44,7 +44,7 @@ def reference_fidelity(
     student: StudentPolicy,
     train: tuple[torch.Tensor, torch.Tensor],
     val: tuple[torch.Tensor, torch.Tensor],
-    epochs: int = 10,
+    epochs: int = 30,
     batch_size: int = 64,
     lr: float = 3e-3,
 ) -> float:
@@ -57,6 +57,10 @@ def reference_fidelity(
     opt = torch.optim.Adam(mlp.parameters(), lr=lr)
     latents, labels = train
     target = action_index(labels) if student.discrete else labels.float()
+    steps = epochs * -(-len(latents) // batch_size)
+    # the rate decays linearly to 0: at a constant rate the last step's noise decided the
+    # reference (lunarlander-ac, held-out error 0.040 after 10 and 60 epochs, 0.014 after 30)
+    decay = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 1.0 - step / steps)
     for _ in range(epochs):
         for idx in torch.randperm(len(latents)).split(batch_size):
             out = mlp(latents[idx].float())
@@ -64,6 +68,7 @@ def reference_fidelity(
             opt.zero_grad()
             loss.backward()
             opt.step()
+            decay.step()
     with torch.no_grad():
         out = mlp(val[0].float())
         if not student.discrete:
@@ -81,7 +86,9 @@ class FidelityGate:
     ratio: float = 5.0
     accuracy_gap: float = 0.05
     mse_gap: float = 0.01
-    epochs: int = 10
+    # the reference's epochs: with its rate decayed to 0, lunarlander-ac's held-out error was
+    # 0.031 after 10 epochs (below the students'), 0.016 after 30 (8.5 s for 13,800 states), 0.009 after 60
+    epochs: int = 30
     enabled: bool = True
 
     def judge(self, discrete: bool, student_error: float, reference_error: float) -> dict:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -33,7 +32,7 @@ import torch
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from torchrl_protopool.checkpoint import CheckpointError
+from torchrl_protopool.checkpoint import CheckpointError, write_text_atomic
 from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.distributed import world
 from torchrl_protopool.locking import run_lock
@@ -98,13 +97,6 @@ class SizeSearchConfig:
                 raise ValueError(f"max_prototypes={self.max_prototypes} is below the start of the search ({start}).")
             sizes = [start * 2**i for i in range(64) if start * 2**i <= self.max_prototypes]
         return [(p, s) for p in sizes for s in sorted(set(self.slots))]
-
-
-def _write_json(path: Path, record: dict) -> None:
-    """Write ``record`` through a temporary file: a killed search leaves the previous one."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
 
 
 class PoolSizeSearch:
@@ -231,7 +223,7 @@ class PoolSizeSearch:
     def _save(self) -> None:
         if self.path is not None and self.writer:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            _write_json(self.path, self.record)
+            write_text_atomic(self.path, json.dumps(self.record, indent=2))
 
     def _restore(self) -> None:
         """Take up the search ``size_search.json`` records, refusing one of other settings."""
