@@ -26,7 +26,7 @@ from pathlib import Path
 import matplotlib
 import torch
 
-from torchrl_protopool import SharedPWNet, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool import SharedPWNet, Teacher, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import DistillConfig, Distiller, PoolSizeSearch
@@ -47,9 +47,8 @@ def dataset_for(name: str, data_dir: Path) -> TeacherDataset:
     return collect_teacher_dataset(env_factory(), teacher, EPISODES.get(name, 30), path, seed=0)
 
 
-def _distilled(name: str, dataset: TeacherDataset, seed: int, size: tuple[int, int] | None, out: Path) -> dict:
+def _distilled(teacher: Teacher, dataset: TeacherDataset, seed: int, size: tuple[int, int] | None, out: Path) -> dict:
     """One student (``size`` None: auto-sized) trained in ``out``: the student and its facts."""
-    teacher, _ = load_named_teacher(name)
     cfg = DistillConfig(seed=seed)
     t0 = time.perf_counter()
     if size is None:
@@ -69,10 +68,10 @@ def _distilled(name: str, dataset: TeacherDataset, seed: int, size: tuple[int, i
 def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
     """Both students of one seed, evaluated with the teacher on the seed's episodes."""
     dataset = dataset_for(name, Path(args.data_dir))
-    work = Path(args.work_dir) / name / f"seed{seed}"
-    default = _distilled(name, dataset, seed, tuple(args.default_size), work / "default")
-    auto = _distilled(name, dataset, seed, None, work / "auto")
     teacher, env_factory = load_named_teacher(name)
+    work = Path(args.work_dir) / name / f"seed{seed}"
+    default = _distilled(teacher, dataset, seed, tuple(args.default_size), work / "default")
+    auto = _distilled(teacher, dataset, seed, None, work / "auto")
     policies = {"teacher": teacher.actor, "default": default["student"], "auto": auto["student"]}
     res = evaluate(
         env_factory, policies, args.eval_episodes, seed=10_000 + 1_000 * seed, teacher=teacher, progress=False

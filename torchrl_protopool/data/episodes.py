@@ -183,7 +183,7 @@ class _EpisodeTally:
         self.steps += int(kept.sum())
         if self.teacher is not None and kept.any():
             rows = batch[kept]
-            labels = self.teacher.label(rows.copy()).get(self.teacher.teacher_action_key)
+            labels = self.teacher.label(rows).get(self.teacher.teacher_action_key)  # rows: a copy (mask)
             a, c = agreement(self.teacher.discrete, labels, rows.get(self.chosen_key))
             self.agree, self.count = self.agree + a, self.count + c
         ends = batch["next", "episode_reward"][..., 0]

@@ -14,7 +14,7 @@ from typing import Literal
 
 import torch
 import torch.distributed as dist
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from tqdm.auto import tqdm
@@ -149,6 +149,17 @@ def _make_logger(logger: str | Logger | None, out_dir: Path | None) -> Logger | 
     if logger == "tensorboard":
         return TensorboardLogger(exp_name="distill", log_dir=log_dir)
     raise ValueError(f"logger must be 'csv', 'tensorboard', a torchrl Logger or None, got {logger!r}.")
+
+
+def greedy_actions(student: StudentPolicy, states: TensorDictBase) -> torch.Tensor:
+    """The student's actions on ``states`` (holding its latents) as it acts as a policy: eval
+    mode (hard assignment, no Gumbel noise), deterministic; on the CPU. Its mode is restored."""
+    was_training = student.training
+    student.eval()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = student.act_from_latent(states).get(keys.ACTION).cpu()
+    student.train(was_training)
+    return action
 
 
 class Distiller:
@@ -291,7 +302,7 @@ class Distiller:
     def _reset_state(self) -> None:
         cfg = self.config
         # fused: one kernel per step for all the head's parameters (they are small and many);
-        # measured on a 1-thread CPU step of batch 32: 1.65 ms fused vs 2.15 ms foreach
+        # the bare CPU step of batch 32 (benchmarks/step_floor.py): 1.74 ms fused vs 2.11 ms foreach at 64-d
         self.optimizer = torch.optim.Adam(
             self.loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
         )
@@ -582,11 +593,7 @@ class Distiller:
         the accuracy, or minus the MSE); empty without held-out episodes."""
         if self._val is None:
             return {}
-        was_training = student.training
-        student.eval()
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            action = student.act_from_latent(self._val_states.clone()).get(keys.ACTION).cpu()
-        student.train(was_training)
+        action = greedy_actions(student, self._val_states.clone())
         total, count = agreement(student.discrete, self._val.get(self.dataset.label_key), action)
         if student.discrete:
             return {"val_accuracy": total / count, "val_fidelity": total / count}

@@ -91,10 +91,15 @@ class FidelityGate:
     epochs: int = 30
     enabled: bool = True
 
+    def bound(self, discrete: bool, reference_error: float) -> float:
+        """The largest held-out error (1 − accuracy, or MSE) that passes against ``reference_error``:
+        ``max(ratio × it, it + gap)``."""
+        gap = self.accuracy_gap if discrete else self.mse_gap
+        return max(self.ratio * reference_error, reference_error + gap)
+
     def judge(self, discrete: bool, student_error: float, reference_error: float) -> dict:
         """A report: both errors, ``passed``, and the message a failing student gets."""
-        gap = self.accuracy_gap if discrete else self.mse_gap
-        failed = student_error > self.ratio * reference_error and student_error - reference_error > gap
+        failed = student_error > self.bound(discrete, reference_error)
         what = "accuracy" if discrete else "MSE"
         shown = (1 - student_error, 1 - reference_error) if discrete else (student_error, reference_error)
         report = {

@@ -32,7 +32,7 @@ from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
-from torchrl_protopool.training.distiller import DistillConfig, Distiller
+from torchrl_protopool.training.distiller import DistillConfig, Distiller, greedy_actions
 
 __all__ = ["MixturePolicy", "OnlineConfig", "OnlineDistiller"]
 
@@ -278,11 +278,7 @@ class OnlineDistiller(Distiller):
             self.student.head.load_state_dict(head_state)
         rows = self.dataset.rows(self.visited_val_rows, [self.dataset.latent_key, self.dataset.label_key])
         states = rows.select(self.dataset.latent_key).to(next(self.student.head.parameters()).device)
-        was_training = self.student.training
-        self.student.eval()
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            action = self.student.act_from_latent(states).get(keys.ACTION).cpu()
-        self.student.train(was_training)
+        action = greedy_actions(self.student, states)
         self.student.head.load_state_dict(own)
         total, count = agreement(self.teacher.discrete, rows.get(self.dataset.label_key), action)
         return fidelity_summary(self.teacher, total, count)

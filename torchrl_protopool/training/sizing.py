@@ -336,8 +336,8 @@ class PoolSizeSearch:
     def _measure_reference(self, distiller: Distiller) -> None:
         """The reference's held-out error, measured once for the whole search (and saved)."""
         error = distiller.reference_error()
-        discrete, tolerance = self.teacher.discrete, self.sizing.tolerance
-        worst = max(tolerance.ratio * error, error + (tolerance.accuracy_gap if discrete else tolerance.mse_gap))
+        discrete = self.teacher.discrete
+        worst = self.sizing.tolerance.bound(discrete, error)
         self.reference = {
             "metric": "accuracy" if discrete else "mse",
             "value": 1 - error if discrete else error,
@@ -349,9 +349,8 @@ class PoolSizeSearch:
 
     def _within(self, fidelity: float) -> bool:
         """Whether a held-out ``val_fidelity`` is within tolerance of the reference."""
-        discrete = self.teacher.discrete
-        error = 1 - fidelity if discrete else -fidelity
-        return self.sizing.tolerance.judge(discrete, error, self.reference["error"])["passed"]
+        error = 1 - fidelity if self.teacher.discrete else -fidelity
+        return error <= self.sizing.tolerance.bound(self.teacher.discrete, self.reference["error"])
 
     @staticmethod
     def _kept_values(distiller: Distiller) -> list[float]:
