@@ -114,22 +114,29 @@ def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def plain_step(head: torch.nn.Module, latent: torch.Tensor, label: torch.Tensor, opt: torch.optim.Optimizer) -> None:
-    """One step of the bare loop: ``head(latent)``, the five loss terms written out, Adam."""
+def plain_loss(head: torch.nn.Module, latent: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """The bare loop's loss: ``head(latent)`` and the five loss terms written out."""
     out, sim, _, _, assign = head(latent)
     assign = assign[0]
     present = assign.sum(-1).clamp(max=1.0)[label]
     unit = torch.nn.functional.normalize(assign, dim=1)
     cos = torch.einsum("nmk,nml->nkl", unit, unit)
-    loss = (
+    return (
         torch.nn.functional.cross_entropy(out, label)
         + (cos.sum() - cos.diagonal(dim1=1, dim2=2).sum()) / 8
         - 0.008 * (sim * present).max(-1).values.mean()
         + 0.0008 * (sim * (1 - present)).max(-1).values.mean()
         + 1e-5 * (head.weight * (1.0 - head.own_slots)).abs().sum()
     )
+
+
+def plain_step(
+    head: torch.nn.Module, latent: torch.Tensor, label: torch.Tensor, opt: torch.optim.Optimizer, loss=plain_loss
+) -> None:
+    """One step of the bare loop: :func:`plain_loss` (or a compiled one), backward, Adam."""
+    value = loss(head, latent, label)
     opt.zero_grad()
-    loss.backward()
+    value.backward()
     opt.step()
 
 

@@ -17,7 +17,11 @@ done (tables in OUT/scale.md, plot OUT/scale.png) (a second run skips the parts 
   process's peak RSS after each (stored as ``projection_s`` / ``rss_projection_mib``, the keys
   of earlier results). Modes: ``stream`` reads every batch from the memory maps (RSS bounded,
   datasets larger than RAM), ``in_memory`` loads the latents and labels once (the default
-  whenever they fit in half the free memory).
+  whenever they fit in half the free memory), ``compiled`` is ``in_memory`` with
+  ``Distiller(compile=True)`` (its compile time counted in the epoch). Nothing is held out
+  (``val_fraction=0``): the epoch is the training epoch alone, without the held-out checks
+  and the fidelity gate's reference. ``--force`` re-measures the sizes and modes given and
+  keeps the other rows.
 
 The synthetic datasets are written under --scratch (outside the repository) and deleted
 after their measurement unless --keep.
@@ -99,8 +103,10 @@ def write_synthetic(path: Path, size: int) -> None:
 
 
 def measure_memory(path: Path, mode: str) -> dict:
-    """Load, one epoch (batch 32, random init, ``mode`` ``stream`` or ``in_memory``) and its
-    push, a second push timed alone: times and peak RSS (epoch time = the fit's time − the push's)."""
+    """Load, one epoch (batch 32, random init, ``mode`` ``stream``, ``in_memory`` or
+    ``compiled``) and a push timed alone: times and peak RSS. ``epoch_s`` is the epoch's
+    steps (the history's ``train_s``), ``setup_s`` the rest of the fit (loading the rows
+    into memory, initialisation)."""
     torch.set_num_threads(1)
     teacher = wide_teacher()
     out = {"rss_start_mib": peak_rss_mib(), "mode": mode}
@@ -108,16 +114,18 @@ def measure_memory(path: Path, mode: str) -> dict:
     dataset = TeacherDataset.load(path)
     out.update(states=len(dataset), load_s=time.perf_counter() - t0, rss_load_mib=peak_rss_mib())
     student = SharedPWNet(teacher, 2 * teacher.num_actions, 2)
-    cfg = DistillConfig(epochs=1, freeze_last=0, init="random")
+    cfg = DistillConfig(epochs=1, freeze_last=0, init="random", val_fraction=0.0)
     t0 = time.perf_counter()
-    in_memory = mode == "in_memory"
-    Distiller(student, dataset, cfg, logger=None, progress=False, in_memory=in_memory).fit(resume=False)
+    in_memory, compiled = mode != "stream", mode == "compiled"
+    distiller = Distiller(student, dataset, cfg, logger=None, progress=False, in_memory=in_memory, compile=compiled)
+    history = distiller.fit(resume=False)
     out.update(fit_s=time.perf_counter() - t0, rss_fit_mib=peak_rss_mib())
     t0 = time.perf_counter()
     push_prototypes(student.head, dataset)
     # the keys keep the push's older name, so that committed results still plot
     out.update(projection_s=time.perf_counter() - t0, rss_projection_mib=peak_rss_mib())
-    out["epoch_s"] = out["fit_s"] - out["projection_s"]
+    out["epoch_s"] = history[0]["train_s"]  # the epoch's steps (compiling included)
+    out["setup_s"] = out["fit_s"] - out["epoch_s"] - out["projection_s"]  # rows into memory, initialisation
     out["disk_mib"] = sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 2**20
     return out
 
@@ -259,9 +267,10 @@ def plot(results: dict, path: Path) -> None:
             ("projection_s", "push"),
         ):
             ax.loglog(n, [r[key] for r in streamed], "o-", label=label)
-        in_ram = [r for r in rows if r.get("mode") == "in_memory"]
-        if in_ram:
-            ax.loglog([r["states"] for r in in_ram], [r["epoch_s"] for r in in_ram], "o-", label="one epoch, in memory")
+        for mode, label in (("in_memory", "one epoch, in memory"), ("compiled", "one epoch, in memory, compiled")):
+            in_ram = [r for r in rows if r.get("mode") == mode]
+            if in_ram:
+                ax.loglog([r["states"] for r in in_ram], [r["epoch_s"] for r in in_ram], "o-", label=label)
         rows = streamed
         ax.set_xlabel("states (1536-d latents)")
         ax.set_ylabel("seconds")
@@ -291,14 +300,14 @@ def markdown(results: dict) -> str:
         lines.append("")
     if "memory" in results:
         lines += [
-            "| states | on disk | training reads | load + NaN check | one epoch | push "
+            "| states | on disk | training reads | load + NaN check | one epoch | rows into memory, init | push "
             "| peak RSS (at start, imports only) |",
-            "|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in sorted(results["memory"], key=lambda r: (r["states"], r.get("mode", "stream"))):
             lines.append(
                 f"| {r['states']:,} | {r['disk_mib'] / 1024:.2f} GiB | {r.get('mode', 'stream')} | {r['load_s']:.1f} s "
-                f"| {r['epoch_s']:.1f} s "
+                f"| {r['epoch_s']:.1f} s | {r['setup_s']:.1f} s "
                 f"| {r['projection_s']:.1f} s | {r['rss_projection_mib'] / 1024:.2f} GiB "
                 f"({r['rss_start_mib'] / 1024:.2f}) |"
             )
@@ -317,10 +326,18 @@ def main() -> None:
     parser.add_argument("--ddp-epochs", type=int, default=3)
     parser.add_argument("--ddp-batch", default="32,512", help="global batch sizes")
     parser.add_argument("--sizes", default="10000,100000,1000000")
-    parser.add_argument("--modes", default="stream,in_memory", help="memory part: how training reads the rows")
+    parser.add_argument(
+        "--modes",
+        default="stream,in_memory",
+        help="memory part: how training reads the rows (stream, in_memory, compiled)",
+    )
     parser.add_argument("--scratch", default="/tmp/protopool-scale")
     parser.add_argument("--keep", action="store_true", help="keep the synthetic datasets")
-    parser.add_argument("--force", action="store_true", help="redo the parts already in OUT/scale.json")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="redo the parts already in OUT/scale.json (memory: only the --sizes and --modes given)",
+    )
     args = parser.parse_args()
     out, scratch = Path(args.out), Path(args.scratch)
     out.mkdir(parents=True, exist_ok=True)
@@ -343,7 +360,10 @@ def main() -> None:
             results[part] = part_ddp(args.teacher, data, args.ddp_epochs, [int(b) for b in args.ddp_batch.split(",")])
         elif part == "memory":
             sizes = [int(s) for s in args.sizes.split(",")]
-            results[part] = part_memory(sizes, scratch, args.keep, args.modes.split(","))
+            rows = part_memory(sizes, scratch, args.keep, args.modes.split(","))
+            measured = {(r["states"], r["mode"]) for r in rows}
+            kept = [r for r in results.get(part, []) if (r["states"], r.get("mode", "stream")) not in measured]
+            results[part] = kept + rows
         else:
             raise SystemExit(f"unknown part {part!r}: choose among collect, ddp, memory")
         results.setdefault("seconds", {})[part] = time.perf_counter() - t0

@@ -20,13 +20,14 @@ def test_gpu_speed_script_runs_and_writes_its_ratios(tmp_path):
     assert saved["plain_loop_epoch_s"]["ratio"] > 0 and [f["batch"] for f in results["forward"]] == [1, 256]
 
 
-def test_step_floor_times_the_bare_step(tmp_path, monkeypatch):
-    monkeypatch.setattr(
-        sys, "argv", ["step_floor", "--dims", "8", "--steps", "20", "--repeats", "2", "--out", str(tmp_path)]
-    )
+@pytest.mark.parametrize("compiled", [False, True])
+def test_step_floor_times_the_bare_step(tmp_path, monkeypatch, compiled):
+    argv = ["step_floor", "--dims", "8", "--steps", "20", "--repeats", "2", "--out", str(tmp_path)]
+    monkeypatch.setattr(sys, "argv", argv + (["--compile"] if compiled else []))
     step_floor.main()
-    (row,) = json.loads((tmp_path / "step_floor.json").read_text())["rows"]
-    assert row["dim"] == 8 and row["step_s"] > 0
+    saved = json.loads((tmp_path / ("step_floor_compiled.json" if compiled else "step_floor.json")).read_text())
+    (row,) = saved["rows"]
+    assert saved["compiled"] is compiled and row["dim"] == 8 and row["step_s"] > 0
     assert row["epoch_s"] == pytest.approx(row["step_s"] * 1_000_000 / 32)
 
 

@@ -115,6 +115,32 @@ def test_nan_latents_stop_training_clearly(dataset, teacher, tmp_path):
         distiller.fit()
 
 
+def test_compiled_step_is_deterministic_resumes_exactly_and_learns_as_eager(dataset, teacher, tmp_path):
+    """compile=True: the same weights twice, a resumed run equal to an uninterrupted one
+    (the last, shorter batch and the frozen phase each compile their own graph), the
+    losses of the eager run up to rounding; several seeds are refused."""
+
+    def run(folder, compile, until_epoch=None):
+        student = SharedPWNet(teacher, 6, 2)
+        distiller = Distiller(
+            student, dataset, _config(6), out_dir=folder, logger=None, progress=False, compile=compile
+        )
+        return student, distiller.fit(until_epoch=until_epoch)
+
+    whole, history = run(tmp_path / "a", True)
+    run(tmp_path / "b", True, until_epoch=3)
+    resumed, _ = run(tmp_path / "b", True)
+    for (name, a), b in zip(whole.head.state_dict().items(), resumed.head.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    _, eager = run(None, False)
+    assert history[-1]["loss_distill"] < 0.5 * history[0]["loss_distill"]
+    for mine, theirs in zip(history, eager, strict=True):
+        assert mine["loss"] == pytest.approx(theirs["loss"], rel=0.05, abs=0.01)
+    assert history[0]["loss"] == pytest.approx(eager[0]["loss"], rel=1e-4)
+    with pytest.raises(ValueError, match="one Distiller per seed"):
+        Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(2), seeds=[0, 1], logger=None, compile=True)
+
+
 def test_in_memory_and_streamed_batches_train_the_same_student(dataset, teacher):
     """Loading the entries into RAM once or reading each batch from the memory maps gives
     the same rows for the same indices, hence the same run."""

@@ -63,6 +63,12 @@ USER_ERRORS = (
 EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
 
 
+#: ``collect``'s default ``--num-envs`` without frames or workers (at most one per episode):
+#: 256 LunarLander episodes collected 0.07× as fast as a bare gymnasium loop with one env,
+#: 0.53× with 16 and 0.81× with 64 (``benchmarks/collect_speed.py``)
+BATCHED_ENVS = 64
+
+
 def _bounded(kind: type, low: float, *, strict: bool, high: float | None = None) -> Callable[[str], float]:
     """An argparse type: ``kind(value)`` within [low, high) (``strict``: above ``low``), so a
     bad value stops at the parser (exit 2) with a message, not deep in the library."""
@@ -148,6 +154,9 @@ def _collect(args: argparse.Namespace) -> dict:
     teacher, env_factory = load_named_teacher(spec, args.weights)
     teacher.to(args.device)
     env_kwargs = {"from_pixels": True} if args.frame_size is not None else {}
+    if args.num_envs is None:  # batched envs pay TorchRL's per-step cost once for all; rendering gains nothing
+        alone = args.frame_size is None and args.workers == 1 and args.ray_address is None
+        args.num_envs = BATCHED_ENVS if alone else 1
     remote = args.workers > 1 or args.ray_address is not None or args.num_envs > 1  # these need a factory
     env = functools.partial(env_factory, **env_kwargs) if remote else env_factory(**env_kwargs)
     size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
@@ -194,7 +203,7 @@ def _pool_size(
     if args.prototypes is not None or args.slots is not None:
         raise ValueError("--size auto searches the pool size that --prototypes/--slots fix: drop one or the other.")
     sizing = SizeSearchConfig(max_prototypes=args.max_prototypes, epochs=args.search_epochs)
-    search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=args.out, device=args.device)
+    search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=args.out, device=args.device, compile=args.compile)
     prototypes, slots = search.search(resume=not args.restart)
     if world()[0] == 0:
         plot_size_search(search.record, Path(args.out) / "size_search")
@@ -219,7 +228,9 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
     student = SharedPWNet(teacher, *_pool_size(args, teacher, dataset, cfg))
     student.check_env(env_factory())
     if not args.online:
-        return Distiller(student, dataset, cfg, out_dir=args.out, logger=args.logger, device=args.device)
+        return Distiller(
+            student, dataset, cfg, out_dir=args.out, logger=args.logger, device=args.device, compile=args.compile
+        )
     online = OnlineConfig(
         rounds=args.online,
         frames_per_round=args.online_frames,
@@ -237,6 +248,7 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
         out_dir=args.out,
         logger=args.logger,
         device=args.device,
+        compile=args.compile,
     )
 
 
@@ -451,7 +463,10 @@ def _collect_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
     p.add_argument("--workers", type=POSITIVE_INT, default=1, help="env worker processes (MultiSyncCollector)")
     p.add_argument(
-        "--num-envs", type=POSITIVE_INT, default=1, help="envs stepping together in this process (8-16 without frames)"
+        "--num-envs",
+        type=POSITIVE_INT,
+        default=None,
+        help=f"envs stepping together in this process (default: {BATCHED_ENVS} without frames or workers, else 1)",
     )
     p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
 
@@ -489,6 +504,12 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="at each push, re-seed prototypes no slot uses while slots share others (DistillConfig.collapse_guard)",
+    )
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="compile the training step with torch.compile (faster steps after seconds of compiling; "
+        "on a CPU it needs a C++ compiler)",
     )
     p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")

@@ -12,9 +12,11 @@ save it (:func:`_compact`).
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import shutil
 import warnings
+from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator
 from itertools import islice
 from pathlib import Path
@@ -50,6 +52,10 @@ __all__ = ["collect_teacher_dataset"]
 
 #: the two ways a teacher acts, as ``meta.json`` names them
 _MODES = {ExplorationType.DETERMINISTIC: "deterministic", ExplorationType.RANDOM: "random"}
+#: the fewest steps each of ``num_envs`` > 1 envs takes per collector batch: every batch costs
+#: the collector a fixed overhead, and 8 steps (250 frames over 32 envs) left LunarLander at
+#: 0.50 of a bare loop where 32 steps reached 0.76 (32 envs, 32 episodes, 2 cores)
+_MIN_ENV_STEPS = 32
 #: where a TorchRL env built with ``from_pixels=True`` puts its rendered frame
 _PIXELS = "pixels"
 
@@ -131,8 +137,8 @@ def collect_teacher_dataset(
         max_frames: safety bound on collected states (the scratch buffer grows with the
             rows actually kept, it is not allocated at this size).
         frames_per_batch: collector batch size (per worker; with ``num_envs`` > 1, split
-            over the envs: ``ceil(frames_per_batch / num_envs)`` steps each). It does not
-            change which episodes are kept.
+            over the envs: ``ceil(frames_per_batch / num_envs)`` steps each, at least
+            32). It does not change which episodes are kept.
         seed: env and exploration seed.
         num_envs: envs stepping together in this process, the teacher acting on all of
             them in one batched call per step (at most ``episodes`` are made); > 1 needs an
@@ -351,7 +357,7 @@ def _local_collector(
         )
     batched = _framed(_batched_env(env, probe, num_envs), frame_size)
     batched.set_seed(seed)
-    batch = num_envs * math.ceil(frames_per_batch / num_envs)
+    batch = num_envs * max(math.ceil(frames_per_batch / num_envs), _MIN_ENV_STEPS)
     # a whole number of batches: the collector would otherwise warn that it rounds up
     total = math.ceil(common["total_frames"] / batch) * batch
     return Collector(
@@ -505,28 +511,37 @@ def _make_framed(factory: Callable[[], EnvBase], frame_size: tuple[int, int]) ->
 
 def _episodes(batches: Iterable[TensorDictBase], whole: bool, by_time: bool = False) -> Iterator[TensorDictBase]:
     """Complete episodes. ``whole``: each batch is one already; otherwise cut ``[streams, T]``
-    batches at ``("next", "done")``, holding each stream's unfinished tail for its next batch
+    batches at ``("next", "done")``, holding each stream's unfinished parts for its next batch
     (in-flight episodes are never yielded). Within a batch, stream by stream, or with
     ``by_time`` in the order they end (on the same step: by stream), as envs stepping
-    together end them."""
+    together end them.
+
+    Each batch is cut with one ``split`` of its stream-major rows and each episode is
+    concatenated once, when it ends: indexing and concatenating stream by stream on every
+    batch took a third of a 32-env LunarLander collection."""
     if whole:
         yield from batches
         return
-    pending: dict[int, TensorDictBase] = {}
+    pending: dict[int, list[TensorDictBase]] = defaultdict(list)
     for batch in batches:
         batch = batch if batch.batch_dims == 2 else batch.unsqueeze(0)
-        done = batch["next", "done"].reshape(batch.shape)
-        # (stream, step) of each end, sorted by stream then step, or by step then stream
-        ends = done.T.nonzero().flip(-1) if by_time else done.nonzero()
-        starts = [0] * batch.shape[0]
-        for i, end in ends.tolist():
-            part = batch[i, starts[i] : end + 1]
-            yield torch.cat([pending.pop(i), part]) if i in pending else part
-            starts[i] = end + 1
-        for i, start in enumerate(starts):
-            if start < batch.shape[1]:
-                rest = batch[i, start:]
-                pending[i] = torch.cat([pending[i], rest]) if i in pending else rest
+        steps = batch.shape[1]
+        done = batch["next", "done"].reshape(-1)
+        ends = set((done.nonzero().squeeze(-1) + 1).tolist())  # flat row after each end
+        bounds = sorted(ends | set(range(0, done.numel() + 1, steps)))
+        parts = batch.reshape(-1).split([b - a for a, b in itertools.pairwise(bounds)])
+        ended = []
+        for start, stop, part in zip(bounds[:-1], bounds[1:], parts, strict=True):
+            stream = start // steps
+            pending[stream].append(part)
+            if stop in ends:
+                order = ((stop - 1) % steps, stream) if by_time else (stream, (stop - 1) % steps)
+                ended.append((order, _joined(pending.pop(stream))))
+        yield from (episode for _, episode in sorted(ended, key=lambda item: item[0]))
+
+
+def _joined(parts: list[TensorDictBase]) -> TensorDictBase:
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 def _labelled(

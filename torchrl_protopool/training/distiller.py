@@ -6,6 +6,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import InitVar, asdict, dataclass, field
@@ -202,6 +203,15 @@ class Distiller:
         split: ``(training rows, held-out rows, held-out episodes)`` instead of
             :func:`~torchrl_protopool.data.episode_split`'s by ``config.val_fraction``: rows in
             neither are never trained on (e.g. states kept aside to compare this student with others).
+        compile: run the one-student step's loss and its backward through ``torch.compile``
+            (Inductor; on a CPU it needs a C++ compiler). Measured on one CPU thread at batch
+            32 (``benchmarks/step_floor.py [--compile]``): the bare step 1.58 → 0.83 ms at a 64-d
+            latent, 2.31 → 1.36 ms at 1536-d; a 1,000,000 × 1536-d epoch 77.6 → 59.2 s; after
+            5-15 s of compiling (again for the last, shorter batch and when the representation
+            freezes). Runs stay deterministic and
+            resume bit-identically, and the Gumbel noise is drawn as without it, but the fused
+            arithmetic rounds differently: not the same weights as an eager run, so a run
+            should not change it midway. Several ``seeds`` (the vmapped step) are refused.
 
     Examples:
         >>> distiller = Distiller(student, dataset, DistillConfig(epochs=30), out_dir="runs/s0")
@@ -225,6 +235,7 @@ class Distiller:
         device: torch.device | str | None = None,
         in_memory: bool | None = None,
         split: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None,
+        compile: bool = False,
     ) -> None:
         self.dataset = dataset
         self.config = config or DistillConfig()
@@ -239,6 +250,12 @@ class Distiller:
         )
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1
+        if compile and self.stacked:
+            raise ValueError(
+                f"compile=True compiles the one-student step; these {len(self.seeds)} seeds train vmapped: "
+                "drop compile, or train them one Distiller per seed."
+            )
+        self.compile = compile
         self.loss_module = loss_module or PrototypeDistillationLoss(
             self.students if self.stacked else student, distill=self.config.distill
         )
@@ -252,6 +269,9 @@ class Distiller:
         for s in self.students:
             s.head.to(self.device)
         self.loss_module.to(self.device)
+        # fallback_random: the Gumbel noise from torch's own generator, as without compile
+        losses = self.loss_module.losses
+        self._losses = torch.compile(losses, dynamic=False, options={"fallback_random": True}) if compile else losses
         self.in_memory = in_memory
         #: after :meth:`fit`, per student the fidelity gate's report (see ``DistillConfig.gate``)
         self.fidelity: list[dict] = []
@@ -467,7 +487,7 @@ class Distiller:
             return {k: v for k, v in self.loss_module(self._data[index]).items() if k.startswith("loss_")}
         values = self._data.tensors(index[0])
         n_inputs = len(self.loss_module.student_network.in_keys)
-        return self.loss_module.losses(values[:n_inputs], *values[n_inputs:])
+        return self._losses(values[:n_inputs], *values[n_inputs:])
 
     def _check_finite(self, terms: dict[str, torch.Tensor], total: torch.Tensor) -> None:
         if not torch.isfinite(total).all():
@@ -536,7 +556,9 @@ class Distiller:
         """Train epoch ``e``, push if scheduled, keep the best, log and checkpoint."""
         scale, tau = self._set_epoch_schedules(e)
         lr = self.optimizer.param_groups[0]["lr"]
+        start = time.perf_counter()
         members = self._train_epoch(e)
+        train_s = time.perf_counter() - start
         self.scheduler.step()
         self._from_stacked()
         pushed = e in self.push_epochs
@@ -555,6 +577,7 @@ class Distiller:
             gumbel_tau=tau,
             pushed=pushed,
             reseeded=reseeded,
+            train_s=train_s,
         )
         self.history.append(stats)
         self.epoch += 1

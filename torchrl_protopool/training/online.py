@@ -260,7 +260,10 @@ class OnlineDistiller(Distiller):
             out_dir=self.out_dir / "retrain" if self.out_dir is not None else None,
             logger=None,
             progress=self.progress,
+            device=self.device,
+            in_memory=self.in_memory,
             split=(self.train_rows, self.val_rows, self.val_episodes) if self.online.keep == "faithful" else None,
+            compile=self.compile,
         )
         self.retrain_history = final.fit(resume=resume)
         if self.out_dir is not None and self.writer:

@@ -123,6 +123,7 @@ class PoolSizeSearch:
         progress: a tqdm bar over the candidates, and the final run's.
         device: where the heads train (as :class:`Distiller`'s).
         in_memory: as :class:`Distiller`'s.
+        compile: as :class:`Distiller`'s (each candidate compiles its own step).
 
     Attributes:
         reference: the reference's held-out metric (``"accuracy"`` or ``"mse"``), ``value``
@@ -153,6 +154,7 @@ class PoolSizeSearch:
         progress: bool = True,
         device: torch.device | str | None = None,
         in_memory: bool | None = None,
+        compile: bool = False,
     ) -> None:
         self.teacher, self.dataset = teacher, dataset
         self.config = config or DistillConfig()
@@ -161,6 +163,7 @@ class PoolSizeSearch:
             raise ValueError("the size search judges candidates on held-out episodes: set val_fraction above 0.")
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.logger, self.progress, self.device, self.in_memory = logger, progress, device, in_memory
+        self.compile = compile
         self.writer = world()[0] == 0  # under torch.distributed rank 0 alone writes
         self.reference: dict | None = None
         self.candidates: list[dict] = []
@@ -292,6 +295,7 @@ class PoolSizeSearch:
                 progress=self.progress,
                 device=self.device,
                 in_memory=self.in_memory,
+                compile=self.compile,
             )
             self.distiller.fit(resume=resume)
         return self.distiller
@@ -312,6 +316,7 @@ class PoolSizeSearch:
             progress=False,
             device=self.device,
             in_memory=self.in_memory,
+            compile=self.compile,
         )
         if self.reference is None:
             self._measure_reference(distiller)
