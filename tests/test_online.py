@@ -220,3 +220,31 @@ def test_keep_faithful_resumes_in_the_middle_of_the_rounds(teacher, dataset, tmp
     assert resumed.selection == whole.selection
     for name, value in whole.student.head.state_dict().items():
         assert torch.equal(value, resumed.student.head.state_dict()[name]), name
+
+
+def test_the_retrained_student_trains_where_and_as_the_rounds_did(teacher, dataset, tmp_path, monkeypatch):
+    """keep="retrain": the fresh student's Distiller gets the device, the in-memory choice and
+    compile of the online one (a GPU run must not retrain on another device)."""
+    seen = []
+
+    class Recording(Distiller):
+        def __init__(self, *args, **kwargs):
+            seen.append({k: kwargs.get(k) for k in ("device", "in_memory", "compile")})
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(online_module, "Distiller", Recording)
+    d = OnlineDistiller(
+        SharedPWNet(teacher, 6, 2),
+        dataset,
+        _config(),
+        teacher=teacher,
+        env_factory=lambda: make_env("LunarLander-v3"),
+        online=OnlineConfig(rounds=1, frames_per_round=100, epochs_per_round=1, eval_episodes=0, keep="retrain"),
+        out_dir=tmp_path,
+        logger=None,
+        progress=False,
+        device="cpu",
+        in_memory=False,
+    )
+    d.fit()
+    assert seen == [{"device": d.device, "in_memory": False, "compile": False}]

@@ -64,8 +64,8 @@ EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": E
 
 
 #: ``collect``'s default ``--num-envs`` without frames or workers (at most one per episode):
-#: 256 LunarLander episodes collected 0.07× as fast as a bare gymnasium loop with one env,
-#: 0.53× with 16 and 0.81× with 64 (``benchmarks/collect_speed.py``)
+#: 256 LunarLander episodes collected 0.075× as fast as a bare gymnasium loop with one env,
+#: 0.51× with 16 and 0.83× with 64 (``benchmarks/collect_speed.py``)
 BATCHED_ENVS = 64
 
 

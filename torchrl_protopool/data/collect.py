@@ -109,17 +109,20 @@ def collect_teacher_dataset(
     TorchRL's :class:`~torchrl.envs.GymWrapper`) when the factory makes a TorchRL
     ``GymEnv``/``GymWrapper`` that gymnasium can rebuild from its spec, else in TorchRL's
     :class:`~torchrl.envs.SerialEnv`. Measured on LunarLander-v3 with the demo teacher on 2
-    busy CPU cores (``benchmarks/collect_speed.py``: kept states/s over those of a bare
-    gymnasium loop of the same network): one env 0.08, the vector env 0.23 (4 envs), 0.37
-    (8) and 0.50 (16), i.e. 3×, 4.7× and 6.3× one env. Stepping the envs alone, ``SerialEnv``
+    CPU cores (``benchmarks/collect_speed.py``, 256 episodes: kept states/s over those of a
+    bare gymnasium loop of the same network): one env 0.075, the vector env 0.51 (16 envs),
+    0.83 (64) and 0.81 (128), i.e. 6.8× and 11× one env; TorchRL's step costs about 1 ms per batch
+    whatever its size, so more envs share it (before each batch was cut with one split, the
+    ratio levelled off near 0.5 from 16 envs). Stepping the envs alone, ``SerialEnv``
     reached 0.11 (4) to 0.18 (16) where the vector env reached 0.25 to 0.73, as each of its
     sub-envs keeps its TorchRL wrapper's per-step cost, and TorchRL's ``GymEnv(name,
     num_envs=n)`` (gymnasium's subprocess ``AsyncVectorEnv``) 0.20 (8), and it loses the state
     observation beside ``"pixels"``. With frames, every env renders and shrinks its own (one
-    env already runs at ~0.67 of a bare render-and-shrink loop) and the episodes still running
-    when the last kept one ends are rendered for nothing: more envs gained little or nothing
-    (0.8-1.2× one env, 3 to 30 episodes). ``num_envs`` stays 1 by default because another
-    value keeps other episodes: the same seed would give another dataset.
+    env runs at 0.72 of a bare render-and-shrink loop) and the episodes still running when the
+    last kept one ends are rendered for nothing: more envs lose (30 episodes: 0.63 with 16
+    envs, 0.61 with 30). ``num_envs`` stays 1 by default because another value keeps other
+    episodes: the same seed would give another dataset (``protopool collect`` steps 64 without
+    frames or workers).
 
     Args:
         env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``,
@@ -142,8 +145,8 @@ def collect_teacher_dataset(
         seed: env and exploration seed.
         num_envs: envs stepping together in this process, the teacher acting on all of
             them in one batched call per step (at most ``episodes`` are made); > 1 needs an
-            env factory. Each value keeps its own episodes for a seed; without frames, 8 to
-            16 collect LunarLander 4.7-6.3× faster than 1; with frames, 1 is about as fast.
+            env factory. Each value keeps its own episodes for a seed; without frames, 16
+            to 64 collect LunarLander 6.8-11× faster than 1; with frames, 1 is fastest.
         workers: env worker processes (TorchRL's ``MultiSyncCollector``, one env each).
         ray_address: run the ``workers`` on a Ray cluster instead (TorchRL's
             ``RayCollector``, one remote collector per worker, 1 CPU each), e.g.
@@ -217,6 +220,7 @@ def collect_teacher_dataset(
         if path is not None and not replacing:
             shutil.rmtree(Path(path) / "buffer", ignore_errors=True)  # the rows of a killed collection
         meta = _meta(teacher, len(rows), returns, exploration_type, epsilon, seed)
+        meta.update(num_envs=num_envs, workers=workers)  # each count keeps other episodes for a seed
         # replacing a dataset (overwrite): the new rows are built aside and save() swaps them in
         # with their meta.json, so a collection killed before the swap leaves the old one whole
         where = scratch / "new" if replacing else (Path(path) if path is not None else None)
