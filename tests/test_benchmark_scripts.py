@@ -11,6 +11,8 @@ import pytest
 import sizing
 import step_floor
 
+from torchrl_protopool.training.distiller import cpp_compiler
+
 
 def test_gpu_speed_script_runs_and_writes_its_ratios(tmp_path):
     out = tmp_path / "gpu"
@@ -20,7 +22,9 @@ def test_gpu_speed_script_runs_and_writes_its_ratios(tmp_path):
     assert saved["plain_loop_epoch_s"]["ratio"] > 0 and [f["batch"] for f in results["forward"]] == [1, 256]
 
 
-@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize(
+    "compiled", [False, pytest.param(True, marks=pytest.mark.skipif(cpp_compiler() is None, reason="no C++ compiler"))]
+)
 def test_step_floor_times_the_bare_step(tmp_path, monkeypatch, compiled):
     argv = ["step_floor", "--dims", "8", "--steps", "20", "--repeats", "2", "--out", str(tmp_path)]
     monkeypatch.setattr(sys, "argv", argv + (["--compile"] if compiled else []))

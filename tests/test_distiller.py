@@ -17,6 +17,8 @@ from torchrl_protopool import (
     TeacherDataset,
 )
 from torchrl_protopool.evaluation import dataset_fidelity
+from torchrl_protopool.training import distiller as distiller_module
+from torchrl_protopool.training.distiller import cpp_compiler
 
 
 def _config(epochs=8, batch_size=64, **kw):
@@ -115,6 +117,7 @@ def test_nan_latents_stop_training_clearly(dataset, teacher, tmp_path):
         distiller.fit()
 
 
+@pytest.mark.skipif(cpp_compiler() is None, reason="torch.compile on the CPU needs a C++ compiler")
 def test_compiled_step_is_deterministic_resumes_exactly_and_learns_as_eager(dataset, teacher, tmp_path):
     """compile=True: the same weights twice, a resumed run equal to an uninterrupted one
     (the last, shorter batch and the frozen phase each compile their own graph), the
@@ -139,6 +142,12 @@ def test_compiled_step_is_deterministic_resumes_exactly_and_learns_as_eager(data
     assert history[0]["loss"] == pytest.approx(eager[0]["loss"], rel=1e-4)
     with pytest.raises(ValueError, match="one Distiller per seed"):
         Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(2), seeds=[0, 1], logger=None, compile=True)
+
+
+def test_compile_without_a_cpp_compiler_is_refused_with_the_fix(dataset, teacher, monkeypatch):
+    monkeypatch.setattr(distiller_module.shutil, "which", lambda name: None)
+    with pytest.raises(ValueError, match=r"needs a C\+\+ compiler"):
+        Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(2), logger=None, device="cpu", compile=True)
 
 
 def test_in_memory_and_streamed_batches_train_the_same_student(dataset, teacher):

@@ -6,6 +6,8 @@ import copy
 import dataclasses
 import hashlib
 import json
+import os
+import shutil
 import time
 import warnings
 from collections.abc import Sequence
@@ -44,6 +46,13 @@ __all__ = ["DistillConfig", "Distiller", "NonFiniteLossError"]
 RESUMABLE_CHANGES = ("epochs", "gate")
 #: settings that checkpoints written before they existed do not record, and the value those runs had
 ADDED_SETTINGS = {"collapse_guard": False}
+
+
+def cpp_compiler() -> str | None:
+    """The C++ compiler ``torch.compile`` would build CPU kernels with (``$CXX``, ``g++``,
+    ``clang++`` or ``c++`` on the PATH), or ``None``."""
+    names = [os.environ.get("CXX"), "g++", "clang++", "c++"]
+    return next((path for name in names if name and (path := shutil.which(name))), None)
 
 
 def dataset_fingerprint(dataset: TeacherDataset) -> str:
@@ -250,6 +259,11 @@ class Distiller:
         )
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1
+        if compile and resolve_device(device).type == "cpu" and cpp_compiler() is None:
+            raise ValueError(
+                "compile=True on the CPU needs a C++ compiler for torch.compile (g++, clang++ or $CXX on the PATH): "
+                "install one (e.g. apt install g++), or drop compile."
+            )
         if compile and self.stacked:
             raise ValueError(
                 f"compile=True compiles the one-student step; these {len(self.seeds)} seeds train vmapped: "
