@@ -217,10 +217,10 @@ class Distiller:
             32 (``benchmarks/step_floor.py [--compile]``): the bare step 1.58 → 0.83 ms at a 64-d
             latent, 2.31 → 1.36 ms at 1536-d; a 1,000,000 × 1536-d epoch 77.6 → 59.2 s; after
             5-15 s of compiling (again for the last, shorter batch and when the representation
-            freezes). Runs stay deterministic and
-            resume bit-identically, and the Gumbel noise is drawn as without it, but the fused
-            arithmetic rounds differently: not the same weights as an eager run, so a run
-            should not change it midway. Several ``seeds`` (the vmapped step) are refused.
+            freezes). Runs stay deterministic and resume bit-identically, and the Gumbel noise
+            is drawn as without it, but the fused arithmetic rounds differently: not the same
+            weights as an eager run, so a run should not change it midway. Several ``seeds``
+            (the vmapped step) are refused, as is the CPU without a C++ compiler.
 
     Examples:
         >>> distiller = Distiller(student, dataset, DistillConfig(epochs=30), out_dir="runs/s0")
@@ -259,17 +259,6 @@ class Distiller:
         )
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1
-        if compile and resolve_device(device).type == "cpu" and cpp_compiler() is None:
-            raise ValueError(
-                "compile=True on the CPU needs a C++ compiler for torch.compile (g++, clang++ or $CXX on the PATH): "
-                "install one (e.g. apt install g++), or drop compile."
-            )
-        if compile and self.stacked:
-            raise ValueError(
-                f"compile=True compiles the one-student step; these {len(self.seeds)} seeds train vmapped: "
-                "drop compile, or train them one Distiller per seed."
-            )
-        self.compile = compile
         self.loss_module = loss_module or PrototypeDistillationLoss(
             self.students if self.stacked else student, distill=self.config.distill
         )
@@ -279,6 +268,8 @@ class Distiller:
                 f"{len(self.seeds)} seeds: build it from the list of students."
             )
         self.device = resolve_device(device)
+        self._check_compile(compile)
+        self.compile = compile
         self.home = next(iter(student.encoder.parameters()), torch.empty(0)).device
         for s in self.students:
             s.head.to(self.device)
@@ -308,6 +299,18 @@ class Distiller:
         last_push = max(self.push_epochs, default=-1)
         self.best_from = max(last_push + 1, cfg.epochs - cfg.freeze_last)
         self._reset_state()
+
+    def _check_compile(self, compile: bool) -> None:
+        if compile and self.device.type == "cpu" and cpp_compiler() is None:
+            raise ValueError(
+                "compile=True on the CPU needs a C++ compiler for torch.compile (g++, clang++ or $CXX on the PATH): "
+                "install one (e.g. apt install g++), or drop compile."
+            )
+        if compile and self.stacked:
+            raise ValueError(
+                f"compile=True compiles the one-student step; these {len(self.seeds)} seeds train vmapped: "
+                "drop compile, or train them one Distiller per seed."
+            )
 
     def _use_dataset(self, dataset: TeacherDataset) -> None:
         """Train on ``dataset``; only the stored keys the loss reads are gathered (not
