@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import matplotlib
@@ -29,7 +30,7 @@ import torch
 from torchrl_protopool import SharedPWNet, Teacher, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
-from torchrl_protopool.training import DistillConfig, Distiller, PoolSizeSearch
+from torchrl_protopool.training import DistillConfig, Distiller, PoolSizeSearch, SizeSearchConfig
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -47,12 +48,19 @@ def dataset_for(name: str, data_dir: Path) -> TeacherDataset:
     return collect_teacher_dataset(env_factory(), teacher, EPISODES.get(name, 30), path, seed=0)
 
 
-def _distilled(teacher: Teacher, dataset: TeacherDataset, seed: int, size: tuple[int, int] | None, out: Path) -> dict:
-    """One student (``size`` None: auto-sized) trained in ``out``: the student and its facts."""
+def _distilled(
+    teacher: Teacher,
+    dataset: TeacherDataset,
+    seed: int,
+    size: tuple[int, int] | None,
+    out: Path,
+    sizing: SizeSearchConfig | None = None,
+) -> dict:
+    """One student (``size`` None: auto-sized with ``sizing``) trained in ``out``: the student and its facts."""
     cfg = DistillConfig(seed=seed)
     t0 = time.perf_counter()
     if size is None:
-        search = PoolSizeSearch(teacher, dataset, cfg, out_dir=out, logger=None, progress=False, device="cpu")
+        search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=out, logger=None, progress=False, device="cpu")
         distiller = search.fit()
         size, curve = search.chosen, search.candidates
     else:
@@ -71,7 +79,7 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
     teacher, env_factory = load_named_teacher(name)
     work = Path(args.work_dir) / name / f"seed{seed}"
     default = _distilled(teacher, dataset, seed, tuple(args.default_size), work / "default")
-    auto = _distilled(teacher, dataset, seed, None, work / "auto")
+    auto = _distilled(teacher, dataset, seed, None, work / "auto", search_config(args))
     policies = {"teacher": teacher.actor, "default": default["student"], "auto": auto["student"]}
     res = evaluate(
         env_factory, policies, args.eval_episodes, seed=10_000 + 1_000 * seed, teacher=teacher, progress=False
@@ -82,7 +90,15 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
         row[kind] = {**trained["facts"], "return_mean": res[kind]["return_mean"], "return_se": res[kind]["return_se"]}
         row[kind]["ratio"] = res[kind]["return_mean"] / row["teacher_return"]
     row["auto"]["curve"] = auto["curve"]
+    row["auto"]["tolerance"] = asdict(search_config(args).tolerance)
     return row
+
+
+def search_config(args: argparse.Namespace) -> SizeSearchConfig:
+    """The library's search, with ``--mse-gap`` / ``--accuracy-gap`` / ``--ratio`` where given."""
+    tolerance = SizeSearchConfig().tolerance
+    given = {"ratio": args.ratio, "accuracy_gap": args.accuracy_gap, "mse_gap": args.mse_gap}
+    return SizeSearchConfig(tolerance=replace(tolerance, **{k: v for k, v in given.items() if v is not None}))
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -144,6 +160,11 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--default-size", type=int, nargs=2, default=[8, 2], metavar=("P", "S"))
+    parser.add_argument("--ratio", type=float, default=None, help="search tolerance: × the reference's error")
+    parser.add_argument(
+        "--accuracy-gap", type=float, default=None, help="search tolerance: accuracy below the reference"
+    )
+    parser.add_argument("--mse-gap", type=float, default=None, help="search tolerance: MSE above the reference")
     parser.add_argument("--out", default="benchmarks/results/sizing")
     parser.add_argument("--data-dir", default="/tmp/protopool-sizing/data", help="teacher datasets (not committed)")
     parser.add_argument("--work-dir", default="/tmp/protopool-sizing/runs", help="student runs (not committed)")
