@@ -79,7 +79,8 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
     teacher, env_factory = load_named_teacher(name)
     work = Path(args.work_dir) / name / f"seed{seed}"
     default = _distilled(teacher, dataset, seed, tuple(args.default_size), work / "default")
-    auto = _distilled(teacher, dataset, seed, None, work / "auto", search_config(args))
+    sizing = search_config(args)
+    auto = _distilled(teacher, dataset, seed, None, work / "auto", sizing)
     policies = {"teacher": teacher.actor, "default": default["student"], "auto": auto["student"]}
     res = evaluate(
         env_factory, policies, args.eval_episodes, seed=10_000 + 1_000 * seed, teacher=teacher, progress=False
@@ -90,7 +91,7 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
         row[kind] = {**trained["facts"], "return_mean": res[kind]["return_mean"], "return_se": res[kind]["return_se"]}
         row[kind]["ratio"] = res[kind]["return_mean"] / row["teacher_return"]
     row["auto"]["curve"] = auto["curve"]
-    row["auto"]["tolerance"] = asdict(search_config(args).tolerance)
+    row["auto"]["tolerance"] = asdict(sizing.tolerance)
     return row
 
 

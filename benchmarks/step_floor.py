@@ -24,6 +24,7 @@ import torch
 
 from torchrl_protopool.evaluation import mean_se
 from torchrl_protopool.modules.prototype_head import PrototypeHead
+from torchrl_protopool.training.distiller import compiled_step
 
 
 def step_seconds(
@@ -36,7 +37,7 @@ def step_seconds(
     opt = torch.optim.Adam(head.parameters(), lr=0.01, weight_decay=1e-8, **{adam: True})
     loss = core_speed.plain_loss
     if compiled:
-        loss = torch.compile(loss, dynamic=False, options={"fallback_random": True})
+        loss = compiled_step(loss)
         core_speed.plain_step(head, latents[:batch], labels[:batch], opt, loss)  # compiles, not timed
     per_step = []
     for _ in range(repeats):

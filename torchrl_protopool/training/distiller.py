@@ -10,7 +10,7 @@ import os
 import shutil
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import InitVar, asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -53,6 +53,13 @@ def cpp_compiler() -> str | None:
     ``clang++`` or ``c++`` on the PATH), or ``None``."""
     names = [os.environ.get("CXX"), "g++", "clang++", "c++"]
     return next((path for name in names if name and (path := shutil.which(name))), None)
+
+
+def compiled_step(fn: Callable) -> Callable:
+    """``fn`` through ``torch.compile`` as ``Distiller(compile=True)`` runs its step: static
+    shapes, and random numbers from torch's own generator (``fallback_random``), so the Gumbel
+    noise is the eager run's."""
+    return torch.compile(fn, dynamic=False, options={"fallback_random": True})
 
 
 def dataset_fingerprint(dataset: TeacherDataset) -> str:
@@ -274,9 +281,8 @@ class Distiller:
         for s in self.students:
             s.head.to(self.device)
         self.loss_module.to(self.device)
-        # fallback_random: the Gumbel noise from torch's own generator, as without compile
         losses = self.loss_module.losses
-        self._losses = torch.compile(losses, dynamic=False, options={"fallback_random": True}) if compile else losses
+        self._losses = compiled_step(losses) if compile else losses
         self.in_memory = in_memory
         #: after :meth:`fit`, per student the fidelity gate's report (see ``DistillConfig.gate``)
         self.fidelity: list[dict] = []
