@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
+from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_protopool import SharedPWNet, SpecMismatchError, make_env, wrap_teacher
 from torchrl_protopool.modules import PrototypeHead
@@ -27,6 +28,37 @@ def test_discrete_student_keys_and_action_encoding(categorical):
     assert env.action_spec.is_in(td["action"])
     assert td["action"].shape == (() if categorical else (4,))
     assert int(td["action"].argmax() if not categorical else td["action"]) == int(td["logits"].argmax())
+
+
+@pytest.mark.parametrize("categorical", [False, True])
+def test_greedy_action_is_the_distributions_mode(categorical):
+    """The student's greedy action skips building the distribution: it must be the mode the
+    distribution returns (ties and NaN logits included, under DETERMINISTIC, MODE and no
+    context)."""
+    env = make_env("LunarLander-v3", categorical_action_encoding=categorical)
+    student = SharedPWNet(wrap_teacher(load_demo_teacher(env), env=env), 6, 2)
+    to_action = student.module[-1]
+    logits = torch.randn(64, 4)
+    logits[:8, 1] = logits[:8, 3] = logits[:8].max(-1).values + 1  # ties between actions 1 and 3
+    logits[8:12] = 0.0  # all equal
+    logits[12, 2] = float("nan")
+
+    def action(logits, exploration):
+        td = TensorDict(logits=logits, batch_size=logits.shape[:-1])
+        if exploration is None:
+            return to_action(td)["action"]
+        with set_exploration_type(exploration):
+            return to_action(td)["action"]
+
+    dist = to_action.get_dist(TensorDict(logits=logits, batch_size=[64]))
+    for exploration in (ExplorationType.DETERMINISTIC, ExplorationType.MODE, None):
+        greedy = action(logits, exploration)
+        assert greedy.dtype == dist.mode.dtype and torch.equal(greedy, dist.mode)
+    if categorical:
+        assert (greedy[:8] == 1).all()  # the first of the tied maxima
+    else:
+        assert (greedy[:8, [1, 3]] == 1).all() and int(greedy[:8].sum()) == 16  # both maxima set
+    assert env.action_spec.is_in(action(logits[20], ExplorationType.DETERMINISTIC))  # one state, no tie
 
 
 def test_continuous_student_actions_in_spec(continuous_teacher):
@@ -101,8 +133,6 @@ def test_spec_mismatch(teacher):
 
 
 def test_discrete_student_samples_only_when_exploring(teacher):
-    from torchrl.envs import ExplorationType, set_exploration_type
-
     student = SharedPWNet(teacher, 8, 2).eval()
     td = make_env("LunarLander-v3").reset()
     with torch.no_grad():

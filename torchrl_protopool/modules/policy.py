@@ -8,17 +8,18 @@ from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule, TensorDictSequential
+from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule, TensorDictSequential, skip_existing
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, ExplorationType, exploration_type
 from torchrl.modules.distributions import OneHotCategorical
 
 from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import SpecMismatchError, Teacher
+from torchrl_protopool.modules.tensor_out import TensorOutModule
 
 __all__ = ["SpecMismatchError", "StudentPolicy", "check_action_spec", "default_activations", "module_device"]
 
@@ -33,22 +34,39 @@ def module_device(module: nn.Module) -> torch.device:
     return torch.device("cpu")
 
 
-class _TensorOut(TensorDictModule):
-    """A TensorDictModule that sets its plain-tensor outputs as they are.
+class _CategoricalAction(ProbabilisticTensorDictModule):
+    """A categorical distribution over the logits (one-hot for a one-hot spec), whose greedy
+    action is computed without building the distribution.
 
-    TensorDictModule's writer passes every output through ``TensorDict.from_any``, which
-    runs importlib's ``find_spec("pandas")`` each time: measured 0.11 ms per output, i.e.
-    most of a student's forward at batch 1 (it writes five)."""
+    Under ``DETERMINISTIC`` or ``MODE`` exploration (the acting default) it writes the mode
+    the distribution would return, ties included, without its construction and argument
+    checks: that was a third of a student's forward at batch 1 on the demo's teacher. Other
+    exploration types (a sample under ``RANDOM``) go through the distribution as usual.
+    """
 
-    def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None) -> TensorDictBase:
-        out_keys = self.out_keys_source if out_keys is None else out_keys
-        if tensordict_out is not None or self.inplace is not True or len(tensors) != len(out_keys):
-            return super()._write_to_tensordict(tensordict, tensors, tensordict_out, out_keys)
-        for key, tensor in zip(out_keys, tensors, strict=True):
-            if not isinstance(tensor, torch.Tensor):
-                return super()._write_to_tensordict(tensordict, tensors, tensordict_out, out_keys)
-            tensordict.set(key, tensor)
+    def __init__(self, logits_key: NestedKey, one_hot: bool) -> None:
+        dist = OneHotCategorical if one_hot else torch.distributions.Categorical
+        super().__init__(in_keys={"logits": logits_key}, out_keys=[keys.ACTION], distribution_class=dist)
+        self.logits_key, self.one_hot = logits_key, one_hot
+
+    def forward(self, tensordict, tensordict_out=None, _requires_sample: bool = True, **kwargs):
+        greedy = (exploration_type() or self.default_interaction_type) in _GREEDY
+        plain = isinstance(tensordict, TensorDictBase) and tensordict_out is None and not kwargs
+        logits = tensordict.get(self.logits_key, None) if plain else None
+        if not (greedy and _requires_sample and logits is not None) or skip_existing():
+            return super().forward(tensordict, tensordict_out, _requires_sample=_requires_sample, **kwargs)
+        tensordict.set(keys.ACTION, self.mode(logits))
         return tensordict
+
+    def mode(self, logits: torch.Tensor) -> torch.Tensor:
+        """The distribution's mode on ``logits``: its arithmetic on the normalised logits."""
+        normalised = logits - logits.logsumexp(-1, keepdim=True)
+        if self.one_hot:  # torchrl's OneHotCategorical: every maximum set, as an int64 one-hot
+            return (normalised == normalised.max(-1, keepdim=True)[0]).long()
+        return normalised.softmax(-1).argmax(-1)  # torch's Categorical: argmax of its probs
+
+
+_GREEDY = (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
 
 
 class _ClampToSpec(nn.Module):
@@ -90,18 +108,15 @@ class StudentPolicy(TensorDictSequential):
     def __init__(self, teacher: Teacher, head: nn.Module, config: dict, logits_key: NestedKey = keys.LOGITS) -> None:
         output_key = logits_key if teacher.discrete else keys.OUTPUT
         extra = PROTOTYPE_OUT_KEYS if isinstance(head, PrototypeHead) else []
-        head_module = _TensorOut(head, in_keys=[teacher.latent_key], out_keys=[output_key, *extra])
+        head_module = TensorOutModule(head, in_keys=[teacher.latent_key], out_keys=[output_key, *extra])
         spec = teacher.action_spec
         if teacher.discrete:
             # a distribution over the logits, like a TorchRL ProbabilisticActor: argmax under
             # ExplorationType.DETERMINISTIC, a sample under RANDOM (a student distilled with
             # KL to a sampling teacher can act as it does)
-            dist = OneHotCategorical if isinstance(spec, OneHot) else torch.distributions.Categorical
-            to_action = ProbabilisticTensorDictModule(
-                in_keys={"logits": output_key}, out_keys=[keys.ACTION], distribution_class=dist
-            )
+            to_action = _CategoricalAction(output_key, one_hot=isinstance(spec, OneHot))
         else:
-            to_action = _TensorOut(
+            to_action = TensorOutModule(
                 _ClampToSpec(spec.space.low, spec.space.high), in_keys=[output_key], out_keys=[keys.ACTION]
             )
         super().__init__(teacher.encoder, head_module, to_action)

@@ -56,11 +56,13 @@ def default_projection(latent_dim: int, hidden: int = 50) -> nn.Sequential:
     )
 
 
-def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor, y_sq: torch.Tensor | None = None) -> torch.Tensor:
     """[B, M] squared distances; unlike ``cdist(...)**2`` its gradient is finite at 0,
-    which matters right after a prototype is pushed onto a training state."""
-    sq = x.pow(2).sum(-1, keepdim=True) + y.pow(2).sum(-1) - 2 * x @ y.T
-    return sq.clamp_min(0.0)
+    which matters right after a prototype is pushed onto a training state. ``y_sq``: the
+    rows' squared norms of ``y`` when already known (the prototypes' while acting)."""
+    y_sq = y.pow(2).sum(-1) if y_sq is None else y_sq
+    # one addmm for ‖x‖² + ‖y‖² − 2 x·y: scaling by −2 is exact, so it equals the three ops
+    return torch.addmm(x.pow(2).sum(-1, keepdim=True) + y_sq, x, y.T, alpha=-2).clamp_min(0.0)
 
 
 def log_similarity(sq_distance: torch.Tensor) -> torch.Tensor:
@@ -250,7 +252,7 @@ class PrototypeHead(nn.Module):
         """[B, M] squared L2 distances in φ space between states and prototypes."""
         if isinstance(self.projection, PerPrototypeProjection):
             return self.projection.sq_distance(latent, self.prototypes)
-        return pairwise_sq_distance(self.projection(latent), self._projected_prototypes())
+        return pairwise_sq_distance(self.projection(latent), *self._projected_prototypes())
 
     def train(self, mode: bool = True) -> PrototypeHead:
         self.__dict__.pop("_acting", None)  # a mode switch drops what acting cached
@@ -270,10 +272,14 @@ class PrototypeHead(nn.Module):
             cache[name] = (key, compute())
         return cache[name][1]
 
-    def _projected_prototypes(self) -> torch.Tensor:
-        """φ(prototypes), cached while acting (see :meth:`_acting_cache`)."""
+    def _projected_prototypes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """φ(prototypes) and their squared norms, cached while acting (see :meth:`_acting_cache`)."""
         inputs = (self.prototypes, *self.projection.parameters())
-        return self._acting_cache("prototypes", inputs, lambda: self.projection(self.prototypes))
+        return self._acting_cache("prototypes", inputs, self._project_prototypes)
+
+    def _project_prototypes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        projected = self.projection(self.prototypes)
+        return projected, projected.pow(2).sum(-1)
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, ...]:
         if latent.shape[-1] != self.latent_dim:

@@ -23,6 +23,7 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import QValueModule
 
 from torchrl_protopool import keys
+from torchrl_protopool.modules.tensor_out import TensorOutModule
 
 __all__ = ["SpecMismatchError", "Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
 
@@ -169,7 +170,7 @@ def _auto_encoder(actor: TensorDictModuleBase, latent_key: NestedKey) -> tuple[T
     inner = getattr(net, "module", None)
     if isinstance(net, TensorDictModule) and isinstance(inner, nn.Sequential):
         enc_net, head = _split_sequential(inner)
-        return TensorDictModule(enc_net, in_keys=list(net.in_keys), out_keys=[latent_key]), head
+        return TensorOutModule(enc_net, in_keys=list(net.in_keys), out_keys=[latent_key]), head
     raise TeacherSplitError(
         f"cannot split {type(actor).__name__} (network {type(inner or net).__name__}) into encoder and head: "
         f"{_OPTIONS}."
@@ -179,7 +180,7 @@ def _auto_encoder(actor: TensorDictModuleBase, latent_key: NestedKey) -> tuple[T
 def _rename_out(enc: TensorDictSequential, key: NestedKey, latent_key: NestedKey) -> TensorDictModuleBase:
     if key == latent_key:
         return enc
-    copy = TensorDictModule(nn.Identity(), in_keys=[key], out_keys=[latent_key])
+    copy = TensorOutModule(nn.Identity(), in_keys=[key], out_keys=[latent_key])
     return TensorDictSequential(enc, copy, selected_out_keys=None)
 
 
@@ -210,7 +211,7 @@ def _encoder(
             raise TeacherSplitError(f"unknown encoder {encoder!r}: {_OPTIONS}.")
         if len(in_keys) != 1:
             raise TeacherSplitError(f"encoder='identity' needs an actor with one in_key, got {in_keys}.")
-        return TensorDictModule(nn.Identity(), in_keys=in_keys, out_keys=[latent_key]), None
+        return TensorOutModule(nn.Identity(), in_keys=in_keys, out_keys=[latent_key]), None
     if isinstance(encoder, TensorDictModuleBase):
         if latent_key not in encoder.out_keys:
             raise TeacherSplitError(
@@ -218,7 +219,7 @@ def _encoder(
             )
         return encoder, None
     if isinstance(encoder, nn.Module):
-        return TensorDictModule(encoder, in_keys=in_keys, out_keys=[latent_key]), None
+        return TensorOutModule(encoder, in_keys=in_keys, out_keys=[latent_key]), None
     raise TeacherSplitError(f"encoder of type {type(encoder).__name__} is not supported: {_OPTIONS}.")
 
 
