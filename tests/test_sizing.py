@@ -156,6 +156,20 @@ def test_without_a_candidate_within_tolerance_the_most_faithful_is_chosen(hard, 
         search.search()
 
 
+def test_candidates_are_judged_on_epochs_the_run_may_keep(hard, tmp_path):
+    """Before the last push the held-out fidelity swings with every push: a candidate short of
+    the tolerance trains on into the epochs whose model the run may keep, however impatient
+    the search, and is judged there."""
+    sizing = SizeSearchConfig(prototypes=(2,), slots=(2,), epochs=12, patience=1)
+    search = _search(hard, tmp_path, sizing)
+    with pytest.warns(LowFidelityWarning):
+        search.search()
+    (record,) = search.candidates
+    probe = Distiller(SharedPWNet(hard[0], 2, 2), hard[1], search.candidate_config(), logger=None, progress=False)
+    assert probe.best_from >= 6  # the window opens late in this schedule
+    assert record["epochs"] > probe.best_from and record["stopped"] in ("no improvement", "schedule done")
+
+
 def _spy_epochs(monkeypatch) -> list[tuple[str, int]]:
     """Record ``(candidate folder, epoch)`` of every epoch the distillers train."""
     trained: list[tuple[str, int]] = []

@@ -59,8 +59,9 @@ class SizeSearchConfig:
     The candidates, smallest first, are every ``P`` of ``prototypes`` (default: doubling from
     the number of actions, at least 2, up to ``max_prototypes``), each with every ``S`` of
     ``slots``. A candidate trains the distillation schedule compressed to ``epochs`` (see
-    :meth:`PoolSizeSearch.candidate_config`) and stops early once it is within tolerance, or
-    when its held-out fidelity, still short of it, has not improved for ``patience`` epochs.
+    :meth:`PoolSizeSearch.candidate_config`) and stops early once it is within tolerance at an
+    epoch the run may keep (after the last push), or when its held-out fidelity over those
+    epochs, still short of it, has not improved for ``patience`` of them.
 
     A candidate is within tolerance when ``tolerance``, a
     :class:`~torchrl_protopool.training.FidelityGate`, passes it against the reference: its
@@ -370,18 +371,18 @@ class PoolSizeSearch:
     def _stop(self, distiller: Distiller) -> str | None:
         """Why a candidate stops after the epochs it has trained, or ``None`` to train on:
         within tolerance at a keepable epoch, its schedule done, or no improvement of its best
-        held-out fidelity (short of the tolerance) for ``patience`` epochs."""
+        held-out fidelity among the keepable epochs for ``patience`` of them.
+
+        Only the epochs the run may keep count: before them the prototypes are still pushed
+        every epoch or two and the held-out fidelity swings. Counting those stopped most
+        candidates of a measured search (30-epoch schedule, patience 5) after 7 to 24 epochs,
+        before any keepable one, so the sizes were compared on half-trained models."""
         kept = self._kept_values(distiller)
         if kept and self._within(max(kept)):
             return "within tolerance"
         if distiller.epoch >= distiller.config.epochs:
             return "schedule done"
-        values = [h["val_fidelity"] for h in distiller.history]
-        if (
-            values
-            and len(values) - 1 - values.index(max(values)) >= self.sizing.patience
-            and not self._within(max(values))
-        ):
+        if kept and len(kept) - 1 - kept.index(max(kept)) >= self.sizing.patience:
             return "no improvement"
         return None
 
