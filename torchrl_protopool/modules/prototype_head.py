@@ -67,7 +67,9 @@ def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor, y_sq: torch.Tensor | 
 
 def log_similarity(sq_distance: torch.Tensor) -> torch.Tensor:
     """PW-Net's similarity ``log((d² + 1) / (d² + 1e-5))``: large when close, → 0 when far."""
-    return torch.log((sq_distance + 1.0) / (sq_distance + 1e-5))
+    if torch.is_grad_enabled() and sq_distance.requires_grad:
+        return torch.log((sq_distance + 1.0) / (sq_distance + 1e-5))
+    return (sq_distance + 1.0).div_(sq_distance + 1e-5).log_()  # the same values, two buffers fewer
 
 
 class PerPrototypeProjection(nn.Module):
@@ -272,6 +274,12 @@ class PrototypeHead(nn.Module):
             cache[name] = (key, compute())
         return cache[name][1]
 
+    def _slot_matrix(self, assign: torch.Tensor) -> torch.Tensor:
+        """``assign`` [N, M, K] as the [M, N·K] matrix of the slots' product, cached while acting."""
+        n, m, k = assign.shape
+        source = self.assignment_logits if self.assignment_logits is not None else self.fixed_assignment
+        return self._acting_cache("slot_matrix", (source,), lambda: assign.transpose(0, 1).reshape(m, n * k))
+
     def _projected_prototypes(self) -> tuple[torch.Tensor, torch.Tensor]:
         """φ(prototypes) and their squared norms, cached while acting (see :meth:`_acting_cache`)."""
         inputs = (self.prototypes, *self.projection.parameters())
@@ -292,9 +300,9 @@ class PrototypeHead(nn.Module):
         sq_dist = self.sq_distance(flat)
         sim = log_similarity(sq_dist)
         assign = self.assignment()
-        n, m, k = assign.shape
+        n, _, k = assign.shape
         # einsum("bm,nmk->bnk") as one matmul: einsum's own dispatch costs more than the product
-        slot_sim = (sim @ assign.transpose(0, 1).reshape(m, n * k)).reshape(-1, n, k)
+        slot_sim = (sim @ self._slot_matrix(assign)).reshape(-1, n, k)
         out = slot_sim.flatten(1) @ self.weight.T
         if any(a != "identity" for a in self.activations):  # logits need no per-dimension pass
             out = torch.stack([ACTIVATIONS[a](out[:, i]) for i, a in enumerate(self.activations)], -1)
