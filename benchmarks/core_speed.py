@@ -177,9 +177,11 @@ def epoch_times(distiller: Distiller, epochs: int) -> tuple[float, float | None]
 def measure(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset) -> dict:
     """The three measurements, in this process (results as written to ``core_speed.json``)."""
     device = torch.device(args.device)
-    # 1. distillation epochs (each timed separately; no push, no logging)
+    # 1. distillation epochs (each timed separately; no push, no logging). Nothing held out:
+    # the same rows as the plain loop, and no fidelity gate, whose reference MLP (about 2 s
+    # here, once per run) had been timed as part of the last epoch
     student = SharedPWNet(teacher, 8, 2)
-    cfg = DistillConfig(epochs=args.epochs, freeze_last=0, batch_size=32)
+    cfg = DistillConfig(epochs=args.epochs, freeze_last=0, batch_size=32, val_fraction=0)
     ours = Distiller(student, dataset, cfg, logger=None, progress=False, device=device)
     epoch_mean, epoch_se = epoch_times(ours, args.epochs)
     plain_mean, plain_se = plain_epoch_times(teacher, dataset, args.epochs, 32, device)

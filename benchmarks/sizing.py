@@ -62,14 +62,16 @@ def _distilled(
     if size is None:
         search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=out, logger=None, progress=False, device="cpu")
         distiller = search.fit()
-        size, curve = search.chosen, search.candidates
+        size, curve, kept = search.chosen, search.candidates, search.kept
     else:
         student = SharedPWNet(teacher, *size)
         distiller = Distiller(student, dataset, cfg, out_dir=out, logger=None, progress=False, device="cpu")
         distiller.fit()
-        curve = None
+        curve = kept = None
     gate = distiller.fidelity[0] if distiller.fidelity else None
     facts = {"prototypes": size[0], "slots": size[1], "seconds": time.perf_counter() - t0, "gate": gate}
+    if kept is not None:  # the chosen candidate's head, or its full run's
+        facts["kept"] = kept
     return {"student": distiller.student, "facts": facts, "curve": curve}
 
 

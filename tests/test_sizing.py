@@ -142,6 +142,35 @@ def test_fit_trains_the_chosen_size_with_the_full_schedule(easy, tmp_path):
     assert len(final.history) == CONFIG.epochs and (tmp_path / "student.pt").is_file()
     assert final.fidelity[0]["reference"] == search.reference["value"]  # the gate's reference, measured alike
     assert _search(easy, tmp_path).fit().history == final.history  # a rerun resumes: nothing left to train
+    kept = search.kept  # the more faithful of the candidate and its retrain, recorded
+    assert kept == json.loads((tmp_path / SEARCH_FILE).read_text())["kept"]
+    judged = final.validation_fidelity(StudentPolicy.load(tmp_path / "student.pt", easy[0]))["val_fidelity"]
+    assert judged == pytest.approx(max(kept["candidate_val_fidelity"], kept["final_val_fidelity"]))
+
+
+def test_a_candidate_more_faithful_than_its_retrain_is_kept(hard, tmp_path, monkeypatch):
+    """A full retrain that comes out less faithful than the candidate that chose its size
+    (here: a learning rate too small to learn) gives way to the candidate's head, in
+    ``student.pt`` and in the gate's report; a resumed fit ends the same way."""
+    candidate = PoolSizeSearch.candidate_config(_search(hard, tmp_path))
+    monkeypatch.setattr(PoolSizeSearch, "candidate_config", lambda self: candidate)
+    weak = dataclasses.replace(CONFIG, lr=1e-6)
+    sizing = SizeSearchConfig(prototypes=(6,), slots=(2,), epochs=12)
+
+    def search():
+        return PoolSizeSearch(hard[0], hard[1], weak, sizing, out_dir=tmp_path, logger=None, progress=False)
+
+    first = search()
+    final = first.fit()
+    assert first.kept["from"] == "candidate" and first.kept["candidate_val_fidelity"] > first.kept["final_val_fidelity"]
+    saved = StudentPolicy.load(tmp_path / "student.pt", hard[0])
+    assert final.validation_fidelity(saved)["val_fidelity"] == pytest.approx(first.kept["candidate_val_fidelity"])
+    assert final.fidelity[0]["student"] == pytest.approx(first.kept["candidate_val_fidelity"])
+    again = search()  # a new process: the candidate's head comes back from its checkpoint
+    again.fit()
+    assert again.kept == first.kept
+    resaved = StudentPolicy.load(tmp_path / "student.pt", hard[0]).head.state_dict()
+    assert all(torch.equal(v, resaved[k]) for k, v in saved.head.state_dict().items())
 
 
 def test_without_a_candidate_within_tolerance_the_most_faithful_is_chosen(hard, tmp_path):
@@ -247,6 +276,7 @@ def test_distill_size_auto_end_to_end(dataset, tmp_path, capsys):
     assert run["size"] == {**chosen, "search": SEARCH_FILE, "plot": "size_search.png"}
     metrics = json.loads((out / "metrics.json").read_text())["size_search"]
     assert metrics["candidates"] == record["candidates"] and metrics["prototypes"] == chosen["prototypes"]
+    assert metrics["kept"] == record["kept"] and record["kept"]["from"] in ("candidate", "final run")
     student = StudentPolicy.load(out / "student.pt", load_named_teacher("demo")[0])
     assert (student.head.num_prototypes, student.head.num_slots) == (chosen["prototypes"], chosen["slots"])
     assert (out / "size_search.png").is_file() and (out / "history.json").is_file()

@@ -202,14 +202,33 @@ def _pool_size(
         return args.prototypes or 8, args.slots or 2
     if args.prototypes is not None or args.slots is not None:
         raise ValueError("--size auto searches the pool size that --prototypes/--slots fix: drop one or the other.")
-    sizing = SizeSearchConfig(max_prototypes=args.max_prototypes, epochs=args.search_epochs)
-    search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=args.out, device=args.device, compile=args.compile)
+    search = _size_search(args, teacher, dataset, cfg)
     prototypes, slots = search.search(resume=not args.restart)
     if world()[0] == 0:
         plot_size_search(search.record, Path(args.out) / "size_search")
         curve = Path(args.out) / SEARCH_FILE
         print(f"pool size: P{prototypes}-S{slots} after {len(search.candidates)} candidate(s); curve: {curve}")
     return prototypes, slots
+
+
+def _size_search(
+    args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset, cfg: DistillConfig
+) -> PoolSizeSearch:
+    sizing = SizeSearchConfig(max_prototypes=args.max_prototypes, epochs=args.search_epochs)
+    return PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=args.out, device=args.device, compile=args.compile)
+
+
+def _keep_more_faithful(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset, distiller) -> None:
+    """With ``--size auto`` (offline): the chosen candidate's head instead of its full run
+    when it was the more faithful on the held-out episodes (recorded in ``size_search.json``)."""
+    search = _size_search(args, teacher, dataset, distiller.config)
+    search.search()  # the finished search, read back: nothing trains
+    kept = search.keep_more_faithful(distiller)
+    if kept["from"] == "candidate":
+        print(
+            f"kept the size search's candidate: held-out fidelity {kept['candidate_val_fidelity']:.4g} against "
+            f"{kept['final_val_fidelity']:.4g} for its full run"
+        )
 
 
 def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset: TeacherDataset) -> Distiller:
@@ -263,6 +282,8 @@ def _distill(args: argparse.Namespace) -> dict | None:
     history = distiller.fit(resume=not args.restart)
     if distributed and world()[0] != 0:
         return None  # rank 0 evaluates and writes
+    if args.size == "auto" and not args.online:
+        _keep_more_faithful(args, teacher, dataset, distiller)
     out = Path(args.out)
     search = json.loads((out / SEARCH_FILE).read_text()) if args.size == "auto" else None
     # the size --size auto chose, and where its curve is
@@ -270,7 +291,12 @@ def _distill(args: argparse.Namespace) -> dict | None:
     write_run(out, teacher=teacher_spec, weights=weights, data=data, student=out / "student.pt", **size)
     metrics: dict = {"distill": {"epochs": len(history), "final_loss": history[-1]["loss"]}}
     if search is not None:
-        metrics["size_search"] = {**size["size"], "reference": search["reference"], "candidates": search["candidates"]}
+        metrics["size_search"] = {
+            **size["size"],
+            "reference": search["reference"],
+            "candidates": search["candidates"],
+            "kept": search.get("kept"),
+        }
     if distiller.fidelity:  # the held-out fidelity against an MLP head's (see DistillConfig.gate)
         gate = metrics["fidelity_gate"] = distiller.fidelity[0]
         verdict = "ok" if gate["passed"] else "LOW"

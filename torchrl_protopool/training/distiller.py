@@ -645,6 +645,18 @@ class Distiller:
             return {"val_accuracy": total / count, "val_fidelity": total / count}
         return {"val_mse": total / count, "val_fidelity": -total / count}
 
+    def adopt(self, head_state: dict, val_fidelity: float) -> None:
+        """Keep ``head_state`` as the run's student instead of its own best epoch, then write
+        and judge it as :meth:`fit` does at its end (``student.pt``, the fidelity gate).
+
+        For a head of the same student trained elsewhere on the same held-out split (the
+        size search's candidate, when it came out more faithful than its full retrain). The
+        checkpoint keeps the run's own best: a resumed ``fit()`` ends with it again."""
+        if self.stacked:
+            raise ValueError("adopt() replaces the one student of a run; this run trains several seeds.")
+        self.best[0] = (val_fidelity, head_state)
+        self._finish()
+
     def _finish(self) -> None:
         for student, seed, best in zip(self.students, self.seeds, self.best, strict=True):
             if best is not None:

@@ -5,10 +5,11 @@ number of actions, each with ``S`` = 2 then 3 slots per action), each candidate 
 ordinary :class:`~torchrl_protopool.training.Distiller` on the distillation schedule
 compressed to a few epochs, and stops at the first candidate whose held-out fidelity is within
 a tolerance of the fidelity gate's reference (an MLP head on the same latents, scored on the
-same held-out episodes; measured once). That size is then trained with the full schedule: the
-candidates' weights are not kept, because they come from a shorter schedule and may stop early,
-and the full run is an ordinary distillation run (its checkpoint, resume, fidelity gate and
-``student.pt`` where they always are).
+same held-out episodes; measured once). That size is then trained with the full schedule, as an
+ordinary distillation run (its checkpoint, resume, fidelity gate and ``student.pt`` where they
+always are); when that run comes out less faithful on the held-out episodes than the candidate
+that chose its size (it happens: a different length of schedule, another draw of the Gumbel
+noise), the candidate's head is kept instead (:meth:`PoolSizeSearch.keep_more_faithful`).
 
 Candidates of different sizes have parameters of different shapes, so they cannot share the
 vmapped forward that trains several seeds of one student together: they train one after the
@@ -131,6 +132,8 @@ class PoolSizeSearch:
             and ``error``, once measured.
         candidates: one record per finished candidate (the rows of ``size_search.json``).
         chosen: the chosen ``(P, S)``, once the search is over.
+        kept: after :meth:`fit`, whether the student is the chosen candidate's head or its
+            full run's, with both held-out fidelities (see :meth:`keep_more_faithful`).
         distiller: the final run's :class:`Distiller`, after :meth:`fit`.
 
     Examples:
@@ -169,7 +172,9 @@ class PoolSizeSearch:
         self.reference: dict | None = None
         self.candidates: list[dict] = []
         self.chosen: tuple[int, int] | None = None
+        self.kept: dict | None = None
         self.distiller: Distiller | None = None
+        self._heads: dict[tuple[int, int], tuple[float, dict] | None] = {}  # each candidate's kept head
 
     @property
     def path(self) -> Path | None:
@@ -222,6 +227,7 @@ class PoolSizeSearch:
             "reference": self.reference,
             "candidates": self.candidates,
             "chosen": chosen,
+            "kept": self.kept,
         }
 
     def _save(self) -> None:
@@ -299,16 +305,47 @@ class PoolSizeSearch:
                 compile=self.compile,
             )
             self.distiller.fit(resume=resume)
+            self.keep_more_faithful(self.distiller)
         return self.distiller
+
+    def keep_more_faithful(self, distiller: Distiller) -> dict:
+        """After the chosen size's full run (``distiller``, finished in ``out_dir``), keep the
+        chosen candidate's head instead when it was the more faithful of the two on the
+        held-out episodes; the choice is recorded as :attr:`kept` (``from``: ``"candidate"``
+        or ``"final run"``, and both held-out fidelities). :meth:`fit` does it; call it after
+        a run of your own of the chosen size. Measured: the retrain of a chosen P3-S2
+        (CarRacing) reached a held-out MSE of 0.0104 where its candidate had 0.0052, and
+        returned 0.57 of the teacher."""
+        own = distiller.best[0]
+        candidate = self._candidate_head(*self.chosen)
+        adopt = candidate is not None and own is not None and candidate[0] > own[0]
+        if adopt:
+            distiller.adopt(candidate[1], candidate[0])
+        self.kept = {
+            "from": "candidate" if adopt else "final run",
+            "candidate_val_fidelity": None if candidate is None else candidate[0],
+            "final_val_fidelity": None if own is None else own[0],
+        }
+        self._save()
+        return self.kept
+
+    def _candidate_head(self, prototypes: int, slots: int) -> tuple[float, dict] | None:
+        """``(val_fidelity, head state)`` of a candidate's kept epoch: from this search, else
+        from the candidate's checkpoint (a resumed search); ``None`` when neither has it."""
+        if (prototypes, slots) not in self._heads and self.out_dir is not None:
+            distiller = self._candidate_distiller(prototypes, slots)
+            if distiller.checkpoint_path.is_file():
+                distiller.fit(until_epoch=0)  # restores its state, trains nothing
+                self._heads[prototypes, slots] = distiller.best[0]
+        return self._heads.get((prototypes, slots))
 
     def _student(self, prototypes: int, slots: int) -> SharedPWNet:
         with isolated_rng():  # its initial weights draw from torch's generator (the Distiller re-draws them)
             return SharedPWNet(self.teacher, prototypes, slots)
 
-    def _train_candidate(self, prototypes: int, slots: int, resume: bool) -> dict:
-        """Train one candidate epoch by epoch until :meth:`_stop` says why it stops."""
+    def _candidate_distiller(self, prototypes: int, slots: int) -> Distiller:
         folder = self.out_dir / "size_search" / f"P{prototypes}-S{slots}" if self.out_dir is not None else None
-        distiller = Distiller(
+        return Distiller(
             self._student(prototypes, slots),
             self.dataset,
             self.candidate_config(),
@@ -319,12 +356,17 @@ class PoolSizeSearch:
             in_memory=self.in_memory,
             compile=self.compile,
         )
+
+    def _train_candidate(self, prototypes: int, slots: int, resume: bool) -> dict:
+        """Train one candidate epoch by epoch until :meth:`_stop` says why it stops."""
+        distiller = self._candidate_distiller(prototypes, slots)
         if self.reference is None:
             self._measure_reference(distiller)
         start = time.perf_counter()
         distiller.fit(resume=resume, until_epoch=0)  # restores the candidate's checkpoint, or initialises it
         while (stopped := self._stop(distiller)) is None:
             distiller.fit(until_epoch=distiller.epoch + 1)
+        self._heads[prototypes, slots] = distiller.best[0]
         kept = self._kept_values(distiller)
         fidelity = max(kept or [h["val_fidelity"] for h in distiller.history])
         metric = "val_accuracy" if self.teacher.discrete else "val_mse"
