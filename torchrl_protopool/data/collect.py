@@ -205,9 +205,13 @@ def collect_teacher_dataset(
                 collector = _local_collector(env, probe, policy, frames_per_batch, seed, num_envs, frame_size, common)
             try:
                 stream = _episodes(collector, whole=not remote and num_envs == 1, by_time=num_envs > 1)
+                waiting: list[TensorDictBase] = []  # ended episodes, labelled and stored together
                 for index, episode in enumerate(tqdm(islice(stream, episodes), total=episodes, disable=not progress)):
                     returns.append(float(episode["next", "episode_reward"][-1]))
-                    rows.extend(_labelled(episode, index, teacher, frame_size))
+                    waiting.append(_numbered(episode, index))
+                    if sum(len(e) for e in waiting) >= _LABEL_ROWS:
+                        _store(rows, waiting, teacher, frame_size)
+                _store(rows, waiting, teacher, frame_size)
             finally:
                 with keep_num_threads():  # closing a SerialEnv or the workers resets torch's thread count
                     collector.shutdown()
@@ -548,24 +552,41 @@ def _joined(parts: list[TensorDictBase]) -> TensorDictBase:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
-def _labelled(
-    episode: TensorDictBase, index: int, teacher: Teacher, frame_size: tuple[int, int] | None
-) -> TensorDictBase:
-    """The stored entries of one episode: numbered, labelled by the teacher (on its device), framed."""
+#: rows of ended episodes labelled and stored in one call: one call per episode was a fifth of
+#: a 64-env LunarLander collection (128 episodes of about 250 steps)
+_LABEL_ROWS = 2048
+
+
+def _numbered(episode: TensorDictBase, index: int) -> TensorDictBase:
+    """``episode`` with its index and the step of each state in it."""
     episode[keys.EPISODE] = torch.full((len(episode),), index, dtype=torch.long)
     episode[keys.STEP] = episode["step_count"].reshape(-1)
-    teacher.label(episode)
+    return episode
+
+
+def _store(
+    rows: _ScratchRows, waiting: list[TensorDictBase], teacher: Teacher, frame_size: tuple[int, int] | None
+) -> None:
+    """Label and store the ``waiting`` episodes in one call each, and empty the list."""
+    if waiting:
+        rows.extend(_labelled(torch.cat(waiting), teacher, frame_size), episodes=len(waiting))
+        waiting.clear()
+
+
+def _labelled(rows: TensorDictBase, teacher: Teacher, frame_size: tuple[int, int] | None) -> TensorDictBase:
+    """The stored entries of numbered episodes: labelled by the teacher (on its device), framed."""
+    teacher.label(rows)
     stored = [*teacher.in_keys, teacher.latent_key, teacher.teacher_action_key, keys.ACTION, keys.EPISODE, keys.STEP]
     stored += [("next", "reward")]
     stored += [teacher.teacher_logits_key] if teacher.logits_key is not None else []
     if frame_size is not None:  # shrunk by the env (_ShrinkPixels)
         stored.append(keys.FRAME)
-    return episode.select(*stored)
+    return rows.select(*stored)
 
 
 class _ScratchRows:
     """The rows kept so far, in a memory-mapped buffer sized from the request: room for
-    ``episodes`` × the first episode's length (+25 %) at first, then twice the capacity
+    ``episodes`` × the first stored episodes' mean length (+25 %) at first, then twice the capacity
     whenever it is full (the rows are copied over, the old files deleted), so a run
     allocates about the rows it keeps rather than ``max_frames``.
 
@@ -583,10 +604,12 @@ class _ScratchRows:
     def __len__(self) -> int:
         return 0 if self.buffer is None else len(self.buffer)
 
-    def extend(self, rows: TensorDictBase) -> None:
+    def extend(self, rows: TensorDictBase, episodes: int = 1) -> None:
+        """Store ``rows``, which hold ``episodes`` whole episodes (for the first estimate)."""
         needed = len(self) + len(rows)
         if needed > self.capacity:
-            estimate = math.ceil(1.25 * self.episodes * len(rows)) if self.buffer is None else 2 * self.capacity
+            first = math.ceil(1.25 * self.episodes * len(rows) / episodes)
+            estimate = first if self.buffer is None else 2 * self.capacity
             self._grow(max(needed, estimate))
         self.buffer.extend(rows)
 
