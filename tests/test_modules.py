@@ -59,6 +59,7 @@ def test_greedy_action_is_the_distributions_mode(categorical):
     else:
         assert (greedy[:8, [1, 3]] == 1).all() and int(greedy[:8].sum()) == 16  # both maxima set
     assert env.action_spec.is_in(action(logits[20], ExplorationType.DETERMINISTIC))  # one state, no tie
+    assert torch.equal(to_action(logits=logits), dist.mode)  # tensors as keywords, as TensorDictModules take them
 
 
 def test_continuous_student_actions_in_spec(continuous_teacher):

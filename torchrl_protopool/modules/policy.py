@@ -8,7 +8,13 @@ from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule, TensorDictSequential, skip_existing
+from tensordict.nn import (
+    ProbabilisticTensorDictModule,
+    TensorDictModule,
+    TensorDictSequential,
+    dispatch,
+    skip_existing,
+)
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
@@ -49,6 +55,7 @@ class _CategoricalAction(ProbabilisticTensorDictModule):
         super().__init__(in_keys={"logits": logits_key}, out_keys=[keys.ACTION], distribution_class=dist)
         self.logits_key, self.one_hot = logits_key, one_hot
 
+    @dispatch(auto_batch_size=False)  # called with tensors as keywords too, as the base class
     def forward(self, tensordict, tensordict_out=None, _requires_sample: bool = True, **kwargs):
         greedy = (exploration_type() or self.default_interaction_type) in _GREEDY
         plain = isinstance(tensordict, TensorDictBase) and tensordict_out is None and not kwargs
