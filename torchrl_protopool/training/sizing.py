@@ -316,6 +316,8 @@ class PoolSizeSearch:
         a run of your own of the chosen size. Measured: the retrain of a chosen P3-S2
         (CarRacing) reached a held-out MSE of 0.0104 where its candidate had 0.0052, and
         returned 0.57 of the teacher."""
+        if self.chosen is None:
+            raise ValueError("keep_more_faithful() compares the chosen size's candidate: call search() first.")
         own = distiller.best[0]
         candidate = self._candidate_head(*self.chosen)
         adopt = candidate is not None and own is not None and candidate[0] > own[0]
