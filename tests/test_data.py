@@ -160,6 +160,9 @@ def test_scratch_rows_double_when_full(tmp_path):
     assert rows.capacity == 100 and len(rows) == 70
     assert torch.equal(rows.buffer.storage[:70]["x"], torch.arange(70.0))
     assert [p.name for p in (tmp_path / "scratch").iterdir()] == ["rows-3"]  # the smaller ones are deleted
+    stored_together = collect._ScratchRows(None, episodes=8)
+    stored_together.extend(TensorDict({"x": torch.arange(40.0)}, [40]), episodes=4)  # 10 rows per episode
+    assert stored_together.capacity == 100  # 8 episodes of 10 rows, +25 %
 
 
 def test_bad_folders_are_explained(dataset, tmp_path):
