@@ -60,7 +60,7 @@ def run_one(job: OnlineJob) -> dict:
     half = full.first_episodes(full.meta["episodes"] // 2)
     cfg = DistillConfig(seed=seed, val_fraction=0.0)  # as the committed results: no held-out episodes
     history: list[dict] = []
-    kept = None
+    kept = selection = None
     policy = teacher.actor if mode == "teacher" else SharedPWNet(teacher, p, s)
     if mode == "offline":
         Distiller(policy, full, cfg, logger=None, progress=False).fit(resume=False)
@@ -70,7 +70,7 @@ def run_one(job: OnlineJob) -> dict:
         kwargs = {"teacher": teacher, "env_factory": env_factory, "online": online}
         distiller = OnlineDistiller(policy, half, cfg, logger=None, progress=False, **kwargs)
         distiller.fit(resume=False)
-        history, kept = distiller.rounds, distiller.kept_round
+        history, kept, selection = distiller.rounds, distiller.kept_round, distiller.selection
     res = evaluate(
         env_factory,
         {mode: policy},
@@ -88,6 +88,7 @@ def run_one(job: OnlineJob) -> dict:
         "rounds": history,
         "kept_round": kept,
         "keep": job.keep if mode == "online" else None,
+        "selection": selection,  # keep="faithful": each candidate's held-out fidelity, the kept one
         **res,
     }
     job.path.parent.mkdir(parents=True, exist_ok=True)
@@ -174,9 +175,10 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument(
         "--keep",
-        choices=("best", "last", "retrain"),
+        choices=("best", "last", "retrain", "faithful"),
         default="retrain",
-        help="the online student evaluated: the best round, the last, or a fresh one trained on the aggregate",
+        help="the online student evaluated: the best round, the last, a fresh one trained on the aggregate, "
+        "or the most faithful of the rounds' and the fresh one on held-out visited states",
     )
     parser.add_argument("--workers", type=int, default=2, help="processes running the (mode, seed) jobs")
     parser.add_argument("--out", default=None, help="default: benchmarks/results/online/<teacher>")
