@@ -94,14 +94,18 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
         row[kind]["ratio"] = res[kind]["return_mean"] / row["teacher_return"]
     row["auto"]["curve"] = auto["curve"]
     row["auto"]["tolerance"] = asdict(sizing.tolerance)
+    row["auto"]["search_epochs"] = sizing.epochs
     return row
 
 
 def search_config(args: argparse.Namespace) -> SizeSearchConfig:
-    """The library's search, with ``--mse-gap`` / ``--accuracy-gap`` / ``--ratio`` where given."""
+    """The library's search, with ``--mse-gap`` / ``--accuracy-gap`` / ``--ratio`` /
+    ``--search-epochs`` where given."""
     tolerance = SizeSearchConfig().tolerance
     given = {"ratio": args.ratio, "accuracy_gap": args.accuracy_gap, "mse_gap": args.mse_gap}
-    return SizeSearchConfig(tolerance=replace(tolerance, **{k: v for k, v in given.items() if v is not None}))
+    tolerance = replace(tolerance, **{k: v for k, v in given.items() if v is not None})
+    epochs = {"epochs": args.search_epochs} if args.search_epochs is not None else {}
+    return SizeSearchConfig(tolerance=tolerance, **epochs)
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -168,6 +172,7 @@ def main() -> None:
         "--accuracy-gap", type=float, default=None, help="search tolerance: accuracy below the reference"
     )
     parser.add_argument("--mse-gap", type=float, default=None, help="search tolerance: MSE above the reference")
+    parser.add_argument("--search-epochs", type=int, default=None, help="the candidates' compressed schedule")
     parser.add_argument("--out", default="benchmarks/results/sizing")
     parser.add_argument("--data-dir", default="/tmp/protopool-sizing/data", help="teacher datasets (not committed)")
     parser.add_argument("--work-dir", default="/tmp/protopool-sizing/runs", help="student runs (not committed)")
