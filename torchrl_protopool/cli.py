@@ -513,7 +513,7 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--max-prototypes", type=POSITIVE_INT, default=64, help="with --size auto: the largest P tried")
     p.add_argument(
-        "--search-epochs", type=POSITIVE_INT, default=30, help="with --size auto: each candidate's (compressed) epochs"
+        "--search-epochs", type=POSITIVE_INT, default=50, help="with --size auto: each candidate's (compressed) epochs"
     )
     p.add_argument("--init", choices=("kmeans", "random"), default="kmeans")
     p.add_argument("--distill", choices=("ce", "kl", "mse"), default=None, help="default: ce / mse")

@@ -50,7 +50,7 @@ SEARCH_FILE = "size_search.json"
 
 
 def _search_tolerance() -> FidelityGate:
-    return FidelityGate(ratio=2.0, accuracy_gap=0.02, mse_gap=0.01)
+    return FidelityGate(ratio=2.0, accuracy_gap=0.02, mse_gap=0.002)
 
 
 @dataclass(frozen=True)
@@ -67,10 +67,15 @@ class SizeSearchConfig:
     A candidate is within tolerance when ``tolerance``, a
     :class:`~torchrl_protopool.training.FidelityGate`, passes it against the reference: its
     held-out error (1 − accuracy, or MSE) is at most ``max(ratio × the reference's,
-    the reference's + gap)``. The default (ratio 2, gaps 0.02 of accuracy and 0.01 of MSE) is
+    the reference's + gap)``. The default (ratio 2, gaps 0.02 of accuracy and 0.002 of MSE) is
     tighter than the warning gate's (5, 0.05, 0.01), so a size that passes the search passes
-    the warning too; the MSE gap is the gate's, the one that separates the measured failing
-    TD3 student (0.0117) from the working one (0.0090).
+    the warning too. The MSE gap was the gate's 0.01 at first: on CarRacing it let a P3-S2 pass
+    at 0.0052 against the MLP head's 0.0005, whose full run returned 0.57 of the teacher; with
+    0.002 the search's students returned 1.03 and 1.01 of the teacher on CarRacing and the TD3
+    LunarLander (5 seeds each, ``benchmarks/sizing.py``). ``epochs`` was 30 at first: on
+    LunarLander (discrete) P8-S2 candidates then reached 0.87 and 0.84 held-out accuracy where
+    50 epochs reach 0.99 and 0.97 (the full run's), so the sizes were compared on under-trained
+    candidates.
 
     Examples:
         >>> SizeSearchConfig(max_prototypes=16).candidates(num_actions=4)
@@ -80,7 +85,7 @@ class SizeSearchConfig:
     slots: tuple[int, ...] = (2, 3)
     prototypes: tuple[int, ...] | None = None
     max_prototypes: int = 64
-    epochs: int = 30
+    epochs: int = 50
     patience: int = 5
     tolerance: FidelityGate = field(default_factory=_search_tolerance)
 
