@@ -194,35 +194,27 @@ def _distill_inputs(args: argparse.Namespace) -> tuple[str, str | Path | None, P
 
 def _pool_size(
     args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset, cfg: DistillConfig
-) -> tuple[int, int]:
+) -> tuple[tuple[int, int], PoolSizeSearch | None]:
     """``(P, S)``: ``--prototypes``/``--slots`` (default 8, 2), or with ``--size auto`` the
     smallest pool a search finds within tolerance of an MLP head (``size_search.json`` and
-    ``size_search.png`` in ``--out``; the search resumes unless ``--restart``)."""
+    ``size_search.png`` in ``--out``; the search resumes unless ``--restart``), with the search."""
     if args.size != "auto":
-        return args.prototypes or 8, args.slots or 2
+        return (args.prototypes or 8, args.slots or 2), None
     if args.prototypes is not None or args.slots is not None:
         raise ValueError("--size auto searches the pool size that --prototypes/--slots fix: drop one or the other.")
-    search = _size_search(args, teacher, dataset, cfg)
+    sizing = SizeSearchConfig(max_prototypes=args.max_prototypes, epochs=args.search_epochs)
+    search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=args.out, device=args.device, compile=args.compile)
     prototypes, slots = search.search(resume=not args.restart)
     if world()[0] == 0:
         plot_size_search(search.record, Path(args.out) / "size_search")
         curve = Path(args.out) / SEARCH_FILE
         print(f"pool size: P{prototypes}-S{slots} after {len(search.candidates)} candidate(s); curve: {curve}")
-    return prototypes, slots
+    return (prototypes, slots), search
 
 
-def _size_search(
-    args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset, cfg: DistillConfig
-) -> PoolSizeSearch:
-    sizing = SizeSearchConfig(max_prototypes=args.max_prototypes, epochs=args.search_epochs)
-    return PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=args.out, device=args.device, compile=args.compile)
-
-
-def _keep_more_faithful(args: argparse.Namespace, teacher: Teacher, dataset: TeacherDataset, distiller) -> None:
+def _keep_more_faithful(search: PoolSizeSearch, distiller: Distiller) -> None:
     """With ``--size auto`` (offline): the chosen candidate's head instead of its full run
     when it was the more faithful on the held-out episodes (recorded in ``size_search.json``)."""
-    search = _size_search(args, teacher, dataset, distiller.config)
-    search.search()  # the finished search, read back: nothing trains
     kept = search.keep_more_faithful(distiller)
     if kept["from"] == "candidate":
         print(
@@ -231,7 +223,10 @@ def _keep_more_faithful(args: argparse.Namespace, teacher: Teacher, dataset: Tea
         )
 
 
-def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset: TeacherDataset) -> Distiller:
+def _distiller(
+    args: argparse.Namespace, teacher: Teacher, env_factory, dataset: TeacherDataset
+) -> tuple[Distiller, PoolSizeSearch | None]:
+    """The run's distiller (online with ``--online``), and the size search that sized it."""
     cfg = DistillConfig(
         epochs=args.epochs,
         batch_size=args.batch_size,
@@ -244,12 +239,14 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
         push=PushSchedule(start=args.push_start, every=args.push_every),
         collapse_guard=args.collapse_guard,
     )
-    student = SharedPWNet(teacher, *_pool_size(args, teacher, dataset, cfg))
+    size, search = _pool_size(args, teacher, dataset, cfg)
+    student = SharedPWNet(teacher, *size)
     student.check_env(env_factory())
     if not args.online:
-        return Distiller(
+        distiller = Distiller(
             student, dataset, cfg, out_dir=args.out, logger=args.logger, device=args.device, compile=args.compile
         )
+        return distiller, search
     online = OnlineConfig(
         rounds=args.online,
         frames_per_round=args.online_frames,
@@ -257,7 +254,7 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
         keep=args.keep,
         eval_episodes=args.online_eval_episodes,
     )
-    return OnlineDistiller(
+    online_distiller = OnlineDistiller(
         student,
         dataset,
         cfg,
@@ -269,6 +266,7 @@ def _distiller(args: argparse.Namespace, teacher: Teacher, env_factory, dataset:
         device=args.device,
         compile=args.compile,
     )
+    return online_distiller, search
 
 
 def _distill(args: argparse.Namespace) -> dict | None:
@@ -278,14 +276,14 @@ def _distill(args: argparse.Namespace) -> dict | None:
     teacher, env_factory = load_named_teacher(teacher_spec, weights)
     teacher.to(args.device)
     dataset = TeacherDataset.load(data)
-    distiller = _distiller(args, teacher, env_factory, dataset)
+    distiller, sizer = _distiller(args, teacher, env_factory, dataset)
     history = distiller.fit(resume=not args.restart)
     if distributed and world()[0] != 0:
         return None  # rank 0 evaluates and writes
-    if args.size == "auto" and not args.online:
-        _keep_more_faithful(args, teacher, dataset, distiller)
+    if sizer is not None and not args.online:
+        _keep_more_faithful(sizer, distiller)
     out = Path(args.out)
-    search = json.loads((out / SEARCH_FILE).read_text()) if args.size == "auto" else None
+    search = sizer.record if sizer is not None else None
     # the size --size auto chose, and where its curve is
     size = {"size": {**search["chosen"], "search": SEARCH_FILE, "plot": "size_search.png"}} if search else {}
     write_run(out, teacher=teacher_spec, weights=weights, data=data, student=out / "student.pt", **size)

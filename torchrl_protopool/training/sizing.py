@@ -71,8 +71,9 @@ class SizeSearchConfig:
     tighter than the warning gate's (5, 0.05, 0.01), so a size that passes the search passes
     the warning too. The MSE gap was the gate's 0.01 at first: on CarRacing it let a P3-S2 pass
     at 0.0052 against the MLP head's 0.0005, whose full run returned 0.57 of the teacher; with
-    0.002 the search's students returned 1.03 and 1.01 of the teacher on CarRacing and the TD3
-    LunarLander (5 seeds each, ``benchmarks/sizing.py``). ``epochs`` was 30 at first: on
+    0.002 (and 30-epoch candidates) the search's students returned 1.03 and 1.01 of the teacher
+    on CarRacing and the TD3 LunarLander (5 seeds each, ``benchmarks/sizing.py``; with 50-epoch
+    candidates 1.03 and 0.93, one TD3 seed crashing). ``epochs`` was 30 at first: on
     LunarLander (discrete) P8-S2 candidates then reached 0.87 and 0.84 held-out accuracy where
     50 epochs reach 0.99 and 0.97 (the full run's), so the sizes were compared on under-trained
     candidates.
