@@ -9,7 +9,9 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_protopool import PrototypeDistillationLoss, SharedPWNet
-from torchrl_protopool.objectives import slot_orthogonality
+from torchrl_protopool.evaluation import dataset_fidelity
+from torchrl_protopool.objectives import DEFAULT_CLUSTER_COEFFS, slot_orthogonality
+from torchrl_protopool.training import DistillConfig, Distiller, FidelityGate
 
 
 def test_orthogonality_hand_computed():
@@ -169,3 +171,27 @@ def test_renamed_labels_on_both_sides(teacher, dataset):
     loss_fn = PrototypeDistillationLoss(SharedPWNet(teacher, 4, 1))
     loss_fn.set_keys(teacher_action=label_key)
     assert torch.isfinite(loss_fn(labelled)["loss_distill"])
+
+
+def test_cluster_coefficients_default_by_kind_of_student(teacher, continuous_teacher):
+    discrete = PrototypeDistillationLoss(SharedPWNet(teacher, 4, 2))
+    continuous = PrototypeDistillationLoss(SharedPWNet(continuous_teacher, 4, 2))
+    pick = ("cluster", "separation")
+    assert tuple(discrete.coeffs[k] for k in pick) == DEFAULT_CLUSTER_COEFFS["discrete"] == (0.008, 0.0008)
+    assert tuple(continuous.coeffs[k] for k in pick) == DEFAULT_CLUSTER_COEFFS["continuous"] == (0.0008, 0.00008)
+    given = PrototypeDistillationLoss(SharedPWNet(continuous_teacher, 4, 2), cluster_coeff=0.5, separation_coeff=0)
+    assert (given.coeffs["cluster"], given.coeffs["separation"]) == (0.5, 0)
+
+
+def test_continuous_defaults_leave_the_student_more_faithful(continuous_teacher, continuous_dataset):
+    """With the discrete students' cluster coefficient the cluster term outweighs a continuous
+    student's MSE: the same run ends less faithful to the teacher's actions."""
+    config = DistillConfig(epochs=12, freeze_last=3, val_fraction=0, seed=0, gate=FidelityGate(enabled=False))
+    final_mse = {}
+    for name, coeffs in (("continuous", {}), ("discrete", dict(cluster_coeff=0.008, separation_coeff=0.0008))):
+        student = SharedPWNet(continuous_teacher, 4, 2)
+        loss = PrototypeDistillationLoss(student, **coeffs)
+        distiller = Distiller(student, continuous_dataset, config, loss_module=loss, logger=None, progress=False)
+        distiller.fit()
+        final_mse[name] = dataset_fidelity(distiller.student, continuous_teacher, continuous_dataset)["dataset_mse"]
+    assert final_mse["continuous"] < 0.8 * final_mse["discrete"], final_mse

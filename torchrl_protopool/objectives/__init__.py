@@ -1,3 +1,7 @@
-from torchrl_protopool.objectives.distillation import PrototypeDistillationLoss, slot_orthogonality
+from torchrl_protopool.objectives.distillation import (
+    DEFAULT_CLUSTER_COEFFS,
+    PrototypeDistillationLoss,
+    slot_orthogonality,
+)
 
-__all__ = ["PrototypeDistillationLoss", "slot_orthogonality"]
+__all__ = ["DEFAULT_CLUSTER_COEFFS", "PrototypeDistillationLoss", "slot_orthogonality"]

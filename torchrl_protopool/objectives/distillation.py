@@ -20,7 +20,7 @@ from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import action_index
 
-__all__ = ["PrototypeDistillationLoss", "slot_orthogonality"]
+__all__ = ["DEFAULT_CLUSTER_COEFFS", "PrototypeDistillationLoss", "slot_orthogonality"]
 
 Distill = Literal["ce", "kl", "mse"]
 Reduction = Literal["mean", "sum", "none"]
@@ -41,6 +41,17 @@ def slot_orthogonality(assignment: torch.Tensor) -> torch.Tensor:
     cos = torch.einsum("nmk,nml->nkl", unit, unit)
     off_diagonal = cos.sum() - cos.diagonal(dim1=1, dim2=2).sum()
     return off_diagonal / (n * k * (k - 1))
+
+
+#: ``(cluster, separation)`` coefficients by kind of student. Discrete: the paper's Pong
+#: values. Continuous: a tenth of them, because the MSE to the teacher's actions (in [-1, 1]
+#: per dimension) ends near 0.001 where the cross-entropy of a discrete student ends near
+#: 0.05, while the cluster term is up to 0.008 × 11.5 (the similarity's ceiling) whatever the
+#: teacher: with the discrete values it outweighed the distillation term. Measured on the TD3
+#: LunarLander teacher (P8-S2, seed 0, 100 epochs): held-out MSE 0.020 with 0.008 / 0.0008,
+#: 0.0062 with 0.0008 / 0.00008, 0.0034 with no cluster and separation terms; an MLP head on
+#: the same latents 0.0007.
+DEFAULT_CLUSTER_COEFFS: dict[str, tuple[float, float]] = {"discrete": (0.008, 0.0008), "continuous": (0.0008, 0.00008)}
 
 
 class PrototypeDistillationLoss(LossModule):
@@ -80,8 +91,10 @@ class PrototypeDistillationLoss(LossModule):
         distill: ``"ce"`` or ``"kl"`` (discrete), ``"mse"`` (continuous). Defaults to
             ``"ce"`` / ``"mse"``.
         orthogonality_coeff: defaults to 1.0 (the paper).
-        cluster_coeff: defaults to 0.008 (the paper's Pong setting; CarRacing used 0.08).
-        separation_coeff: defaults to 0.0008.
+        cluster_coeff: defaults to 0.008 for a discrete student (the paper's Pong setting),
+            0.0008 for a continuous one (see :data:`DEFAULT_CLUSTER_COEFFS`).
+        separation_coeff: defaults to a tenth of the cluster coefficient's default (0.0008,
+            0.00008).
         l1_coeff: defaults to 1e-5.
         reduction: how the per-state terms (``loss_distill``, ``loss_cluster``,
             ``loss_separation``) reduce over the batch: ``"mean"`` (default), ``"sum"``, or
@@ -135,8 +148,8 @@ class PrototypeDistillationLoss(LossModule):
         *,
         distill: Distill | None = None,
         orthogonality_coeff: float = 1.0,
-        cluster_coeff: float = 0.008,
-        separation_coeff: float = 0.0008,
+        cluster_coeff: float | None = None,
+        separation_coeff: float | None = None,
         l1_coeff: float = 1e-5,
         reduction: Reduction = "mean",
     ) -> None:
@@ -156,10 +169,11 @@ class PrototypeDistillationLoss(LossModule):
             kind = "discrete" if self.discrete else "continuous"
             raise ValueError(f"distill={distill!r} does not apply to a {kind} student.")
         self.distill = distill
+        cluster, separation = DEFAULT_CLUSTER_COEFFS["discrete" if self.discrete else "continuous"]
         self.coeffs = {
             "orthogonality": orthogonality_coeff,
-            "cluster": cluster_coeff,
-            "separation": separation_coeff,
+            "cluster": cluster if cluster_coeff is None else cluster_coeff,
+            "separation": separation if separation_coeff is None else separation_coeff,
             "l1": l1_coeff,
         }
         # heads without prototypes (BC-MLP) get the distillation term only
