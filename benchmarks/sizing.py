@@ -88,6 +88,8 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
         env_factory, policies, args.eval_episodes, seed=10_000 + 1_000 * seed, teacher=teacher, progress=False
     )
     row = {"teacher": name, "seed": seed, "episodes": args.eval_episodes, "states": len(dataset)}
+    # the float kernels this machine ran: another CPU can give other episodes and students for a seed
+    row["cpu"] = {"capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads()}
     row["teacher_return"] = res["teacher"]["return_mean"]
     for kind, trained in (("default", default), ("auto", auto)):
         row[kind] = {**trained["facts"], "return_mean": res[kind]["return_mean"], "return_se": res[kind]["return_se"]}
