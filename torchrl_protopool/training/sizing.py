@@ -50,7 +50,7 @@ SEARCH_FILE = "size_search.json"
 
 
 def _search_tolerance() -> FidelityGate:
-    return FidelityGate(ratio=2.0, accuracy_gap=0.02, mse_gap=0.002)
+    return FidelityGate(ratio=2.0, accuracy_gap=0.02, mse_gap=0.0005)
 
 
 @dataclass(frozen=True)
@@ -67,13 +67,16 @@ class SizeSearchConfig:
     A candidate is within tolerance when ``tolerance``, a
     :class:`~torchrl_protopool.training.FidelityGate`, passes it against the reference: its
     held-out error (1 − accuracy, or MSE) is at most ``max(ratio × the reference's,
-    the reference's + gap)``. The default (ratio 2, gaps 0.02 of accuracy and 0.002 of MSE) is
-    tighter than the warning gate's (5, 0.05, 0.01), so a size that passes the search passes
-    the warning too. The MSE gap was the gate's 0.01 at first: on CarRacing it let a P3-S2 pass
-    at 0.0052 against the MLP head's 0.0005, whose full run returned 0.57 of the teacher; with
-    0.002 (and 30-epoch candidates) the search's students returned 1.03 and 1.01 of the teacher
-    on CarRacing and the TD3 LunarLander (5 seeds each, ``benchmarks/sizing.py``; with 50-epoch
-    candidates 1.03 and 0.93, one TD3 seed crashing). ``epochs`` was 30 at first: on
+    the reference's + gap)``. The default (ratio 2, gaps 0.02 of accuracy and 0.0005 of MSE)
+    is tighter than the warning gate's (5, 0.05, 0.01), so a size that passes the search passes
+    the warning too. The MSE gap follows what continuous students reach: it was the gate's 0.01
+    at first, which on CarRacing let a P3-S2 pass at 0.0052 against the MLP head's 0.0005 (its
+    full run returned 0.57 of the teacher); then 0.002. Since continuous students train with a
+    tenth of the cluster coefficient (:data:`~torchrl_protopool.objectives.DEFAULT_CLUSTER_COEFFS`)
+    they are 3–6× more faithful, and 0.002 let CarRacing stop at P3-S2 / P3-S3 again (held-out
+    MSE 0.0011–0.0018 against the head's 0.0003–0.0005), returning 0.888 ± 0.047 of the teacher
+    (min 0.800) where the default P8-S2 returned 1.020 ± 0.039 (5 seeds, ``benchmarks/sizing.py``).
+    ``epochs`` was 30 at first: on
     LunarLander (discrete) P8-S2 candidates then reached 0.87 and 0.84 held-out accuracy where
     50 epochs reach 0.99 and 0.97 (the full run's), so the sizes were compared on under-trained
     candidates.
