@@ -92,7 +92,8 @@ class PrototypeDistillationLoss(LossModule):
             ``"ce"`` / ``"mse"``.
         orthogonality_coeff: defaults to 1.0 (the paper).
         cluster_coeff: defaults to 0.008 for a discrete student (the paper's Pong setting),
-            0.0008 for a continuous one (see :data:`DEFAULT_CLUSTER_COEFFS`).
+            0.0008 for a continuous one (see
+            :data:`~torchrl_protopool.objectives.DEFAULT_CLUSTER_COEFFS`).
         separation_coeff: defaults to a tenth of the cluster coefficient's default (0.0008,
             0.00008).
         l1_coeff: defaults to 1e-5.
