@@ -75,8 +75,9 @@ class SizeSearchConfig:
     tenth of the cluster coefficient (:data:`~torchrl_protopool.objectives.DEFAULT_CLUSTER_COEFFS`)
     they are 3–6× more faithful, and 0.002 let CarRacing stop at P3-S2 / P3-S3 again (held-out
     MSE 0.0011–0.0018 against the head's 0.0003–0.0005), returning 0.888 ± 0.047 of the teacher
-    (min 0.800) where the default P8-S2 returned 1.020 ± 0.039 (5 seeds, ``benchmarks/sizing.py``).
-    ``epochs`` was 30 at first: on
+    (min 0.800) where the default P8-S2 returned 1.020 ± 0.039 (5 seeds, ``benchmarks/sizing.py``);
+    with 0.0005 the search's students returned 0.975 ± 0.062 (min 0.876) on CarRacing and
+    1.028 ± 0.023 (min 0.994) on the TD3 LunarLander. ``epochs`` was 30 at first: on
     LunarLander (discrete) P8-S2 candidates then reached 0.87 and 0.84 held-out accuracy where
     50 epochs reach 0.99 and 0.97 (the full run's), so the sizes were compared on under-trained
     candidates.
