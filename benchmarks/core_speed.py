@@ -38,6 +38,7 @@ from torchrl_protopool import (
     wrap_teacher,
 )
 from torchrl_protopool.evaluation import mean_se
+from torchrl_protopool.objectives import DEFAULT_CLUSTER_COEFFS
 from torchrl_protopool.teachers import load_demo_teacher, load_named_teacher
 
 matplotlib.use("Agg")
@@ -114,6 +115,10 @@ def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+#: the loss's coefficients for the demo's discrete student, as the library's loss takes them
+CLUSTER, SEPARATION = DEFAULT_CLUSTER_COEFFS["discrete"]
+
+
 def plain_loss(head: torch.nn.Module, latent: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
     """The bare loop's loss: ``head(latent)`` and the five loss terms written out."""
     out, sim, _, _, assign = head(latent)
@@ -124,8 +129,8 @@ def plain_loss(head: torch.nn.Module, latent: torch.Tensor, label: torch.Tensor)
     return (
         torch.nn.functional.cross_entropy(out, label)
         + (cos.sum() - cos.diagonal(dim1=1, dim2=2).sum()) / 8
-        - 0.008 * (sim * present).max(-1).values.mean()
-        + 0.0008 * (sim * (1 - present)).max(-1).values.mean()
+        - CLUSTER * (sim * present).max(-1).values.mean()
+        + SEPARATION * (sim * (1 - present)).max(-1).values.mean()
         + 1e-5 * (head.weight * (1.0 - head.own_slots)).abs().sum()
     )
 
