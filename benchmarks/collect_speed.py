@@ -6,7 +6,9 @@ to a plain single-env gymnasium loop running the same teacher network, measured 
    the steps per second of a bare loop: obs → the teacher's network → argmax → ``env.step``.
 2. With frames: the same with ``from_pixels=True`` and ``--frame-size``, over a bare loop
    that also renders each step (``render_mode="rgb_array"``) and shrinks the frame with the
-   same ``F.interpolate(mode="area")``.
+   library's own shrink (``ratio``), and over one that shrinks it with
+   ``F.interpolate(mode="area")``, as a plain loop would (``ratio_interpolate``; the same
+   bytes, about 1 ms a frame slower here).
 
 Each ratio divides a collection by the bare loop run right after it for as many steps, so a
 busy machine slows both alike; the whole sweep is repeated ``--repeats`` times (mean ± SE).
@@ -22,11 +24,13 @@ import argparse
 import functools
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
 import matplotlib
 import torch
+import torch.nn.functional as F
 
 from torchrl_protopool import Teacher, collect_teacher_dataset, make_env, wrap_teacher
 from torchrl_protopool.data.collect import _shrink_frame
@@ -39,16 +43,28 @@ import matplotlib.pyplot as plt
 ENV = "LunarLander-v3"
 
 
-def plain_gym_fps(net: torch.nn.Module, steps: int, seed: int, frame_size: tuple[int, int] | None) -> float:
+def interpolate_shrink(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """[B, H, W, 3] → [B, h, w, 3] with ``F.interpolate(mode="area")``, as a plain loop shrinks."""
+    x = F.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
+    return x.round().clamp(0, 255).byte().permute(0, 2, 3, 1)
+
+
+def plain_gym_fps(
+    net: torch.nn.Module,
+    steps: int,
+    seed: int,
+    frame_size: tuple[int, int] | None,
+    shrink: Callable[[torch.Tensor, tuple[int, int]], torch.Tensor] = _shrink_frame,
+) -> float:
     """Steps/s of a bare gymnasium loop: obs → teacher logits → argmax → step; with
-    ``frame_size``, each step's frame rendered and shrunk as the dataset stores it."""
+    ``frame_size``, each step's frame rendered and shrunk by ``shrink``."""
     env = gym.make(ENV, render_mode="rgb_array" if frame_size else None)
     obs, _ = env.reset(seed=seed)
     t0 = time.perf_counter()
     with torch.no_grad():
         for _ in range(steps):
             if frame_size is not None:
-                _shrink_frame(torch.from_numpy(env.render())[None], frame_size)
+                shrink(torch.from_numpy(env.render())[None], frame_size)
             action = int(net(torch.as_tensor(obs)).argmax())
             obs, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
@@ -83,6 +99,9 @@ def sweep(args: argparse.Namespace, teacher: Teacher) -> dict:
                 plain = plain_gym_fps(net, states, args.seed + repeat, frame_size)
                 envs = min(n, episodes)  # the library makes no more envs than episodes
                 row = {"envs": envs, "collect_fps": fps, "plain_fps": plain, "ratio": fps / plain, "states": states}
+                if frame_size is not None:
+                    slower = plain_gym_fps(net, states, args.seed + repeat, frame_size, interpolate_shrink)
+                    row.update(plain_interpolate_fps=slower, ratio_interpolate=fps / slower)
                 runs[kind][n].append(row)
                 print(f"repeat {repeat} {kind} num_envs={n}: {fps:.0f} vs {plain:.0f} states/s = {fps / plain:.3f}")
     summary = {}
@@ -98,6 +117,9 @@ def sweep(args: argparse.Namespace, teacher: Teacher) -> dict:
                 "collect_fps": fps_mean,
                 "collect_fps_se": fps_se,
             }
+            if "ratio_interpolate" in rows[0]:
+                mean, se = mean_se([r["ratio_interpolate"] for r in rows])
+                summary[kind][str(n)].update(ratio_interpolate=mean, ratio_interpolate_se=se)
     return {
         "env": ENV,
         "episodes": args.episodes,

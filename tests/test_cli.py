@@ -24,11 +24,11 @@ def test_collect_distill_evaluate(tmp_path):
     data = tmp_path / "c"
     assert main(["collect", "--episodes", "2", "--out", str(data)]) == 0
     assert json.loads((data / "metrics.json").read_text())["teacher"]["episodes"] == 2
-    # without frames the envs step together (one per episode at most), with frames one renders
+    # the envs step together (one per episode at most), with frames too
     assert TeacherDataset.load(data / "data").meta["num_envs"] == 2
     framed = tmp_path / "f"
-    assert main(["collect", "--episodes", "1", "--frame-size", "20x30", "--out", str(framed)]) == 0
-    assert TeacherDataset.load(framed / "data").meta["num_envs"] == 1
+    assert main(["collect", "--episodes", "2", "--frame-size", "20x30", "--out", str(framed)]) == 0
+    assert TeacherDataset.load(framed / "data").meta["num_envs"] == 2
     student = tmp_path / "d"
     args = ["distill", "--data", str(data / "data"), "--out", str(student), "--epochs", "3", "--freeze-last", "1"]
     assert main([*args, "--projection-start", "1", "--eval-episodes", "2"]) == 0

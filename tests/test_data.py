@@ -12,6 +12,7 @@ import shutil
 import gymnasium
 import pytest
 import torch
+from gymnasium.envs.box2d.lunar_lander import LunarLander
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, GymWrapper, SerialEnv, set_exploration_type
 
@@ -128,6 +129,46 @@ def test_frames_are_stored_small(tmp_path):
     assert frames.float().std() > 0
     pixels = torch.arange(4 * 6 * 3, dtype=torch.uint8).reshape(1, 4, 6, 3)
     assert torch.equal(_shrink_frame(pixels, (2, 3))[0, 0, 0], pixels[0, :2, :2].float().mean((0, 1)).round().byte())
+
+
+@pytest.mark.parametrize(
+    ("shape", "size"),
+    [((2, 400, 600, 3), (80, 120)), ((1, 96, 96, 3), (48, 48)), ((1, 300, 2, 1), (2, 1)), ((2, 210, 160, 3), (84, 84))],
+)
+def test_frames_shrink_to_the_area_means_interpolate_gives(shape, size):
+    """Blocks summed where the size divides the frame (odd and even blocks, one taller than
+    int16 could sum), F.interpolate elsewhere: the same bytes as F.interpolate(mode="area")."""
+    pixels = torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    area = torch.nn.functional.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
+    assert torch.equal(_shrink_frame(pixels, size), area.round().byte().permute(0, 2, 3, 1))
+
+
+def test_batched_envs_play_only_the_episodes_they_keep(teacher, monkeypatch):
+    """num_envs > 1 begins exactly the episodes asked and keeps every one: the game steps once
+    per stored state and renders once per stored frame, besides its resets (LunarLander's
+    reset steps and renders once), none for an episode that would be dropped: an env with no
+    episode left to begin idles."""
+    calls = {"step": 0, "reset": 0, "render": 0}
+
+    def counted(name):
+        real = getattr(LunarLander, name)
+
+        def call(self, *args, **kwargs):
+            calls[name] += 1
+            return real(self, *args, **kwargs)
+
+        return call
+
+    for name in calls:
+        monkeypatch.setattr(LunarLander, name, counted(name))
+    data = collect_teacher_dataset(_FACTORY, teacher, 5, seed=2, num_envs=4, progress=False)
+    # resets: each env's seeding and the collector's first (2 × 4), the fifth episode's (1)
+    assert data.meta["episodes"] == 5 and calls["reset"] == 9 and calls["step"] == len(data) + 9
+    calls.update(step=0, reset=0, render=0)
+    factory = functools.partial(make_env, "LunarLander-v3", from_pixels=True)
+    framed = collect_teacher_dataset(factory, teacher, 3, seed=2, num_envs=2, frame_size=(20, 30), progress=False)
+    # with frames the envs reset once more each when they are built, and render on every step
+    assert calls["step"] == len(framed) + calls["reset"] and calls["render"] == calls["step"]
 
 
 def test_existing_dataset_is_not_overwritten_silently(dataset, teacher):

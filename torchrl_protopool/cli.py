@@ -21,6 +21,7 @@ from torchrl.envs import ExplorationType
 
 from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data.collect import BATCHED_ENVS, FRAMED_ENVS
 from torchrl_protopool.devices import resolve_device
 from torchrl_protopool.distributed import init_from_env, world
 from torchrl_protopool.evaluation import evaluate, mean_se, run_episodes
@@ -61,12 +62,6 @@ USER_ERRORS = (
     ValueError,
 )
 EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
-
-
-#: ``collect``'s default ``--num-envs`` without frames or workers (at most one per episode):
-#: 256 LunarLander episodes collected 0.075× as fast as a bare gymnasium loop with one env,
-#: 0.51× with 16 and 0.83× with 64 (``benchmarks/collect_speed.py``)
-BATCHED_ENVS = 64
 
 
 def _bounded(kind: type, low: float, *, strict: bool, high: float | None = None) -> Callable[[str], float]:
@@ -154,9 +149,9 @@ def _collect(args: argparse.Namespace) -> dict:
     teacher, env_factory = load_named_teacher(spec, args.weights)
     teacher.to(args.device)
     env_kwargs = {"from_pixels": True} if args.frame_size is not None else {}
-    if args.num_envs is None:  # batched envs pay TorchRL's per-step cost once for all; rendering gains nothing
-        alone = args.frame_size is None and args.workers == 1 and args.ray_address is None
-        args.num_envs = BATCHED_ENVS if alone else 1
+    if args.num_envs is None:  # batched envs pay TorchRL's per-step cost once for all
+        alone = args.workers == 1 and args.ray_address is None
+        args.num_envs = (BATCHED_ENVS if args.frame_size is None else FRAMED_ENVS) if alone else 1
     remote = args.workers > 1 or args.ray_address is not None or args.num_envs > 1  # these need a factory
     env = functools.partial(env_factory, **env_kwargs) if remote else env_factory(**env_kwargs)
     size = tuple(int(v) for v in args.frame_size.split("x")) if args.frame_size else None
@@ -490,7 +485,8 @@ def _collect_flags(p: argparse.ArgumentParser) -> None:
         "--num-envs",
         type=POSITIVE_INT,
         default=None,
-        help=f"envs stepping together in this process (default: {BATCHED_ENVS} without frames or workers, else 1)",
+        help=f"envs stepping together in this process (default: {BATCHED_ENVS}, {FRAMED_ENVS} with frames, "
+        "1 with workers)",
     )
     p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from dataclasses import dataclass, field
@@ -9,6 +10,7 @@ from pathlib import Path
 
 from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.data.collect import FRAMED_ENVS
 from torchrl_protopool.devices import resolve_device
 from torchrl_protopool.evaluation import evaluate
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
@@ -56,6 +58,7 @@ class DemoConfig:
     num_slots: int = 2
     seed: int = 0
     frame_size: tuple[int, int] = (80, 120)  # rendered frames kept for the prototype gallery
+    num_envs: int = FRAMED_ENVS  # stepping together while the teacher plays its episodes
     report: bool = True
     distill: DistillConfig = field(default_factory=DistillConfig)
 
@@ -120,11 +123,12 @@ def _demo_dataset(cfg: DemoConfig, teacher, env_factory, data_dir: Path, progres
     if (data_dir / "meta.json").exists():
         return TeacherDataset.load(data_dir)
     return collect_teacher_dataset(
-        env_factory(from_pixels=True),
+        functools.partial(env_factory, from_pixels=True),
         teacher,
         cfg.episodes,
         data_dir,
         seed=cfg.seed,
         frame_size=cfg.frame_size,
+        num_envs=cfg.num_envs,
         progress=progress,
     )

@@ -56,14 +56,32 @@ _MODES = {ExplorationType.DETERMINISTIC: "deterministic", ExplorationType.RANDOM
 #: the collector a fixed overhead, and 8 steps (250 frames over 32 envs) left LunarLander at
 #: 0.50 of a bare loop where 32 steps reached 0.76 (32 envs, 32 episodes, 2 cores)
 _MIN_ENV_STEPS = 32
+#: envs to step together by default (``protopool collect``) without frames, and with them:
+#: LunarLander-v3 with the demo teacher, 2 cores (``benchmarks/collect_speed.py``, kept states/s
+#: over a bare gymnasium loop's; see :func:`collect_teacher_dataset`)
+BATCHED_ENVS, FRAMED_ENVS = 64, 16
 #: where a TorchRL env built with ``from_pixels=True`` puts its rendered frame
 _PIXELS = "pixels"
 
 
 def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """[B, H, W, 3] uint8 → [B, h, w, 3] uint8 (area average: no torchvision needed)."""
-    x = pixels.permute(0, 3, 1, 2).float()
-    return F.interpolate(x, size=size, mode="area").round().clamp(0, 255).byte().permute(0, 2, 3, 1)
+    """[B, H, W, C] uint8 → [B, h, w, C] uint8, each pixel the rounded mean of its area
+    (``F.interpolate(mode="area")``'s values; no torchvision needed). Where ``size`` divides
+    the frame, the rows of each block are summed in int16 and its columns by one matmul:
+    3.4× faster than ``F.interpolate`` on LunarLander's 400×600 frames shrunk to 80×120
+    (0.48 against 1.6 ms a frame, one thread), which was a third of a framed collection."""
+    batch, height, width, channels = pixels.shape
+    (h, w), (fh, fw) = size, (height // size[0], width // size[1])
+    if (h * fh, w * fw) != (height, width):
+        x = F.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
+        return x.round().clamp(0, 255).byte().permute(0, 2, 3, 1)
+    blocks = pixels.reshape(batch, h, fh, width * channels)
+    rows = blocks[:, :, 0].to(torch.int16 if fh <= 128 else torch.int32)  # sums ≤ 255 · fh
+    for i in range(1, fh):
+        rows += blocks[:, :, i]
+    columns = torch.eye(channels).repeat(fw, 1)  # sums the fw pixels of each channel
+    sums = rows.reshape(-1, fw * channels).float() @ columns
+    return (sums / (fh * fw)).round().to(torch.uint8).reshape(batch, h, w, channels)
 
 
 def collect_teacher_dataset(
@@ -88,15 +106,20 @@ def collect_teacher_dataset(
 ) -> TeacherDataset:
     """Run the teacher with a TorchRL collector and store the states of its complete episodes.
 
-    The kept episodes are the first ``episodes`` to end, numbered in that order by the
-    ``episode`` column (``step`` counts from 0 within each). With one env, TorchRL's
+    The kept episodes are numbered in the order they end by the ``episode`` column
+    (``step`` counts from 0 within each). With one env, TorchRL's
     :class:`~torchrl.collectors.Collector` assembles them itself (``trajs_per_batch=1``,
     ``traj_format="cat"``: each whole trajectory, unpadded, as soon as it ends; checked to
-    give bit-identical rows to cutting its fixed-size batches). With ``num_envs`` > 1 the
-    ``[num_envs, T]`` batches are cut here, in the order the episodes end (those ending on
-    the same step by env index): the collector's own assembly is deterministic in one
-    process but hands the episodes ending within a batch over in the order they *started*,
-    so the first ``episodes`` of its stream are not the first to end. With ``workers`` > 1
+    give bit-identical rows to cutting its fixed-size batches). With ``num_envs`` > 1 on
+    gymnasium's vector env (below), the envs begin exactly ``episodes`` episodes and every
+    one is kept: an env whose episode ends begins the next while any is left, then idles
+    (:class:`_Budgeted`: not stepped, not rendered). No episode is played only to be dropped,
+    and long episodes are not under-represented, as they would be among the first to end
+    (those still running when the last kept one ends are the longer ones). The ``[num_envs,
+    T]`` batches are cut here, in the order the episodes end (those ending on the same step
+    by env index): the collector's own assembly hands the episodes ending within a batch
+    over in the order they *started*. In TorchRL's ``SerialEnv`` (envs gymnasium cannot
+    rebuild) and with ``workers``, the kept episodes are the first ``episodes`` to end. With ``workers`` > 1
     the worker batches are cut here too, worker by worker within each batch: TorchRL numbers
     the workers' trajectories from a shared pool in the order they *start*, as the workers
     race for it, so its trajectories come in an order that changes from run to run; cutting
@@ -196,15 +219,19 @@ def collect_teacher_dataset(
                 **{"policy_device": device, "env_device": "cpu", "storing_device": "cpu"},
             }
             remote = workers > 1 or ray_address is not None
+            budget = _EpisodeBudget(episodes)  # the in-process vector env's (not the workers')
             if remote:
                 framed = _framed_factory(env, frame_size)
                 collector = _worker_collector(
                     framed, probe, policy, frames_per_batch, seed, workers, ray_address, common
                 )
             else:
-                collector = _local_collector(env, probe, policy, frames_per_batch, seed, num_envs, frame_size, common)
+                collector = _local_collector(
+                    env, probe, policy, frames_per_batch, seed, num_envs, frame_size, common, budget
+                )
             try:
-                stream = _episodes(collector, whole=not remote and num_envs == 1, by_time=num_envs > 1)
+                whole = not remote and num_envs == 1
+                stream = _episodes(collector, whole=whole, by_time=num_envs > 1, idle=budget.idle)
                 waiting: list[TensorDictBase] = []  # ended episodes, labelled and stored together
                 for index, episode in enumerate(tqdm(islice(stream, episodes), total=episodes, disable=not progress)):
                     returns.append(float(episode["next", "episode_reward"][-1]))
@@ -348,9 +375,10 @@ def _local_collector(
     num_envs: int,
     frame_size: tuple[int, int] | None,
     common: dict,
+    budget: _EpisodeBudget,
 ) -> Collector:
     """In this process: one env, whose collector yields whole trajectories, or ``num_envs``
-    stepping together, whose collector yields ``[num_envs, T]`` batches."""
+    stepping together within ``budget``, whose collector yields ``[num_envs, T]`` batches."""
     if num_envs == 1:
         single = _framed(probe, frame_size)
         single.set_seed(seed)
@@ -363,7 +391,7 @@ def _local_collector(
             traj_format="cat",  # unpadded: no mask to apply
             **common,
         )
-    batched = _framed(_batched_env(env, probe, num_envs), frame_size)
+    batched = _framed(_batched_env(env, probe, num_envs, budget), frame_size)
     batched.set_seed(seed)
     batch = num_envs * max(math.ceil(frames_per_batch / num_envs), _MIN_ENV_STEPS)
     # a whole number of batches: the collector would otherwise warn that it rounds up
@@ -415,22 +443,26 @@ def _worker_collector(
     return collector
 
 
-def _batched_env(factory: Callable[[], EnvBase], probe: EnvBase, n: int) -> EnvBase:
+def _batched_env(
+    factory: Callable[[], EnvBase], probe: EnvBase, n: int, budget: _EpisodeBudget | None = None
+) -> EnvBase:
     """``n`` of the factory's envs stepping together in this process (batch size ``[n]``):
-    gymnasium's ``SyncVectorEnv`` where :func:`_gym_vector_env` can build it, else
-    TorchRL's ``SerialEnv`` (every env kind; each sub-env keeps its TorchRL wrapper's
-    per-step cost, so it gains less)."""
-    vector = _gym_vector_env(probe, n)
+    gymnasium's ``SyncVectorEnv`` where :func:`_gym_vector_env` can build it (its envs
+    begin no more episodes than ``budget`` allows), else TorchRL's ``SerialEnv`` (every env
+    kind; each sub-env keeps its TorchRL wrapper's per-step cost, so it gains less; no
+    budget: its envs play on until the collection stops)."""
+    vector = _gym_vector_env(probe, n, budget)
     probe.close()  # only looked at
     return vector if vector is not None else SerialEnv(n, factory)
 
 
-def _gym_vector_env(probe: EnvBase, n: int) -> EnvBase | None:
+def _gym_vector_env(probe: EnvBase, n: int, budget: _EpisodeBudget | None = None) -> EnvBase | None:
     """``n`` copies of the probe's gymnasium env in one in-process ``SyncVectorEnv``, under a
-    TorchRL ``GymWrapper`` and a copy of the probe's transforms. ``None`` where the copies
-    might differ from the probe: the env is not a plain ``GymEnv``/``GymWrapper`` of a
-    gymnasium env, repeats actions in the wrapper, holds a gym wrapper that
-    ``gymnasium.make(spec)`` cannot rebuild or would drop, or the vector env's specs differ."""
+    TorchRL ``GymWrapper`` and a copy of the probe's transforms; with ``budget``, each copy
+    :class:`_Budgeted`. ``None`` where the copies might differ from the probe: the env is
+    not a plain ``GymEnv``/``GymWrapper`` of a gymnasium env, repeats actions in the
+    wrapper, holds a gym wrapper that ``gymnasium.make(spec)`` cannot rebuild or would drop,
+    or the vector env's specs differ."""
     base = probe.base_env if isinstance(probe, TransformedEnv) else probe
     if type(base) not in (GymEnv, GymWrapper) or base.wrapper_frame_skip != 1:
         return None
@@ -447,9 +479,10 @@ def _gym_vector_env(probe: EnvBase, n: int) -> EnvBase | None:
     if not same_wrappers:
         return None
     # DISABLED: TorchRL resets the envs that ended, as it does its own batched envs (NEXT_STEP it refuses)
-    vector = gymnasium.vector.SyncVectorEnv(
-        [functools.partial(gymnasium.make, spec)] * n, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED
-    )
+    makers = [functools.partial(gymnasium.make, spec)] * n
+    if budget is not None:
+        makers = [functools.partial(_Budgeted.make, spec, budget, i) for i in range(n)]
+    vector = gymnasium.vector.SyncVectorEnv(makers, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
     env = GymWrapper(vector, categorical_action_encoding=base._categorical_action_encoding, device=base.device)
     if isinstance(probe, TransformedEnv):
         env = TransformedEnv(env, probe.transform.clone())
@@ -458,6 +491,57 @@ def _gym_vector_env(probe: EnvBase, n: int) -> EnvBase | None:
         env.close()
         return None
     return env
+
+
+class _EpisodeBudget:
+    """The episodes the envs of one vector env may still begin, shared by their
+    :class:`_Budgeted` wrappers, and the envs that may begin no more (idle).
+
+    Args:
+        episodes: the episodes the collection keeps.
+    """
+
+    def __init__(self, episodes: int) -> None:
+        self.left = episodes
+        self.idle: set[int] = set()
+
+
+class _Budgeted(gymnasium.Wrapper):
+    """Sub-env ``index`` of a vector env that plays exactly the ``budget``'s episodes: a reset
+    after its episode ended begins a new one while the budget lasts; otherwise the env turns
+    idle, and its steps neither step nor render it, return its last observation and never
+    end. Every episode begun then ends and is kept: none is played (and rendered) only to be
+    dropped, and long episodes are not under-represented, as they are when the episodes kept
+    are the first to end (those still running when the last kept one ends are the longer ones).
+    A reset before the episode took a step (TorchRL seeds, then the collector resets) begins
+    none."""
+
+    def __init__(self, env: gymnasium.Env, budget: _EpisodeBudget, index: int) -> None:
+        super().__init__(env)
+        self.budget, self.index = budget, index
+        self.running = False  # an episode begun that has not ended
+        self.obs = None
+
+    @classmethod
+    def make(cls, spec: gymnasium.envs.registration.EnvSpec, budget: _EpisodeBudget, index: int) -> _Budgeted:
+        return cls(gymnasium.make(spec), budget, index)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple:
+        if not self.running:
+            if self.budget.left == 0:
+                self.budget.idle.add(self.index)
+                return self.obs, {}
+            self.budget.left -= 1
+            self.running = True
+        self.obs, info = self.env.reset(seed=seed, options=options)
+        return self.obs, info
+
+    def step(self, action: object) -> tuple:
+        if self.index in self.budget.idle:
+            return self.obs, 0.0, False, False, {}
+        self.obs, reward, terminated, truncated, info = self.env.step(action)
+        self.running = not (terminated or truncated)
+        return self.obs, reward, terminated, truncated, info
 
 
 def _wrapper_types(env: gymnasium.Env) -> list[type]:
@@ -517,12 +601,15 @@ def _make_framed(factory: Callable[[], EnvBase], frame_size: tuple[int, int]) ->
     return _framed(factory(), frame_size)
 
 
-def _episodes(batches: Iterable[TensorDictBase], whole: bool, by_time: bool = False) -> Iterator[TensorDictBase]:
+def _episodes(
+    batches: Iterable[TensorDictBase], whole: bool, by_time: bool = False, idle: set[int] = frozenset()
+) -> Iterator[TensorDictBase]:
     """Complete episodes. ``whole``: each batch is one already; otherwise cut ``[streams, T]``
     batches at ``("next", "done")``, holding each stream's unfinished parts for its next batch
     (in-flight episodes are never yielded). Within a batch, stream by stream, or with
     ``by_time`` in the order they end (on the same step: by stream), as envs stepping
-    together end them.
+    together end them. The rows of the streams in ``idle`` (:class:`_Budgeted` envs that
+    begin no more episodes) after their last episode are dropped after each batch.
 
     Each batch is cut with one ``split`` of its stream-major rows and each episode is
     concatenated once, when it ends: indexing and concatenating stream by stream on every
@@ -545,6 +632,8 @@ def _episodes(batches: Iterable[TensorDictBase], whole: bool, by_time: bool = Fa
             if stop in ends:
                 order = ((stop - 1) % steps, stream) if by_time else (stream, (stop - 1) % steps)
                 ended.append((order, _joined(pending.pop(stream))))
+        for stream in idle:
+            pending.pop(stream, None)
         yield from (episode for _, episode in sorted(ended, key=lambda item: item[0]))
 
 
