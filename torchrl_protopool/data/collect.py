@@ -56,10 +56,10 @@ _MODES = {ExplorationType.DETERMINISTIC: "deterministic", ExplorationType.RANDOM
 #: the collector a fixed overhead, and 8 steps (250 frames over 32 envs) left LunarLander at
 #: 0.50 of a bare loop where 32 steps reached 0.76 (32 envs, 32 episodes, 2 cores)
 _MIN_ENV_STEPS = 32
-#: envs to step together by default (``protopool collect``) without frames, and with them:
-#: LunarLander-v3 with the demo teacher, 2 cores (``benchmarks/collect_speed.py``, kept states/s
-#: over a bare gymnasium loop's; see :func:`collect_teacher_dataset`)
-BATCHED_ENVS, FRAMED_ENVS = 64, 16
+#: envs to step together by default (``protopool collect``, the demo) without frames, and with
+#: them: on LunarLander-v3 with the demo teacher the fastest measured (``benchmarks/collect_speed.py``;
+#: see :func:`collect_teacher_dataset`)
+BATCHED_ENVS, FRAMED_ENVS = 128, 8
 #: where a TorchRL env built with ``from_pixels=True`` puts its rendered frame
 _PIXELS = "pixels"
 
@@ -119,11 +119,11 @@ def collect_teacher_dataset(
     T]`` batches are cut here, in the order the episodes end (those ending on the same step
     by env index): the collector's own assembly hands the episodes ending within a batch
     over in the order they *started*. In TorchRL's ``SerialEnv`` (envs gymnasium cannot
-    rebuild) and with ``workers``, the kept episodes are the first ``episodes`` to end. With ``workers`` > 1
-    the worker batches are cut here too, worker by worker within each batch: TorchRL numbers
-    the workers' trajectories from a shared pool in the order they *start*, as the workers
-    race for it, so its trajectories come in an order that changes from run to run; cutting
-    each worker's stream keeps the dataset the same for a seed. Nothing drawn from torch's
+    rebuild) and with ``workers``, the kept episodes are the first ``episodes`` to end.
+    With ``workers`` > 1 the worker batches are cut here too, worker by worker within each
+    batch: TorchRL numbers the workers' trajectories from a shared pool in the order they
+    *start*, as the workers race for it, so its trajectories come in an order that changes
+    from run to run; cutting each worker's stream keeps the dataset the same for a seed. Nothing drawn from torch's
     global generator is left changed: the collection runs on it seeded with ``seed`` and
     restores it afterwards. With ``frame_size``, each rendered frame is shrunk as soon as
     the env returns it (:class:`_ShrinkPixels`), so no full-size frame is kept in a batch.
@@ -132,20 +132,23 @@ def collect_teacher_dataset(
     TorchRL's :class:`~torchrl.envs.GymWrapper`) when the factory makes a TorchRL
     ``GymEnv``/``GymWrapper`` that gymnasium can rebuild from its spec, else in TorchRL's
     :class:`~torchrl.envs.SerialEnv`. Measured on LunarLander-v3 with the demo teacher on 2
-    CPU cores (``benchmarks/collect_speed.py``, 256 episodes: kept states/s over those of a
-    bare gymnasium loop of the same network): one env 0.075, the vector env 0.51 (16 envs),
-    0.83 (64) and 0.81 (128), i.e. 6.8× and 11× one env; TorchRL's step costs about 1 ms per batch
-    whatever its size, so more envs share it (before each batch was cut with one split, the
-    ratio levelled off near 0.5 from 16 envs). Stepping the envs alone, ``SerialEnv``
-    reached 0.11 (4) to 0.18 (16) where the vector env reached 0.25 to 0.73, as each of its
-    sub-envs keeps its TorchRL wrapper's per-step cost, and TorchRL's ``GymEnv(name,
-    num_envs=n)`` (gymnasium's subprocess ``AsyncVectorEnv``) 0.20 (8), and it loses the state
-    observation beside ``"pixels"``. With frames, every env renders and shrinks its own (one
-    env runs at 0.72 of a bare render-and-shrink loop) and the episodes still running when the
-    last kept one ends are rendered for nothing: more envs lose (30 episodes: 0.63 with 16
-    envs, 0.61 with 30). ``num_envs`` stays 1 by default because another value keeps other
-    episodes: the same seed would give another dataset (``protopool collect`` steps 64 without
-    frames or workers).
+    CPU cores (``benchmarks/collect_speed.py``, kept states/s over those of a bare
+    single-env gymnasium loop of the same network, in the same run): without pixels (256
+    episodes) one env 0.083, the vector env 0.66 (16 envs), 0.94 (64) and 1.07 (128), as
+    TorchRL's step costs about 1 ms per batch whatever its size and more envs share it; with
+    80×120 frames (30 episodes) one env 0.57, 8 envs 0.97 and 16 envs 0.93 of a bare loop that
+    renders and shrinks each frame as the dataset does (1.22 and 1.31 of one shrinking with
+    ``F.interpolate``). Before the envs began only the episodes kept, the episodes still
+    running when the last kept one ended were played (and rendered) for nothing: 14% of the
+    steps at 64 envs and 128 episodes, and with frames more envs lost (0.63 with 16 envs,
+    0.61 with 30, against 0.72 with one, on another machine). Stepping the envs alone,
+    ``SerialEnv`` reached 0.11 (4) to 0.18 (16) where the vector env reached 0.25 to 0.73,
+    as each of its sub-envs keeps its TorchRL wrapper's per-step cost, and TorchRL's
+    ``GymEnv(name, num_envs=n)`` (gymnasium's subprocess ``AsyncVectorEnv``) 0.20 (8), and it
+    loses the state observation beside ``"pixels"``. ``num_envs`` stays 1 by default because
+    another value keeps other episodes: the same seed would give another dataset
+    (``protopool collect`` and the demo step ``BATCHED_ENVS``, or ``FRAMED_ENVS``
+    with frames).
 
     Args:
         env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``,
@@ -168,8 +171,8 @@ def collect_teacher_dataset(
         seed: env and exploration seed.
         num_envs: envs stepping together in this process, the teacher acting on all of
             them in one batched call per step (at most ``episodes`` are made); > 1 needs an
-            env factory. Each value keeps its own episodes for a seed; without frames, 16
-            to 64 collect LunarLander 6.8-11× faster than 1; with frames, 1 is fastest.
+            env factory. Each value keeps its own episodes for a seed; LunarLander collected
+            12× faster with 128 envs than with 1 without frames, 1.5× with 8 and frames.
         workers: env worker processes (TorchRL's ``MultiSyncCollector``, one env each).
         ray_address: run the ``workers`` on a Ray cluster instead (TorchRL's
             ``RayCollector``, one remote collector per worker, 1 CPU each), e.g.
