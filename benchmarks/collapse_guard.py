@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import torch
+from harness import PAPER_COEFFS
 
 from torchrl_protopool import DistillConfig, Distiller, SharedPWNet, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate
@@ -32,7 +33,9 @@ from torchrl_protopool.training.collapse import assignment_collapse
 
 def train(teacher: Teacher, data: TeacherDataset, size: tuple[int, int], aligned: bool, guard: bool, args) -> tuple:
     """The students of every seed, and per seed what the guard did (re-seeded per push epoch)."""
-    cfg = DistillConfig(epochs=args.epochs, freeze_last=10, collapse_guard=bool(guard), align_assignment=aligned)
+    guarded = {"collapse_guard": bool(guard), "align_assignment": aligned}
+    # the paper's coefficients, as the committed results were trained
+    cfg = DistillConfig(epochs=args.epochs, freeze_last=10, **guarded, **PAPER_COEFFS)
     d = Distiller(SharedPWNet(teacher, *size), data, cfg, seeds=range(args.seeds), logger=None, progress=False)
     history = d.fit()
     rows = []

@@ -32,6 +32,7 @@ from torchrl_protopool.training import DistillConfig, Distiller
 
 __all__ = [
     "ACTING",
+    "PAPER_COEFFS",
     "PROTOCOLS",
     "Job",
     "ModelSpec",
@@ -50,6 +51,11 @@ __all__ = [
     "seed_file",
     "write_table",
 ]
+
+
+#: the cluster / separation coefficients of the paper's Pong run, which every committed table
+#: here was trained with (the library's defaults are a tenth: see DEFAULT_CLUSTER_COEFFS)
+PAPER_COEFFS = {"cluster_coeff": 0.008, "separation_coeff": 0.0008}
 
 
 @dataclass
@@ -92,7 +98,8 @@ class ModelSpec:
         else:
             raise ValueError(f"unknown model kind {self.kind!r}.")
         # the paper's protocol (and the committed tables): no held-out episodes, the kept epoch by train loss
-        return student, DistillConfig(init=self.init, **{"val_fraction": 0.0, **cfg})
+        paper = {"val_fraction": 0.0, **PAPER_COEFFS}
+        return student, DistillConfig(init=self.init, **{**paper, **cfg})
 
 
 def paper_models(prototypes: int, slots: int, discrete: bool) -> list[ModelSpec]:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from harness import PROTOCOLS, Protocol, aggregate, collect_exploration, write_table
+from harness import PAPER_COEFFS, PROTOCOLS, Protocol, aggregate, collect_exploration, write_table
 from tqdm.auto import tqdm
 
 from torchrl_protopool import SharedPWNet, TeacherDataset, collect_teacher_dataset
@@ -58,7 +58,8 @@ def run_one(job: OnlineJob) -> dict:
     p, s = protocol.shared or (2 * teacher.num_actions, 2)
     full = TeacherDataset.load(f"benchmarks/results/{job.teacher_name}/data")
     half = full.first_episodes(full.meta["episodes"] // 2)
-    cfg = DistillConfig(seed=seed, val_fraction=0.0)  # as the committed results: no held-out episodes
+    # as the committed results: no held-out episodes, the paper's coefficients
+    cfg = DistillConfig(seed=seed, val_fraction=0.0, **PAPER_COEFFS)
     history: list[dict] = []
     kept = selection = None
     policy = teacher.actor if mode == "teacher" else SharedPWNet(teacher, p, s)

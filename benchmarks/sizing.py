@@ -70,6 +70,7 @@ def _distilled(
         curve = kept = None
     gate = distiller.fidelity[0] if distiller.fidelity else None
     facts = {"prototypes": size[0], "slots": size[1], "seconds": time.perf_counter() - t0, "gate": gate}
+    facts["coeffs"] = {k: distiller.loss_module.coeffs[k] for k in ("cluster", "separation")}
     if kept is not None:  # the chosen candidate's head, or its full run's
         facts["kept"] = kept
     return {"student": distiller.student, "facts": facts, "curve": curve}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -177,7 +178,7 @@ def test_cluster_coefficients_default_by_kind_of_student(teacher, continuous_tea
     discrete = PrototypeDistillationLoss(SharedPWNet(teacher, 4, 2))
     continuous = PrototypeDistillationLoss(SharedPWNet(continuous_teacher, 4, 2))
     pick = ("cluster", "separation")
-    assert tuple(discrete.coeffs[k] for k in pick) == DEFAULT_CLUSTER_COEFFS["discrete"] == (0.008, 0.0008)
+    assert tuple(discrete.coeffs[k] for k in pick) == DEFAULT_CLUSTER_COEFFS["discrete"] == (0.0008, 0.00008)
     assert tuple(continuous.coeffs[k] for k in pick) == DEFAULT_CLUSTER_COEFFS["continuous"] == (0.0008, 0.00008)
     given = PrototypeDistillationLoss(SharedPWNet(continuous_teacher, 4, 2), cluster_coeff=0.5, separation_coeff=0)
     assert (given.coeffs["cluster"], given.coeffs["separation"]) == (0.5, 0)
@@ -190,8 +191,11 @@ def test_continuous_defaults_leave_the_student_more_faithful(continuous_teacher,
     final_mse = {}
     for name, coeffs in (("continuous", {}), ("discrete", dict(cluster_coeff=0.008, separation_coeff=0.0008))):
         student = SharedPWNet(continuous_teacher, 4, 2)
-        loss = PrototypeDistillationLoss(student, **coeffs)
-        distiller = Distiller(student, continuous_dataset, config, loss_module=loss, logger=None, progress=False)
+        distiller = Distiller(student, continuous_dataset, replace(config, **coeffs), logger=None, progress=False)
+        assert (distiller.loss_module.coeffs["cluster"], distiller.loss_module.coeffs["separation"]) == (
+            coeffs.get("cluster_coeff", 0.0008),
+            coeffs.get("separation_coeff", 0.00008),
+        )
         distiller.fit()
         final_mse[name] = dataset_fidelity(distiller.student, continuous_teacher, continuous_dataset)["dataset_mse"]
     assert final_mse["continuous"] < 0.8 * final_mse["discrete"], final_mse

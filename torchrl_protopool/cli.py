@@ -88,6 +88,7 @@ POSITIVE_INT = _bounded(int, 0, strict=True)
 COUNT = _bounded(int, 0, strict=False)
 POSITIVE_FLOAT = _bounded(float, 0.0, strict=True)
 FRACTION = _bounded(float, 0.0, strict=False, high=1.0)
+NON_NEGATIVE_FLOAT = _bounded(float, 0.0, strict=False)
 
 
 def _teacher_spec(spec: str) -> str:
@@ -233,6 +234,8 @@ def _distiller(
         val_fraction=args.val_fraction,
         push=PushSchedule(start=args.push_start, every=args.push_every),
         collapse_guard=args.collapse_guard,
+        cluster_coeff=args.cluster_coeff,
+        separation_coeff=args.separation_coeff,
     )
     size, search = _pool_size(args, teacher, dataset, cfg)
     student = SharedPWNet(teacher, *size)
@@ -516,6 +519,8 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=POSITIVE_FLOAT, default=0.01)
     p.add_argument("--freeze-last", type=COUNT, default=20)
     p.add_argument("--val-fraction", type=FRACTION, default=0.1, help="episodes held out to choose the kept epoch")
+    p.add_argument("--cluster-coeff", type=NON_NEGATIVE_FLOAT, default=None, help="default: 0.0008")
+    p.add_argument("--separation-coeff", type=NON_NEGATIVE_FLOAT, default=None, help="default: 0.00008")
     # --projection-*: the names of earlier releases, kept for one more
     p.add_argument("--push-start", "--projection-start", type=COUNT, default=10, help="first push epoch")
     p.add_argument("--push-every", "--projection-every", type=POSITIVE_INT, default=2, help="epochs between pushes")

@@ -43,15 +43,20 @@ def slot_orthogonality(assignment: torch.Tensor) -> torch.Tensor:
     return off_diagonal / (n * k * (k - 1))
 
 
-#: ``(cluster, separation)`` coefficients by kind of student. Discrete: the paper's Pong
-#: values. Continuous: a tenth of them, because the MSE to the teacher's actions (in [-1, 1]
-#: per dimension) ends near 0.001 where the cross-entropy of a discrete student ends near
-#: 0.05, while the cluster term is up to 0.008 × 11.5 (the similarity's ceiling) whatever the
-#: teacher: with the discrete values it outweighed the distillation term. Measured on the TD3
-#: LunarLander teacher (P8-S2, seed 0, 100 epochs): held-out MSE 0.020 with 0.008 / 0.0008,
-#: 0.0062 with 0.0008 / 0.00008, 0.0034 with no cluster and separation terms; an MLP head on
-#: the same latents 0.0007.
-DEFAULT_CLUSTER_COEFFS: dict[str, tuple[float, float]] = {"discrete": (0.008, 0.0008), "continuous": (0.0008, 0.00008)}
+#: ``(cluster, separation)`` coefficients by kind of student: a tenth of the paper's Pong
+#: values (0.008 / 0.0008) for both. The cluster term is worth up to 0.008 × 11.5 (the
+#: similarity's ceiling) whatever the teacher, while the distillation term ends near 0.001
+#: (a continuous student's MSE) or 0.05 (a discrete one's cross-entropy): with the paper's
+#: values it outweighed the distillation. Measured on the TD3 LunarLander teacher (P8-S2,
+#: seed 0, 100 epochs): held-out MSE 0.020 with 0.008 / 0.0008, 0.0062 with 0.0008 / 0.00008,
+#: 0.0034 with no cluster and separation terms (an MLP head on the same latents: 0.0007). On
+#: the discrete actor-critic LunarLander teacher (``benchmarks/sizing.py``, 5 seeds × 10
+#: episodes, one machine), P8-S2 returned 0.824 ± 0.219 of the teacher's return with the
+#: paper's values (one seed crashed: −0.04) and 1.041 ± 0.025 (min 0.980) with a tenth.
+DEFAULT_CLUSTER_COEFFS: dict[str, tuple[float, float]] = {
+    "discrete": (0.0008, 0.00008),
+    "continuous": (0.0008, 0.00008),
+}
 
 
 class PrototypeDistillationLoss(LossModule):
@@ -91,11 +96,9 @@ class PrototypeDistillationLoss(LossModule):
         distill: ``"ce"`` or ``"kl"`` (discrete), ``"mse"`` (continuous). Defaults to
             ``"ce"`` / ``"mse"``.
         orthogonality_coeff: defaults to 1.0 (the paper).
-        cluster_coeff: defaults to 0.008 for a discrete student (the paper's Pong setting),
-            0.0008 for a continuous one (see
+        cluster_coeff: defaults to 0.0008, a tenth of the paper's Pong setting (see
             :data:`~torchrl_protopool.objectives.DEFAULT_CLUSTER_COEFFS`).
-        separation_coeff: defaults to a tenth of the cluster coefficient's default (0.0008,
-            0.00008).
+        separation_coeff: defaults to 0.00008, a tenth of the paper's.
         l1_coeff: defaults to 1e-5.
         reduction: how the per-state terms (``loss_distill``, ``loss_cluster``,
             ``loss_separation``) reduce over the batch: ``"mean"`` (default), ``"sum"``, or

@@ -128,6 +128,9 @@ class DistillConfig:
     # the reference starts from random logits)
     align_assignment: bool = True
     distill: Distill | None = None  # "ce" / "kl" (discrete), "mse" (continuous); None: ce / mse
+    # the loss's cluster / separation coefficients; None: DEFAULT_CLUSTER_COEFFS for the kind of student
+    cluster_coeff: float | None = None
+    separation_coeff: float | None = None
     seed: int = 0
     # whole episodes held out (seeded by ``seed``) to measure fidelity and choose the kept epoch
     val_fraction: float = 0.1
@@ -204,7 +207,8 @@ class Distiller:
 
     Keyword Args:
         seeds: train one student per seed (default: ``[config.seed]``); see :attr:`students`.
-        loss_module: defaults to ``PrototypeDistillationLoss`` of the student(s).
+        loss_module: defaults to ``PrototypeDistillationLoss`` of the student(s), with the
+            config's ``distill``, ``cluster_coeff`` and ``separation_coeff``.
         out_dir: where checkpoints, logs, ``history.json`` and ``student.pt`` (several
             seeds: ``student_seed<s>.pt``) go.
         logger: ``"csv"`` (default), ``"tensorboard"``, a torchrl ``Logger``, or ``None``.
@@ -267,7 +271,10 @@ class Distiller:
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1
         self.loss_module = loss_module or PrototypeDistillationLoss(
-            self.students if self.stacked else student, distill=self.config.distill
+            self.students if self.stacked else student,
+            distill=self.config.distill,
+            cluster_coeff=self.config.cluster_coeff,
+            separation_coeff=self.config.separation_coeff,
         )
         if self.loss_module.num_members != (len(self.seeds) if self.stacked else None):
             raise ValueError(
