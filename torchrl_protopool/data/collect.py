@@ -2,8 +2,9 @@
 
 The pipeline, one function each: check the request (:func:`_acting_mode`,
 :func:`_checked_env`), build the acting policy (:func:`_acting_policy`), the env(s) (one,
-``num_envs`` stepping together: :func:`_batched_env`; frames shrunk on every step:
-:class:`_ShrinkPixels`) and the collector (:func:`_make_collector`), cut its output into
+``num_envs`` stepping together: :func:`_batched_env`, beginning only the episodes kept:
+:class:`_Budgeted`; frames shrunk on every step: :class:`_ShrinkPixels`) and the collector
+(:func:`_local_collector`, :func:`_worker_collector`), cut its output into
 whole episodes (:func:`_episodes`) and store them in a growing scratch buffer
 (:class:`_ScratchRows`), then compact the rows into a buffer of exactly their size and
 save it (:func:`_compact`).
@@ -17,7 +18,7 @@ import math
 import shutil
 import warnings
 from collections import defaultdict
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Collection, Iterable, Iterator
 from itertools import islice
 from pathlib import Path
 
@@ -123,9 +124,9 @@ def collect_teacher_dataset(
     With ``workers`` > 1 the worker batches are cut here too, worker by worker within each
     batch: TorchRL numbers the workers' trajectories from a shared pool in the order they
     *start*, as the workers race for it, so its trajectories come in an order that changes
-    from run to run; cutting each worker's stream keeps the dataset the same for a seed. Nothing drawn from torch's
-    global generator is left changed: the collection runs on it seeded with ``seed`` and
-    restores it afterwards. With ``frame_size``, each rendered frame is shrunk as soon as
+    from run to run; cutting each worker's stream keeps the dataset the same for a seed.
+    Nothing drawn from torch's global generator is left changed: the collection runs on it
+    seeded with ``seed`` and restores it afterwards. With ``frame_size``, each rendered frame is shrunk as soon as
     the env returns it (:class:`_ShrinkPixels`), so no full-size frame is kept in a batch.
 
     ``num_envs`` > 1 runs the envs in gymnasium's in-process ``SyncVectorEnv`` (under
@@ -605,7 +606,7 @@ def _make_framed(factory: Callable[[], EnvBase], frame_size: tuple[int, int]) ->
 
 
 def _episodes(
-    batches: Iterable[TensorDictBase], whole: bool, by_time: bool = False, idle: set[int] = frozenset()
+    batches: Iterable[TensorDictBase], whole: bool, by_time: bool = False, idle: Collection[int] = ()
 ) -> Iterator[TensorDictBase]:
     """Complete episodes. ``whole``: each batch is one already; otherwise cut ``[streams, T]``
     batches at ``("next", "done")``, holding each stream's unfinished parts for its next batch
