@@ -12,6 +12,7 @@ from torchrl_protopool import (
     DistillConfig,
     Distiller,
     NonFiniteLossError,
+    PrototypeDistillationLoss,
     PushSchedule,
     SharedPWNet,
     TeacherDataset,
@@ -177,6 +178,9 @@ def test_resume_refuses_other_settings_or_another_dataset(dataset, teacher, tmp_
     fewer = dataset.first_episodes(2)
     with pytest.raises(CheckpointError, match="dataset"):
         Distiller(SharedPWNet(teacher, 6, 2), fewer, _config(4), out_dir=tmp_path, progress=False).fit()
+    other_loss = PrototypeDistillationLoss(student := SharedPWNet(teacher, 6, 2), cluster_coeff=0.5)
+    with pytest.raises(CheckpointError, match="loss"):  # e.g. the loss's defaults changed since the run began
+        Distiller(student, dataset, _config(4), loss_module=other_loss, out_dir=tmp_path, progress=False).fit()
     longer = Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(4), out_dir=tmp_path, progress=False)
     assert len(longer.fit()) == 4  # more epochs continue the same run
     restarted = Distiller(SharedPWNet(teacher, 6, 2), fewer, _config(2), out_dir=tmp_path, progress=False)

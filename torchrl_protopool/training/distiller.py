@@ -414,13 +414,16 @@ class Distiller:
             "seeds": self.seeds,
             "student": self.student.student_config(),
             "dataset": self.fingerprint,
+            # the coefficients the loss applies: a default that changes between releases, or a
+            # loss module passed in, would otherwise resume a run under other ones unnoticed
+            "loss": dict(self.loss_module.coeffs),
         }
 
     def _check_resumable(self, saved: dict, path: Path) -> None:
         """Refuse to continue a run with other settings or on another dataset (it would mix
         two runs in one checkpoint); only :data:`RESUMABLE_CHANGES` may differ."""
         ours = self._config()
-        changed = [k for k in ("student", "seeds", "dataset") if k in saved and saved[k] != ours[k]]
+        changed = [k for k in ("student", "seeds", "dataset", "loss") if k in saved and saved[k] != ours[k]]
         old, new = saved.get("distill", {}), ours["distill"]
         changed += [
             f"distill.{k}"
