@@ -30,10 +30,9 @@ from pathlib import Path
 import gymnasium as gym
 import matplotlib
 import torch
-import torch.nn.functional as F
 
 from torchrl_protopool import Teacher, collect_teacher_dataset, make_env, wrap_teacher
-from torchrl_protopool.data.collect import _shrink_frame
+from torchrl_protopool.data.collect import _area_interpolate, _shrink_frame
 from torchrl_protopool.evaluation import mean_se
 from torchrl_protopool.teachers import load_demo_teacher
 
@@ -41,12 +40,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 ENV = "LunarLander-v3"
-
-
-def interpolate_shrink(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """[B, H, W, 3] → [B, h, w, 3] with ``F.interpolate(mode="area")``, as a plain loop shrinks."""
-    x = F.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
-    return x.round().clamp(0, 255).byte().permute(0, 2, 3, 1)
 
 
 def plain_gym_fps(
@@ -100,7 +93,8 @@ def sweep(args: argparse.Namespace, teacher: Teacher) -> dict:
                 envs = min(n, episodes)  # the library makes no more envs than episodes
                 row = {"envs": envs, "collect_fps": fps, "plain_fps": plain, "ratio": fps / plain, "states": states}
                 if frame_size is not None:
-                    slower = plain_gym_fps(net, states, args.seed + repeat, frame_size, interpolate_shrink)
+                    # shrinking as a plain loop would write it: F.interpolate(mode="area")
+                    slower = plain_gym_fps(net, states, args.seed + repeat, frame_size, _area_interpolate)
                     row.update(plain_interpolate_fps=slower, ratio_interpolate=fps / slower)
                 runs[kind][n].append(row)
                 print(f"repeat {repeat} {kind} num_envs={n}: {fps:.0f} vs {plain:.0f} states/s = {fps / plain:.3f}")

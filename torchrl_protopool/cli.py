@@ -31,6 +31,7 @@ from torchrl_protopool.locking import RunLockedError, run_lock
 from torchrl_protopool.modules.policy import SpecMismatchError, StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, wrap_teacher
+from torchrl_protopool.objectives import DEFAULT_CLUSTER_COEFFS
 from torchrl_protopool.pipeline import DemoConfig, format_table, run_demo, write_metrics
 from torchrl_protopool.runs import RUN_FILE, find_data, read_run, require, teacher_of, write_run
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV, load_named_teacher
@@ -519,8 +520,9 @@ def _distill_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=POSITIVE_FLOAT, default=0.01)
     p.add_argument("--freeze-last", type=COUNT, default=20)
     p.add_argument("--val-fraction", type=FRACTION, default=0.1, help="episodes held out to choose the kept epoch")
-    p.add_argument("--cluster-coeff", type=NON_NEGATIVE_FLOAT, default=None, help="default: 0.0008")
-    p.add_argument("--separation-coeff", type=NON_NEGATIVE_FLOAT, default=None, help="default: 0.00008")
+    cluster, separation = DEFAULT_CLUSTER_COEFFS["discrete"]  # the same for continuous students
+    p.add_argument("--cluster-coeff", type=NON_NEGATIVE_FLOAT, default=None, help=f"default: {cluster}")
+    p.add_argument("--separation-coeff", type=NON_NEGATIVE_FLOAT, default=None, help=f"default: {separation}")
     # --projection-*: the names of earlier releases, kept for one more
     p.add_argument("--push-start", "--projection-start", type=COUNT, default=10, help="first push epoch")
     p.add_argument("--push-every", "--projection-every", type=POSITIVE_INT, default=2, help="epochs between pushes")

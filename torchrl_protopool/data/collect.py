@@ -65,6 +65,12 @@ BATCHED_ENVS, FRAMED_ENVS = 128, 8
 _PIXELS = "pixels"
 
 
+def _area_interpolate(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """[B, H, W, C] uint8 → [B, h, w, C] uint8 by ``F.interpolate(mode="area")``, any sizes."""
+    x = F.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
+    return x.round().clamp(0, 255).byte().permute(0, 2, 3, 1)
+
+
 def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """[B, H, W, C] uint8 → [B, h, w, C] uint8, each pixel the rounded mean of its area
     (``F.interpolate(mode="area")``'s values; no torchvision needed). Where ``size`` divides
@@ -74,8 +80,7 @@ def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     batch, height, width, channels = pixels.shape
     (h, w), (fh, fw) = size, (height // size[0], width // size[1])
     if (h * fh, w * fw) != (height, width):
-        x = F.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
-        return x.round().clamp(0, 255).byte().permute(0, 2, 3, 1)
+        return _area_interpolate(pixels, size)
     blocks = pixels.reshape(batch, h, fh, width * channels)
     rows = blocks[:, :, 0].to(torch.int16 if fh <= 128 else torch.int32)  # sums ≤ 255 · fh
     for i in range(1, fh):
