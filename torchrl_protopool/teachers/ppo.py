@@ -404,7 +404,10 @@ def _ppo_update(run: _Run, data: TensorDictBase) -> TensorDictBase:
 
 
 def _save(run: _Run, batch: int, wall_s: float) -> None:
-    """``checkpoint.pt`` (everything a resumed run needs) and ``teacher.pt`` (the actor)."""
+    """``teacher.pt`` (the actor), then ``checkpoint.pt`` (everything a resumed run needs).
+
+    In this order a kill between the two writes never leaves a checkpoint without its teacher:
+    ``teacher.pt`` is at worst one save ahead, and the resumed run writes both again."""
     cfg = asdict(run.cfg)
     state = {
         "actor": run.actor.state_dict(),
@@ -415,8 +418,8 @@ def _save(run: _Run, batch: int, wall_s: float) -> None:
         "frames": batch * run.cfg.frames_per_batch,
         "wall_s": wall_s,
     }
-    save_checkpoint(run.checkpoint_path, "ppo_trainer", cfg, state)
     save_checkpoint(run.out_dir / "teacher.pt", "teacher", cfg, {"actor": run.actor.state_dict()})
+    save_checkpoint(run.checkpoint_path, "ppo_trainer", cfg, state)
 
 
 def _train_batches(run: _Run, workers: int, progress: bool) -> float:
