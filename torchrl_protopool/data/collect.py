@@ -219,7 +219,7 @@ def collect_teacher_dataset(
     scratch = Path(path) / ".scratch" if path is not None else None
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
-    rows, returns = _ScratchRows(scratch, episodes), []
+    rows = _ScratchRows(scratch, episodes)
     try:
         with isolated_rng(seed):
             common = {
@@ -238,40 +238,60 @@ def collect_teacher_dataset(
                 collector = _local_collector(
                     env, probe, policy, frames_per_batch, seed, num_envs, frame_size, common, budget
                 )
-            try:
-                whole = not remote and num_envs == 1
-                stream = _episodes(collector, whole=whole, by_time=num_envs > 1, idle=budget.idle)
-                waiting: list[TensorDictBase] = []  # ended episodes, labelled and stored together
-                for index, episode in enumerate(tqdm(islice(stream, episodes), total=episodes, disable=not progress)):
-                    returns.append(float(episode["next", "episode_reward"][-1]))
-                    waiting.append(_numbered(episode, index))
-                    if sum(len(e) for e in waiting) >= _LABEL_ROWS:
-                        _store(rows, waiting, teacher, frame_size)
-                _store(rows, waiting, teacher, frame_size)
-            finally:
-                with keep_num_threads():  # closing a SerialEnv or the workers resets torch's thread count
-                    collector.shutdown()
+            stream = _episodes(collector, whole=not remote and num_envs == 1, by_time=num_envs > 1, idle=budget.idle)
+            returns = _gather(collector, stream, episodes, rows, teacher, frame_size, progress)
         if len(returns) < episodes:
             raise RuntimeError(
                 f"only {len(returns)} of {episodes} teacher episodes ended within max_frames={max_frames}: "
                 "raise max_frames or check that the env terminates."
             )
-        replacing = path is not None and (Path(path) / "meta.json").exists()
-        if path is not None and not replacing:
-            shutil.rmtree(Path(path) / "buffer", ignore_errors=True)  # the rows of a killed collection
         meta = _meta(teacher, len(rows), returns, exploration_type, epsilon, seed)
         meta.update(num_envs=num_envs, workers=workers)  # each count keeps other episodes for a seed
-        # replacing a dataset (overwrite): the new rows are built aside and save() swaps them in
-        # with their meta.json, so a collection killed before the swap leaves the old one whole
-        where = scratch / "new" if replacing else (Path(path) if path is not None else None)
-        dataset = _compact(rows.buffer, meta, where)
-        if path is not None:
-            dataset.save(path)
-            if replacing:  # the rows now live at path, not in the scratch folder removed below
-                dataset = TeacherDataset.load(path, check_finite=False)
+        return _saved(rows, meta, path, scratch)
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _gather(
+    collector: BaseCollector,
+    stream: Iterator[TensorDictBase],
+    episodes: int,
+    rows: _ScratchRows,
+    teacher: Teacher,
+    frame_size: tuple[int, int] | None,
+    progress: bool,
+) -> list[float]:
+    """Store the first ``episodes`` episodes of ``stream`` in ``rows``, labelled a few thousand
+    rows at a time; their returns. Shuts the collector down, however it ends."""
+    returns, waiting = [], []  # waiting: ended episodes, labelled and stored together
+    try:
+        for index, episode in enumerate(tqdm(islice(stream, episodes), total=episodes, disable=not progress)):
+            returns.append(float(episode["next", "episode_reward"][-1]))
+            waiting.append(_numbered(episode, index))
+            if sum(len(e) for e in waiting) >= _LABEL_ROWS:
+                _store(rows, waiting, teacher, frame_size)
+        _store(rows, waiting, teacher, frame_size)
+    finally:
+        with keep_num_threads():  # closing a SerialEnv or the workers resets torch's thread count
+            collector.shutdown()
+    return returns
+
+
+def _saved(rows: _ScratchRows, meta: dict, path: str | Path | None, scratch: Path | None) -> TeacherDataset:
+    """The collected rows as a compact dataset, saved at ``path`` when given.
+
+    Replacing a dataset (``overwrite``): the new rows are built aside and ``save()`` swaps them
+    in with their meta.json, so a collection killed before the swap leaves the old one whole."""
+    replacing = path is not None and (Path(path) / "meta.json").exists()
+    if path is not None and not replacing:
+        shutil.rmtree(Path(path) / "buffer", ignore_errors=True)  # the rows of a killed collection
+    where = scratch / "new" if replacing else (Path(path) if path is not None else None)
+    dataset = _compact(rows.buffer, meta, where)
+    if path is not None:
+        dataset.save(path)
+        if replacing:  # the rows now live at path, not in the scratch folder the caller removes
+            dataset = TeacherDataset.load(path, check_finite=False)
     return dataset
 
 
