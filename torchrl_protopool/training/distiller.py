@@ -270,17 +270,7 @@ class Distiller:
         )
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1
-        self.loss_module = loss_module or PrototypeDistillationLoss(
-            self.students if self.stacked else student,
-            distill=self.config.distill,
-            cluster_coeff=self.config.cluster_coeff,
-            separation_coeff=self.config.separation_coeff,
-        )
-        if self.loss_module.num_members != (len(self.seeds) if self.stacked else None):
-            raise ValueError(
-                f"the loss module trains {self.loss_module.num_members or 1} students, the distiller "
-                f"{len(self.seeds)} seeds: build it from the list of students."
-            )
+        self.loss_module = self._checked_loss(loss_module)
         self.device = resolve_device(device)
         self._check_compile(compile)
         self.compile = compile
@@ -299,8 +289,28 @@ class Distiller:
         self.writer = world()[0] == 0
         self.logger = _make_logger(logger, self.out_dir) if self.writer else None
         self.progress = progress and self.writer
-        cfg = self.config
-        head = student.head
+        self._plan_pushes(student)
+        self._reset_state()
+
+    def _checked_loss(self, loss_module: PrototypeDistillationLoss | None) -> PrototypeDistillationLoss:
+        """``loss_module`` (built from the students and the config when ``None``), checked to
+        train as many students as there are seeds."""
+        loss = loss_module or PrototypeDistillationLoss(
+            self.students if self.stacked else self.students[0],
+            distill=self.config.distill,
+            cluster_coeff=self.config.cluster_coeff,
+            separation_coeff=self.config.separation_coeff,
+        )
+        if loss.num_members != (len(self.seeds) if self.stacked else None):
+            raise ValueError(
+                f"the loss module trains {loss.num_members or 1} students, the distiller "
+                f"{len(self.seeds)} seeds: build it from the list of students."
+            )
+        return loss
+
+    def _plan_pushes(self, student: StudentPolicy) -> None:
+        """The epochs that project the prototypes, and the first epoch the kept one may be."""
+        cfg, head = self.config, student.head
         # prototype machinery only where there are prototypes that move (not PW-Net, not BC-MLP)
         self.has_prototypes = isinstance(head, PrototypeHead)
         self.movable_prototypes = self.has_prototypes and head.train_prototypes
@@ -311,7 +321,6 @@ class Distiller:
         self.push_epochs = set(schedule) if self.movable_prototypes else set()
         last_push = max(self.push_epochs, default=-1)
         self.best_from = max(last_push + 1, cfg.epochs - cfg.freeze_last)
-        self._reset_state()
 
     def _check_compile(self, compile: bool) -> None:
         if compile and self.device.type == "cpu" and cpp_compiler() is None:
