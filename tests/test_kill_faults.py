@@ -115,6 +115,29 @@ def test_train_teacher_resumes_from_its_checkpoint_after_kill(tmp_path, monkeypa
     # from bfloat16 (see _compact_optimizer_state); what is exact is where it resumes.
 
 
+def test_train_teacher_killed_between_its_two_files_leaves_no_checkpoint_without_teacher(tmp_path, monkeypatch):
+    """A save writes two files: killed after the first, the folder must still hold a teacher for
+    every checkpoint (the kill above lands there only by chance; here it is placed)."""
+    out = tmp_path / "teacher"
+    args = ["train-teacher", "--frames", "512", "--frames-per-batch", "256", "--num-envs", "2"]
+    args += ["--checkpoint-every", "1", "--eval-episodes", "1", "--out", str(out)]
+    save, saved = ppo.save_checkpoint, []
+
+    def killed_after_one_file(*a, **kw) -> None:
+        if saved:
+            raise KeyboardInterrupt  # nothing on the way out writes: the files are those of a kill
+        saved.append(save(*a, **kw))
+
+    monkeypatch.setattr(ppo, "save_checkpoint", killed_after_one_file)
+    with pytest.raises(KeyboardInterrupt):
+        main(args)
+    monkeypatch.undo()
+    assert (out / "teacher.pt").exists() and not (out / "checkpoint.pt").exists()
+    load_checkpoint(out / "teacher.pt", "teacher")
+    assert main(args) == 0  # no checkpoint to resume from: trained from the start
+    assert load_checkpoint(out / "checkpoint.pt", "ppo_trainer").state["batch"] == 2
+
+
 # ---- distill --online -----------------------------------------------------------------------------------------------
 
 
