@@ -313,7 +313,7 @@ def test_batched_envs_keep_whole_episodes_deterministically(teacher):
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         assert torch.equal(teacher.actor(obs.clone())["action"], rows["teacher", "action"].as_subclass(torch.Tensor))
     assert len(set(first.meta["teacher_returns"])) == 6  # the envs play different episodes
-    batched = collect._batched_env(_FACTORY, _FACTORY(), 3)
+    batched = collect._batched_env(_FACTORY, _FACTORY(), 3, collect._EpisodeBudget(3))
     assert isinstance(batched.base_env._env, gymnasium.vector.SyncVectorEnv) and batched.batch_size == (3,)
     batched.close()
 
@@ -334,7 +334,7 @@ def _unrecorded_env():
 
 
 def test_envs_gymnasium_cannot_rebuild_step_in_a_serial_env(teacher):
-    batched = collect._batched_env(_unrecorded_env, _unrecorded_env(), 2)
+    batched = collect._batched_env(_unrecorded_env, _unrecorded_env(), 2, collect._EpisodeBudget(2))
     assert isinstance(batched, SerialEnv)  # not started yet: nothing to close
     threads = torch.get_num_threads()
     data = collect_teacher_dataset(_unrecorded_env, teacher, 2, seed=1, num_envs=2, progress=False)

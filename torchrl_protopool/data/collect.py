@@ -472,23 +472,21 @@ def _worker_collector(
     return collector
 
 
-def _batched_env(
-    factory: Callable[[], EnvBase], probe: EnvBase, n: int, budget: _EpisodeBudget | None = None
-) -> EnvBase:
+def _batched_env(factory: Callable[[], EnvBase], probe: EnvBase, n: int, budget: _EpisodeBudget) -> EnvBase:
     """``n`` of the factory's envs stepping together in this process (batch size ``[n]``):
     gymnasium's ``SyncVectorEnv`` where :func:`_gym_vector_env` can build it (its envs
     begin no more episodes than ``budget`` allows), else TorchRL's ``SerialEnv`` (every env
-    kind; each sub-env keeps its TorchRL wrapper's per-step cost, so it gains less; no
-    budget: its envs play on until the collection stops)."""
+    kind; each sub-env keeps its TorchRL wrapper's per-step cost, so it gains less; it has
+    no budget: its envs play on until the collection stops)."""
     vector = _gym_vector_env(probe, n, budget)
     probe.close()  # only looked at
     return vector if vector is not None else SerialEnv(n, factory)
 
 
-def _gym_vector_env(probe: EnvBase, n: int, budget: _EpisodeBudget | None = None) -> EnvBase | None:
+def _gym_vector_env(probe: EnvBase, n: int, budget: _EpisodeBudget) -> EnvBase | None:
     """``n`` copies of the probe's gymnasium env in one in-process ``SyncVectorEnv``, under a
-    TorchRL ``GymWrapper`` and a copy of the probe's transforms; with ``budget``, each copy
-    :class:`_Budgeted`. ``None`` where the copies might differ from the probe: the env is
+    TorchRL ``GymWrapper`` and a copy of the probe's transforms, each copy
+    :class:`_Budgeted` by ``budget``. ``None`` where the copies might differ from the probe: the env is
     not a plain ``GymEnv``/``GymWrapper`` of a gymnasium env, repeats actions in the
     wrapper, holds a gym wrapper that ``gymnasium.make(spec)`` cannot rebuild or would drop,
     or the vector env's specs differ."""
@@ -508,9 +506,7 @@ def _gym_vector_env(probe: EnvBase, n: int, budget: _EpisodeBudget | None = None
     if not same_wrappers:
         return None
     # DISABLED: TorchRL resets the envs that ended, as it does its own batched envs (NEXT_STEP it refuses)
-    makers = [functools.partial(gymnasium.make, spec)] * n
-    if budget is not None:
-        makers = [functools.partial(_Budgeted.make, spec, budget, i) for i in range(n)]
+    makers = [functools.partial(_Budgeted.make, spec, budget, i) for i in range(n)]
     vector = gymnasium.vector.SyncVectorEnv(makers, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
     env = GymWrapper(vector, categorical_action_encoding=base._categorical_action_encoding, device=base.device)
     if isinstance(probe, TransformedEnv):
