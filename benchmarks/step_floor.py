@@ -24,7 +24,7 @@ import torch
 
 from torchrl_protopool.evaluation import mean_se
 from torchrl_protopool.modules.prototype_head import PrototypeHead
-from torchrl_protopool.training.distiller import compiled_step
+from torchrl_protopool.training.compile import compiled_step
 
 
 def step_seconds(

@@ -60,7 +60,7 @@ def _trainable(student: StudentPolicy) -> set[str]:
 
 def test_pwnet_only_projections_train(dataset, teacher, tmp_path):
     indices, w = select_pwnet_prototypes(dataset)
-    student = PWNet(teacher, indices, w, dataset=dataset)
+    student = PWNet(teacher, indices, w, prototype_latents=dataset.latents(indices))
     assert _trainable(student) == {"projection.w1", "projection.b1", "projection.w2", "projection.b2"}
     latents = dataset.all_rows["latent"].as_subclass(torch.Tensor)
     protos_before = student.head.prototypes.detach().clone()

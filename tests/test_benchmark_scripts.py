@@ -11,7 +11,7 @@ import pytest
 import sizing
 import step_floor
 
-from torchrl_protopool.training.distiller import cpp_compiler
+from torchrl_protopool.training.compile import cpp_compiler
 
 
 def test_gpu_speed_script_runs_and_writes_its_ratios(tmp_path):

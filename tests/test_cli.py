@@ -8,7 +8,7 @@ import pytest
 
 from torchrl_protopool import TeacherDataset
 from torchrl_protopool.cli import main
-from torchrl_protopool.pipeline import DemoConfig, run_demo
+from torchrl_protopool.demo import DemoConfig, run_demo
 from torchrl_protopool.training import DistillConfig
 
 
@@ -31,7 +31,7 @@ def test_collect_distill_evaluate(tmp_path):
     assert TeacherDataset.load(framed / "data").meta["num_envs"] == 2
     student = tmp_path / "d"
     args = ["distill", "--data", str(data / "data"), "--out", str(student), "--epochs", "3", "--freeze-last", "1"]
-    assert main([*args, "--projection-start", "1", "--eval-episodes", "2"]) == 0
+    assert main([*args, "--push-start", "1", "--eval-episodes", "2"]) == 0
     metrics = json.loads((student / "metrics.json").read_text())
     for key in ("return_mean", "return_se"):
         assert key in metrics["teacher"] and key in metrics["student"]
@@ -47,11 +47,11 @@ def test_demo_pipeline_tiny(tmp_path):
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["student"]["episodes"] == 2 and saved["dataset"]["episodes"] == 2
     assert metrics["distill"]["epochs"] == 3
-    assert (tmp_path / "student" / "student.pt").exists()
+    assert (tmp_path / "student.pt").exists()  # where `protopool distill` writes it: one workflow
     # the demo ends with its explanation report, the gallery showing the frames stored at collection
     assert (
         metrics["report"] == str(tmp_path / "report" / "index.html") and (tmp_path / "report" / "gallery.png").exists()
     )
     run = json.loads((tmp_path / "run.json").read_text())
-    assert run == {"teacher": "demo", "weights": None, "data": "data", "student": "student/student.pt"}
+    assert run == {"teacher": "demo", "weights": None, "data": "data", "student": "student.pt"}
     assert TeacherDataset.load(tmp_path / "data").all_rows["frame"].shape[1:] == (80, 120, 3)

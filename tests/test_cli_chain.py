@@ -10,8 +10,10 @@ from pathlib import Path
 import pytest
 from torchrl.envs import ExplorationType
 
-from torchrl_protopool.cli import _exploration_kwargs, build_parser, main
+from torchrl_protopool.cli import build_parser, main
+from torchrl_protopool.cli.commands import exploration_kwargs
 from torchrl_protopool.runs import RunError, find_data, read_run, write_run
+from torchrl_protopool.training import DistillConfig, Distiller, OnlineConfig, SizeSearchConfig
 
 TINY = ["--epochs", "2", "--freeze-last", "1", "--push-start", "1", "--prototypes", "4", "--slots", "1"]
 
@@ -22,13 +24,8 @@ def test_chain_without_path_flags(tmp_path, monkeypatch):
     assert json.loads(Path("runs/collect/run.json").read_text()) == {"teacher": "demo", "weights": None, "data": "data"}
     assert main(["distill", *TINY, "--eval-episodes", "1"]) == 0
     distill = json.loads(Path("runs/distill/run.json").read_text())
-    # the data lies outside the run folder: stored absolute; the student inside: relative
-    assert distill == {
-        "teacher": "demo",
-        "weights": None,
-        "data": str((tmp_path / "runs/collect/data").resolve()),
-        "student": "student.pt",
-    }
+    # both inside the project (the working directory): relative, so that the project can move
+    assert distill == {"teacher": "demo", "weights": None, "data": "../collect/data", "student": "student.pt"}
     assert main(["evaluate", "--eval-episodes", "1"]) == 0
     assert json.loads(Path("runs/evaluate/metrics.json").read_text())["student"]["episodes"] == 1
     assert read_run("runs/evaluate")["student"] == (tmp_path / "runs/distill/student.pt").resolve()
@@ -71,19 +68,53 @@ def test_run_paths_resolve_from_the_folder(tmp_path):
         find_data(tmp_path / "empty")
 
 
+def test_a_moved_project_still_chains(tmp_path, monkeypatch):
+    """A run folder names a dataset of a sibling folder of the same project relatively
+    (``../collect/data``), so that the whole project can move."""
+    project = tmp_path / "project"
+    monkeypatch.chdir(tmp_path)
+    write_run(project / "distill", data=project / "collect" / "data", student=project / "distill" / "student.pt")
+    assert json.loads((project / "distill" / "run.json").read_text())["data"] == "../collect/data"
+    moved = tmp_path / "elsewhere"
+    project.rename(moved)
+    assert read_run(moved / "distill")["data"] == moved.resolve() / "collect" / "data"
+
+
+def test_ctrl_c_prints_how_to_resume_and_exits_130(tmp_path, monkeypatch, capsys):
+    data = tmp_path / "c"
+    assert main(["collect", "--episodes", "1", "--out", str(data)]) == 0
+    run_epoch = Distiller.run_epoch
+
+    def interrupted(self):
+        if self.epoch == 1:
+            raise KeyboardInterrupt
+        return run_epoch(self)
+
+    monkeypatch.setattr(Distiller, "run_epoch", interrupted)
+    args = ["distill", "--data", str(data), "--out", str(tmp_path / "d"), *TINY, "--eval-episodes", "0"]
+    capsys.readouterr()
+    assert main(args) == 130
+    err = capsys.readouterr().err.replace("\r", "\n").strip()  # after the progress bar, one line
+    assert err.splitlines()[-1].startswith("interrupted: run the same command again to resume")
+    assert "Traceback" not in err and err.count("interrupted") == 1
+    trained = []
+    monkeypatch.setattr(Distiller, "run_epoch", lambda self: trained.append(self.epoch) or run_epoch(self))
+    assert main(args) == 0
+    assert trained == [1]  # the rerun resumed at the interrupted epoch
+    history = json.loads((tmp_path / "d" / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [0, 1]
+
+
 @pytest.mark.parametrize(
     ("flags", "expected"),
     [
         ([], {"exploration_type": ExplorationType.DETERMINISTIC}),
         (["--exploration", "random"], {"exploration_type": ExplorationType.RANDOM}),
         (["--epsilon", "0.05"], {"exploration_type": ExplorationType.DETERMINISTIC, "epsilon": 0.05}),
-        # the values of earlier releases, for one more
-        (["--exploration", "sample"], {"exploration_type": ExplorationType.RANDOM}),
-        (["--exploration", "0.05"], {"exploration_type": ExplorationType.DETERMINISTIC, "epsilon": 0.05}),
     ],
 )
 def test_exploration_flags(flags, expected):
-    assert _exploration_kwargs(build_parser().parse_args(["collect", *flags])) == expected
+    assert exploration_kwargs(build_parser().parse_args(["collect", *flags])) == expected
 
 
 def test_online_rounds_plot(tmp_path):
@@ -97,12 +128,39 @@ def test_online_rounds_plot(tmp_path):
 
 @pytest.mark.parametrize(
     "flags",
-    [["--epochs", "0"], ["--batch-size", "0"], ["--lr", "-1"], ["--val-fraction", "1.5"], ["--prototypes", "2.5"]],
+    [
+        ["distill", "--epochs", "0"],
+        ["distill", "--batch-size", "0"],
+        ["distill", "--lr", "-1"],
+        ["distill", "--val-fraction", "1.5"],
+        ["distill", "--prototypes", "2.5"],
+        ["distill", "--beta", "1.5"],
+        ["distill", "--beta", "-0.1"],
+        ["distill", "--online-eval-episodes", "-1"],
+        ["collect", "--epsilon", "2"],
+        ["collect", "--exploration", "sample"],  # the spelling of an unreleased version
+    ],
 )
 def test_bad_numbers_stop_at_the_parser(flags, capsys):
     with pytest.raises(SystemExit) as stop:
-        main(["distill", *flags])
-    assert stop.value.code == 2 and f"argument {flags[0]}" in capsys.readouterr().err
+        main(flags)
+    assert stop.value.code == 2 and f"argument {flags[1]}" in capsys.readouterr().err
+
+
+def test_the_parser_takes_its_defaults_from_the_config_dataclasses():
+    distill = build_parser().parse_args(["distill"])
+    cfg, sizing, online = DistillConfig(), SizeSearchConfig(), OnlineConfig()
+    assert (distill.epochs, distill.batch_size, distill.lr, distill.freeze_last) == (
+        cfg.epochs, cfg.batch_size, cfg.lr, cfg.freeze_last
+    )  # fmt: skip
+    assert (distill.push_start, distill.push_every, distill.val_fraction) == (
+        cfg.push.start, cfg.push.every, cfg.val_fraction
+    )  # fmt: skip
+    assert (distill.max_prototypes, distill.search_epochs) == (sizing.max_prototypes, sizing.epochs)
+    assert (distill.online_frames, distill.beta, distill.keep, distill.online_eval_episodes) == (
+        online.frames_per_round, online.beta, online.keep, online.eval_episodes
+    )  # fmt: skip
+    assert build_parser().parse_args(["distill", "--beta", "1"]).beta == 1.0  # the teacher always drives
 
 
 def test_explaining_a_student_with_another_runs_dataset_says_so(tmp_path, capsys):

@@ -18,8 +18,8 @@ from torchrl_protopool import (
     TeacherDataset,
 )
 from torchrl_protopool.evaluation import dataset_fidelity
-from torchrl_protopool.training import distiller as distiller_module
-from torchrl_protopool.training.distiller import cpp_compiler
+from torchrl_protopool.training import compile as compile_module
+from torchrl_protopool.training.compile import cpp_compiler
 
 
 def _config(epochs=8, batch_size=64, **kw):
@@ -146,7 +146,7 @@ def test_compiled_step_is_deterministic_resumes_exactly_and_learns_as_eager(data
 
 
 def test_compile_without_a_cpp_compiler_is_refused_with_the_fix(dataset, teacher, monkeypatch):
-    monkeypatch.setattr(distiller_module.shutil, "which", lambda name: None)
+    monkeypatch.setattr(compile_module.shutil, "which", lambda name: None)
     with pytest.raises(ValueError, match=r"needs a C\+\+ compiler"):
         Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(2), logger=None, device="cpu", compile=True)
 
@@ -201,7 +201,7 @@ def test_held_out_episodes_choose_the_kept_epoch(dataset, teacher, tmp_path):
     cfg = _config(8, val_fraction=0.34, seed=5)
     distiller = Distiller(student, dataset, cfg, out_dir=tmp_path, progress=False)
     history = distiller.fit()
-    window = [h for h in history if h["epoch"] >= distiller.best_from and not h["pushed"]]
+    window = [h for h in history if distiller.keepable(h["epoch"])]
     best = max(window, key=lambda h: h["val_accuracy"])
     assert distiller.validation_fidelity(student)["val_accuracy"] == best["val_accuracy"]
     assert all(0.0 <= h["val_accuracy"] <= 1.0 for h in history)

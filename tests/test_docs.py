@@ -205,3 +205,16 @@ def test_pages_render_in_headless_chromium(site, tmp_path_factory):
                 print(f"screenshot of the {name} page: {shot}")
     finally:
         driver.quit()
+
+
+def test_the_design_pages_hook_example_runs(teacher, dataset, tmp_path, monkeypatch):
+    """docs/design.md's user hook, run as written (fewer epochs): it logs its metric every epoch."""
+    (code,) = [block for block in python_blocks(DOCS / "design.md") if "register_op" in block]
+    assert "DistillConfig(epochs=30)" in code
+    code = code.replace("DistillConfig(epochs=30)", "DistillConfig(epochs=3, freeze_last=1)")
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {"teacher": teacher, "dataset": dataset}
+    exec(compile(code, "docs/design.md", "exec"), namespace)
+    assert namespace["distiller"].epoch == 3 and (tmp_path / "runs" / "hooked" / "student.pt").is_file()
+    (logged,) = (tmp_path / "runs" / "hooked" / "logs").rglob("*distinct_prototype_states*")
+    assert len(logged.read_text().strip().splitlines()) == 3  # one row per epoch

@@ -66,7 +66,7 @@ def test_projection_moves_prototypes_onto_nearest_rows(dataset, teacher):
 def test_aligned_assignment_starts_each_slot_on_its_own_centroid(dataset, teacher):
     def start(align):
         student = SharedPWNet(teacher, 6, 2)
-        Distiller(student, dataset, DistillConfig(align_assignment=align), logger=None)._start(resume=False)
+        Distiller(student, dataset, DistillConfig(align_assignment=align), logger=None).restore(resume=False)
         return student.head
 
     aligned, plain = start(True), start(False)

@@ -26,7 +26,7 @@ from torchrl_protopool.checkpoint import load_checkpoint
 from torchrl_protopool.cli import main
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.teachers import ppo
-from torchrl_protopool.training.online import OnlineDistiller
+from torchrl_protopool.training import Distiller, OnlineDistiller
 
 #: how long a command may take to show its sign of progress (a loaded 2-core machine)
 PROGRESS_TIMEOUT_S = 120.0
@@ -129,8 +129,7 @@ def test_train_teacher_killed_between_its_two_files_leaves_no_checkpoint_without
         saved.append(save(*a, **kw))
 
     monkeypatch.setattr(ppo, "save_checkpoint", killed_after_one_file)
-    with pytest.raises(KeyboardInterrupt):
-        main(args)
+    assert main(args) == 130  # Ctrl-C: one line, the files as a kill leaves them
     monkeypatch.undo()
     assert (out / "teacher.pt").exists() and not (out / "checkpoint.pt").exists()
     load_checkpoint(out / "teacher.pt", "teacher")
@@ -182,11 +181,11 @@ def test_online_round_resumes_at_the_killed_round(collected, whole_online, tmp_p
     proc = _start(args, tmp_path / "killed.log")
     _kill_when(proc, lambda: _round_checkpointed(out), "a finished round", tmp_path / "killed.log")
     _free(out)
-    assert len(load_checkpoint(out / "checkpoint.pt", "distiller").state["rounds"]) == 1, "killed too late"
+    assert len(load_checkpoint(out / "checkpoint.pt", "distiller").state["online"]["rounds"]) == 1, "killed too late"
     first = json.loads((out / "online.json").read_text())
     rounds = []
-    one_round = OnlineDistiller._round
-    monkeypatch.setattr(OnlineDistiller, "_round", lambda self, r: rounds.append(r) or one_round(self, r))
+    one_round = OnlineDistiller.play_round
+    monkeypatch.setattr(OnlineDistiller, "play_round", lambda self, r: rounds.append(r) or one_round(self, r))
     assert main(args) == 0
     assert rounds == [1]  # round 0 was kept, not trained again
     resumed = json.loads((out / "online.json").read_text())
@@ -198,20 +197,19 @@ def test_online_kill_between_the_snapshot_and_the_checkpoint(collected, whole_on
     """A round saves the grown dataset before the checkpoint that counts the round: killed
     between the two, the rerun must drop the uncounted rows, not append the round again."""
     out = tmp_path / "online"
-    save = OnlineDistiller._save
+    save = Distiller.save_checkpoint
 
     def killed_at_round_1(self) -> None:
-        if len(self.rounds) == 2:
+        if len(self.state_dict().get("online", {}).get("rounds", [])) == 2:
             raise KeyboardInterrupt  # nothing on the way out writes: the files are those of a kill
         save(self)
 
-    monkeypatch.setattr(OnlineDistiller, "_save", killed_at_round_1)
-    with pytest.raises(KeyboardInterrupt):
-        main(_online_args(collected, out))
+    monkeypatch.setattr(Distiller, "save_checkpoint", killed_at_round_1)
+    assert main(_online_args(collected, out)) == 130
     monkeypatch.undo()
     offline_rows = len(TeacherDataset.load(collected / "data"))
     assert len(TeacherDataset.load(out / "online")) == offline_rows + 2 * ROUND  # round 1's rows, not yet counted
-    assert len(load_checkpoint(out / "checkpoint.pt", "distiller").state["rounds"]) == 1
+    assert len(load_checkpoint(out / "checkpoint.pt", "distiller").state["online"]["rounds"]) == 1
     assert main(_online_args(collected, out)) == 0
     _same_online_run(out, whole_online, offline_rows)
 

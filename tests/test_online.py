@@ -63,13 +63,10 @@ def test_keep_best_leaves_the_round_that_agreed_most_on_its_own_states(teacher, 
 
     monkeypatch.setattr(online_module, "run_episodes", evaluation)
     d = _distiller(teacher, dataset, tmp_path, eval_episodes=2, keep="best", rounds=3)
-    states, play = [], d._round
-
-    def round_and_snapshot(r):
-        play(r)
-        states.append({k: v.clone() for k, v in d.student.head.state_dict().items()})
-
-    d._round = round_and_snapshot
+    states = []
+    d.register_op(
+        "post_round", lambda report: states.append({k: v.clone() for k, v in d.student.head.state_dict().items()})
+    )
     d.fit()
     assert d.kept_round == 0
     assert any(not torch.equal(v, states[2][k]) for k, v in states[0].items())  # the rounds did change it
@@ -156,7 +153,7 @@ def test_a_non_writing_rank_writes_nothing(dataset, teacher, tmp_path):
         logger=None,
         progress=False,
     )
-    d.writer = False  # what world() gives a rank other than 0
+    d.distiller.writer = False  # what world() gives a rank other than 0
     d.fit()
     assert len(d.rounds) == 1 and not (tmp_path / "rank1").exists()
 
@@ -182,14 +179,12 @@ def test_keep_faithful_keeps_the_most_faithful_on_held_out_visited_states(teache
 
     monkeypatch.setattr(online_module, "Distiller", RiggedRetrain)
     d = _distiller(teacher, dataset, tmp_path, keep="faithful", frames_per_round=400, val_fraction=0.3)
-    play = d._round
 
-    def rigged_round(r):
-        play(r)
-        if r == 0:
+    def rigged_round(report):
+        if report["round"] == 0:
             d.round_heads[0]["weight"].zero_()
 
-    d._round = rigged_round
+    d.register_op("post_round", rigged_round)
     d.fit()
     held = d.visited_val_rows
     assert len(held) and (held >= len(dataset)).all()  # visited states, from the rounds
@@ -247,4 +242,5 @@ def test_the_retrained_student_trains_where_and_as_the_rounds_did(teacher, datas
         in_memory=False,
     )
     d.fit()
-    assert seen == [{"device": d.device, "in_memory": False, "compile": False}]
+    # the offline run's, then the retrain's (the keywords resolved from it)
+    assert seen[1:] == [{"device": d.device, "in_memory": False, "compile": False}]

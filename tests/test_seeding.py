@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
+import pytest
 import torch
 
 from torchrl_protopool import DistillConfig, Distiller, SharedPWNet, make_env
 from torchrl_protopool.evaluation import run_episodes
+from torchrl_protopool.seeding import derive
 
 
 def _stream_after(fn) -> torch.Tensor:
@@ -29,3 +34,25 @@ def test_fit_and_episodes_leave_the_callers_stream(dataset, teacher):
     torch.manual_seed(2)
     b = runs[2].fit()
     assert a[-1]["loss"] == b[-1]["loss"] == runs[0].history[-1]["loss"]
+
+
+def test_every_derived_seed_comes_from_derive():
+    """A seed computed from a run's seed outside :func:`derive` (``seed * 1_000_003 + ...``,
+    ``seed + 10_000``) is a stream nobody lists: the package has none."""
+    package = Path(__file__).resolve().parents[1] / "torchrl_protopool"
+    pattern = re.compile(r"seed\w*(\[0\])?\s*[*+]\s*\d")
+    hits = [
+        f"{path.relative_to(package)}:{n}: {line.strip()}"
+        for path in package.rglob("*.py")
+        if path.name != "seeding.py"
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if pattern.search(line) and not line.lstrip().startswith(("#", ">>>"))
+    ]
+    assert not hits, f"derive these with seeding.derive(seed, purpose, ...): {hits}"
+
+
+def test_derive_keeps_the_streams_the_results_were_made_with():
+    assert derive(3, "shuffle", 7) == 3 * 1_000_003 + 7 and derive(3, "gumbel", 7) == 3 * 1_000_003 + 8
+    assert derive(3, "evaluation") == 10_003 and derive(3, "round_env", 2) == 103_002
+    with pytest.raises(ValueError, match="unknown seed purpose"):
+        derive(0, "nothing")

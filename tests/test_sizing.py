@@ -31,6 +31,7 @@ from torchrl_protopool.data.teacher_dataset import new_buffer
 from torchrl_protopool.explain import plot_size_search
 from torchrl_protopool.training import LowFidelityWarning
 from torchrl_protopool.training.sizing import SEARCH_FILE
+from torchrl_protopool.workflows import distill_run
 
 #: the full run's schedule, and the search's: candidates train it compressed to 12 epochs
 CONFIG = DistillConfig(epochs=24, freeze_last=6, batch_size=64, val_fraction=0.25, push=PushSchedule(start=6))
@@ -135,13 +136,18 @@ def test_the_curve_is_recorded(hard, tmp_path):
     assert (tmp_path / "size_search.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_fit_trains_the_chosen_size_with_the_full_schedule(easy, tmp_path):
-    search = _search(easy, tmp_path)
-    final = search.fit()
+def _sized_run(pair, out_dir, config=CONFIG, sizing=SIZING):
+    """The workflow with a size search: the search, then the chosen size's full run."""
+    run = distill_run(out_dir, *pair, config, size=sizing, logger=None, progress=False)
+    return run.search, run.distiller
+
+
+def test_a_sized_run_trains_the_chosen_size_with_the_full_schedule(easy, tmp_path):
+    search, final = _sized_run(easy, tmp_path)
     assert (final.student.head.num_prototypes, final.student.head.num_slots) == search.chosen
     assert len(final.history) == CONFIG.epochs and (tmp_path / "student.pt").is_file()
     assert final.fidelity[0]["reference"] == search.reference["value"]  # the gate's reference, measured alike
-    assert _search(easy, tmp_path).fit().history == final.history  # a rerun resumes: nothing left to train
+    assert _sized_run(easy, tmp_path)[1].history == final.history  # a rerun resumes: nothing left to train
     kept = search.kept  # the more faithful of the candidate and its retrain, recorded
     assert kept == json.loads((tmp_path / SEARCH_FILE).read_text())["kept"]
     judged = final.validation_fidelity(StudentPolicy.load(tmp_path / "student.pt", easy[0]))["val_fidelity"]
@@ -157,17 +163,12 @@ def test_a_candidate_more_faithful_than_its_retrain_is_kept(hard, tmp_path, monk
     weak = dataclasses.replace(CONFIG, lr=1e-6)
     sizing = SizeSearchConfig(prototypes=(6,), slots=(2,), epochs=12)
 
-    def search():
-        return PoolSizeSearch(hard[0], hard[1], weak, sizing, out_dir=tmp_path, logger=None, progress=False)
-
-    first = search()
-    final = first.fit()
+    first, final = _sized_run(hard, tmp_path, weak, sizing)
     assert first.kept["from"] == "candidate" and first.kept["candidate_val_fidelity"] > first.kept["final_val_fidelity"]
     saved = StudentPolicy.load(tmp_path / "student.pt", hard[0])
     assert final.validation_fidelity(saved)["val_fidelity"] == pytest.approx(first.kept["candidate_val_fidelity"])
     assert final.fidelity[0]["student"] == pytest.approx(first.kept["candidate_val_fidelity"])
-    again = search()  # a new process: the candidate's head comes back from its checkpoint
-    again.fit()
+    again, _ = _sized_run(hard, tmp_path, weak, sizing)  # a new process: the candidate's head from its checkpoint
     assert again.kept == first.kept
     resaved = StudentPolicy.load(tmp_path / "student.pt", hard[0]).head.state_dict()
     assert all(torch.equal(v, resaved[k]) for k, v in saved.head.state_dict().items())
@@ -195,20 +196,20 @@ def test_candidates_are_judged_on_epochs_the_run_may_keep(hard, tmp_path):
         search.search()
     (record,) = search.candidates
     probe = Distiller(SharedPWNet(hard[0], 2, 2), hard[1], search.candidate_config(), logger=None, progress=False)
-    assert probe.best_from >= 6  # the window opens late in this schedule
-    assert record["epochs"] > probe.best_from and record["stopped"] in ("no improvement", "schedule done")
+    assert probe.first_keepable >= 6  # the window opens late in this schedule
+    assert record["epochs"] > probe.first_keepable and record["stopped"] in ("no improvement", "schedule done")
 
 
 def _spy_epochs(monkeypatch) -> list[tuple[str, int]]:
     """Record ``(candidate folder, epoch)`` of every epoch the distillers train."""
     trained: list[tuple[str, int]] = []
-    run_epoch = Distiller._run_epoch
+    run_epoch = Distiller.run_epoch
 
-    def spy(self, e):
-        trained.append((self.out_dir.name, e))
-        return run_epoch(self, e)
+    def spy(self):
+        trained.append((self.out_dir.name, self.epoch))
+        return run_epoch(self)
 
-    monkeypatch.setattr(Distiller, "_run_epoch", spy)
+    monkeypatch.setattr(Distiller, "run_epoch", spy)
     return trained
 
 
@@ -224,20 +225,20 @@ def test_an_interrupted_search_resumes_where_it_stopped(hard, tmp_path, monkeypa
     finished = part.candidates[0]
     assert json.loads((tmp_path / "part" / SEARCH_FILE).read_text())["chosen"] is None
     trained = _spy_epochs(monkeypatch)
-    spied = Distiller._run_epoch
+    spied = Distiller.run_epoch
 
-    def killed(self, e):
-        if e == 3:
+    def killed(self):
+        if self.epoch == 3:
             raise KeyboardInterrupt  # killed during the second candidate's fourth epoch
-        return spied(self, e)
+        return spied(self)
 
-    monkeypatch.setattr(Distiller, "_run_epoch", killed)
+    monkeypatch.setattr(Distiller, "run_epoch", killed)
     with pytest.raises(KeyboardInterrupt):
         _search(hard, tmp_path / "part").search()
     second = f"P{whole.candidates[1]['prototypes']}-S{whole.candidates[1]['slots']}"
     assert trained == [(second, e) for e in range(3)]
     trained.clear()
-    monkeypatch.setattr(Distiller, "_run_epoch", spied)
+    monkeypatch.setattr(Distiller, "run_epoch", spied)
     resumed = _search(hard, tmp_path / "part")
     assert resumed.search() == whole.chosen
     first = f"P{whole.candidates[0]['prototypes']}-S{whole.candidates[0]['slots']}"

@@ -15,6 +15,7 @@ from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset, select_pwnet_prototypes
 from torchrl_protopool.envs import make_env
+from torchrl_protopool.errors import ProtopoolError
 from torchrl_protopool.evaluation import evaluate
 from torchrl_protopool.explain import explain_decisions, interpretability_metrics, write_report
 from torchrl_protopool.modules import (
@@ -43,9 +44,6 @@ from torchrl_protopool.training import (
 )
 
 __version__ = "0.1.0"
-
-#: deprecated: the group key is :data:`keys.PROTOPOOL` (kept for one release)
-PROTOPOOL_KEY = keys.PROTOPOOL
 
 __all__ = [  # noqa: RUF022 (in the order a run uses them, not alphabetical)
     # an env and a teacher
@@ -84,4 +82,6 @@ __all__ = [  # noqa: RUF022 (in the order a run uses them, not alphabetical)
     "interpretability_metrics",
     "write_report",
     "keys",
+    # the base of the errors a user can fix
+    "ProtopoolError",
 ]

@@ -31,6 +31,8 @@ from typing import Any, Literal
 
 import torch
 
+from torchrl_protopool.errors import ProtopoolError
+
 __all__ = [
     "FORMAT",
     "KINDS",
@@ -60,7 +62,7 @@ _WRITTEN_BY = {
 _LEGACY_MARKERS = {"student": "head", "teacher": "actor", "ppo_trainer": "optim"}
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(ProtopoolError, RuntimeError):
     """A checkpoint is missing, truncated, corrupt, of another kind or of another version."""
 
 

@@ -21,7 +21,15 @@ from torchrl_protopool.data.episodes import (  # re-exported: part of the evalua
 from torchrl_protopool.modules.policy import StudentPolicy, module_device
 from torchrl_protopool.modules.teacher import Teacher
 
-__all__ = ["EpsilonRandomAction", "dataset_fidelity", "evaluate", "mean_se", "run_episodes", "run_seeded_episodes"]
+__all__ = [
+    "EpsilonRandomAction",
+    "dataset_fidelity",
+    "evaluate",
+    "format_table",
+    "mean_se",
+    "run_episodes",
+    "run_seeded_episodes",
+]
 
 
 @torch.no_grad()
@@ -123,3 +131,27 @@ def evaluate(
             if name != "teacher":
                 res["return_ratio"] = res["return_mean"] / base if base else None
     return results
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """A plain-text table of :func:`evaluate`'s results: return ± SE, the ratio to the
+    teacher's return and the fidelity, one row per policy.
+
+    Examples:
+        >>> row = {"return_mean": 200.0, "return_se": 5.0, "return_ratio": 1.0, "fidelity": {"accuracy": 0.9}}
+        >>> print(format_table({"student": row}).splitlines()[1])
+        student     200.00 ±   5.00     1.000    accuracy 0.9000 / nan
+    """
+    rows = ["policy    return (mean ± SE)    ratio    fidelity (own states / teacher dataset)"]
+    for name, res in results.items():
+        se = res["return_se"]
+        ret = f"{res['return_mean']:8.2f} ± {se:6.2f}" if se is not None else f"{res['return_mean']:8.2f}"
+        ratio = f"{res['return_ratio']:.3f}" if res.get("return_ratio") is not None else "  -  "
+        fid = res.get("fidelity")
+        if fid:
+            kind = "accuracy" if "accuracy" in fid else "mse"
+            fid_txt = f"{kind} {fid[kind]:.4f} / {fid.get('dataset_' + kind, float('nan')):.4f}"
+        else:
+            fid_txt = "-"
+        rows.append(f"{name:<9} {ret:<21} {ratio:<8} {fid_txt}")
+    return "\n".join(rows)

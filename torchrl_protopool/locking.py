@@ -17,13 +17,15 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from torchrl_protopool.errors import ProtopoolError
+
 __all__ = ["RunLockedError", "run_lock"]
 
 #: the locks this process holds: folder → (open lock file, nesting depth)
 _HELD: dict[Path, tuple[int, int]] = {}
 
 
-class RunLockedError(RuntimeError):
+class RunLockedError(ProtopoolError, RuntimeError):
     """Another process is writing to the same run folder."""
 
 

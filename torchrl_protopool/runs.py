@@ -5,7 +5,9 @@ A ``run.json`` names the run's ``teacher`` (a teacher name such as ``demo``, or 
 ``train-teacher`` checkpoint), its ``weights`` (a path, or ``null``), its ``data`` (a teacher
 dataset folder) and its ``student`` (a ``student.pt``); a command writes the ones it knows.
 Paths are stored so that they resolve from the folder: relative to it when they lie inside
-it (the folder can be moved), absolute otherwise.
+it, or when both lie inside the working directory's tree (``../collect/data``), so that a
+moved folder or a moved project still chains; absolute otherwise. ``metrics.json`` beside it
+holds the command's figures (:func:`write_metrics`).
 
 Examples:
     >>> from torchrl_protopool.runs import read_run, write_run
@@ -18,22 +20,37 @@ Examples:
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 from torchrl_protopool.checkpoint import write_text_atomic
+from torchrl_protopool.errors import ProtopoolError
 from torchrl_protopool.teachers import BUNDLED_TEACHERS, TEACHER_LOADERS
 
-__all__ = ["PATH_FIELDS", "RUN_FILE", "RunError", "find_data", "read_run", "require", "teacher_of", "write_run"]
+__all__ = [
+    "METRICS_FILE",
+    "PATH_FIELDS",
+    "RUN_FILE",
+    "RunError",
+    "find_data",
+    "read_run",
+    "require",
+    "teacher_of",
+    "write_metrics",
+    "write_run",
+]
 
 RUN_FILE = "run.json"
+#: the figures a command measured, beside its run.json
+METRICS_FILE = "metrics.json"
 #: the fields that hold paths (``teacher`` too, when it is not a teacher name)
 PATH_FIELDS = ("weights", "data", "student")
 #: which command writes a run folder's ``run.json``, for the error messages
 _WRITERS = "protopool collect, distill, demo or train-teacher"
 
 
-class RunError(FileNotFoundError):
+class RunError(ProtopoolError, FileNotFoundError):
     """A run folder lacks its ``run.json``, or the ``run.json`` names a file that is gone."""
 
 
@@ -42,12 +59,12 @@ def _is_teacher_name(teacher: str) -> bool:
 
 
 def _store(folder: Path, path: str | Path) -> str:
-    """``path`` relative to ``folder`` when inside it (so the folder can move), else absolute."""
-    absolute = Path(path).resolve()
-    try:
-        return absolute.relative_to(folder.resolve()).as_posix()
-    except ValueError:
-        return str(absolute)
+    """``path`` relative to ``folder`` when inside it, or when both are inside the working
+    directory's tree (so the folder, or the project, can move); else absolute."""
+    absolute, base, project = Path(path).resolve(), folder.resolve(), Path.cwd().resolve()
+    if absolute.is_relative_to(base) or (base.is_relative_to(project) and absolute.is_relative_to(project)):
+        return Path(os.path.relpath(absolute, base)).as_posix()
+    return str(absolute)
 
 
 def write_run(folder: str | Path, **fields: Any) -> Path:
@@ -69,6 +86,15 @@ def write_run(folder: str | Path, **fields: Any) -> Path:
     return path
 
 
+def write_metrics(folder: str | Path, metrics: dict) -> Path:
+    """Write ``folder/metrics.json`` atomically; returns its path."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / METRICS_FILE
+    write_text_atomic(path, json.dumps(metrics, indent=2))
+    return path
+
+
 def read_run(folder: str | Path, writer: str | None = None) -> dict[str, Any]:
     """Read ``folder/run.json``, with ``weights``/``data``/``student`` as absolute
     :class:`~pathlib.Path` s and ``teacher`` as a teacher name or an absolute path string.
@@ -87,10 +113,10 @@ def read_run(folder: str | Path, writer: str | None = None) -> dict[str, Any]:
     base = folder.resolve()
     for key in PATH_FIELDS:
         if record.get(key) is not None:
-            record[key] = base / record[key]  # an absolute stored path stays as it is
+            record[key] = Path(os.path.normpath(base / record[key]))  # an absolute stored path stays as it is
     teacher = record.get("teacher")
     if teacher is not None and not _is_teacher_name(str(teacher)):
-        record["teacher"] = str(base / teacher)
+        record["teacher"] = os.path.normpath(base / teacher)
     return record
 
 

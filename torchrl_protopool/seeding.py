@@ -7,16 +7,48 @@ the user's next ``torch.rand`` returns, and the same seed gives the same run. Th
 generator is forked rather than replaced by ``torch.Generator`` objects because TorchRL's
 distributions (a ``ProbabilisticActor`` sampling its action), ``EGreedyModule`` and
 ``vmap(randomness="different")`` draw from it and take no generator.
+
+Every seed the library derives from a run's seed comes from :func:`derive`, by purpose, so
+that the streams are listed in one place (:data:`STREAMS`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import torch
 
-__all__ = ["isolated_rng"]
+__all__ = ["STREAMS", "derive", "isolated_rng"]
+
+#: purpose → the seed derived from a run's ``seed`` and the purpose's integers. These are the
+#: derivations the committed results were produced with; "gumbel" of epoch e equals "shuffle"
+#: of member 0 at epoch e + 1 (the two streams overlap), which changing would change every
+#: committed distillation result.
+STREAMS: dict[str, Callable[..., int]] = {
+    "shuffle": lambda seed, epoch: seed * 1_000_003 + epoch,  # a member's permutation of an epoch
+    "gumbel": lambda seed, epoch: seed * 1_000_003 + epoch + 1,  # an epoch's Gumbel noise
+    "reference": lambda seed: seed + 7,  # the fidelity gate's MLP head
+    "evaluation": lambda seed: seed + 10_000,  # evaluation episodes, apart from the collected ones
+    "round_mixture": lambda seed, r: seed * 1_000_003 + 500_000 + r,  # an online round's β draws
+    "round_env": lambda seed, r: seed * 1_000 + 100_000 + r,  # an online round's env
+    "round_eval": lambda seed, r: seed + 30_000 + 1_000 * r,  # an online round's evaluation episodes
+    "round_holdout": lambda seed, r: seed * 1_000_003 + 600_000 + r,  # an online round's held-out episodes
+}
+
+
+def derive(seed: int, purpose: str, *ints: int) -> int:
+    """The seed of ``purpose`` (a key of :data:`STREAMS`) for a run seeded ``seed``, at
+    ``ints`` (an epoch, a round).
+
+    Examples:
+        >>> from torchrl_protopool.seeding import derive
+        >>> derive(0, "evaluation"), derive(2, "shuffle", 5)
+        (10000, 2000011)
+    """
+    if purpose not in STREAMS:
+        raise ValueError(f"unknown seed purpose {purpose!r}: use one of {', '.join(STREAMS)}.")
+    return STREAMS[purpose](seed, *ints)
 
 
 @contextmanager

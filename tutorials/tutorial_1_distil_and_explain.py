@@ -90,7 +90,7 @@ print(f"{len(history)} epochs, loss {first:.3f} -> {last:.3f}")
 # Teacher and student play the same episodes (same seeds, same start states).
 # ``fidelity`` is the agreement with the teacher's action on the student's own states
 # (``accuracy``) and on the teacher's dataset (``dataset_accuracy``).
-from torchrl_protopool.pipeline import format_table  # noqa: E402
+from torchrl_protopool.evaluation import format_table  # noqa: E402
 
 results = evaluate(
     lambda: make_env("LunarLander-v3"),

@@ -127,7 +127,7 @@ print(f"{len(data)} states; distillation loss (MSE) {first:.4f} -> {last:.4f}")
 # states the dataset never showed it, and errors compound. Online distillation
 # (:class:`~torchrl_protopool.OnlineDistiller`, ``protopool distill --online ROUNDS``) labels
 # the states the student visits itself; the benchmarks compare both.
-from torchrl_protopool.pipeline import format_table  # noqa: E402
+from torchrl_protopool.evaluation import format_table  # noqa: E402
 
 results = evaluate(
     env_factory,

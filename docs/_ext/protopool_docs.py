@@ -98,7 +98,7 @@ class Layer:
     intro: str
 
 
-#: the library's layers, from the top of ``docs/design.md``'s diagram down to the base modules
+#: the API reference's pages, one per layer of ``docs/design.md``'s table (which ``tests/test_layers.py`` checks)
 LAYERS = (
     Layer(
         "toplevel",
@@ -141,6 +141,18 @@ LAYERS = (
         "torchrl_protopool.explain",
         "torchrl_protopool.explain",
         "Explanations, figures, interpretability metrics and the HTML report.",
+    ),
+    Layer(
+        "workflows",
+        "torchrl_protopool.workflows",
+        "torchrl_protopool.workflows",
+        "The distillation workflow the commands and the demo share.",
+    ),
+    Layer(
+        "demo",
+        "torchrl_protopool.demo",
+        "torchrl_protopool.demo",
+        "The demo: the bundled teacher distilled, evaluated and explained in one call.",
     ),
     Layer(
         "teachers",

@@ -41,6 +41,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 
 from torchrl_protopool import keys
+from torchrl_protopool.errors import ProtopoolError
 from torchrl_protopool.modules.teacher import action_index
 
 __all__ = [
@@ -96,7 +97,7 @@ _TENSORDICT_FIELDS = ("shape", "device", "_type")  # a TensorDict meta.json's ow
 _MAX_DEPTH = 8  # nesting of entries: a crafted folder cannot make the walk recurse without end
 
 
-class DatasetError(RuntimeError):
+class DatasetError(ProtopoolError, RuntimeError):
     """A teacher dataset folder is missing, empty, corrupt or holds invalid values."""
 
 

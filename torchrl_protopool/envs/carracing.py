@@ -74,9 +74,8 @@ class RenderLastFrameRepeat(gym.Wrapper):
     ends) and draw only the frame the agent sees; ``reward_clip`` (low, high; ``None``: no
     bound) clips each frame's reward before the sum.
 
-    CarRacing renders its 96×96 state on every frame, which is nearly all of a frame's cost
-    (46.6 ms against 0.64 ms for the physics alone, measured on this machine beside two busy
-    processes), while the frames inside an action repeat are never observed. Physics,
+    CarRacing renders its 96×96 state on every frame, which is nearly all of a frame's cost,
+    while the frames inside an action repeat are never observed. Physics,
     rewards and the returned frame are gymnasium's own: the test compares them, bit for bit,
     with the plain env stepped ``frame_skip`` times.
     """

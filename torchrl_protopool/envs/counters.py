@@ -16,7 +16,7 @@ def keep_num_threads() -> Iterator[None]:
     """Restore torch's thread count on exit. Closing a batched env (``SerialEnv``,
     ``ParallelEnv``, e.g. by ``collector.shutdown()``) resets it to the count torchrl was
     imported with: a worker that chose 1 thread would run on 2 from there on, and stall
-    beside other processes on a busy machine (measured: 3 ms vs 216 ms per Pong forward)."""
+    beside other processes on a busy machine."""
     threads = torch.get_num_threads()
     try:
         yield

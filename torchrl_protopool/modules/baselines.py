@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import itertools
-import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -58,7 +57,6 @@ class PWNet(StudentPolicy):
         prototype_latents: [P, D] the latents of those rows, which become the prototypes
             (``dataset.latents(prototype_indices)``; :meth:`load` restores them from the
             checkpoint instead).
-        dataset: deprecated, use ``prototype_latents``: anything with ``latents(indices)``.
         activations: as :class:`SharedPWNet`.
         hidden: width of each projection. Defaults to 50.
 
@@ -74,7 +72,6 @@ class PWNet(StudentPolicy):
         weight: Sequence[Sequence[float]],
         *,
         prototype_latents: torch.Tensor | None = None,
-        dataset: Any = None,
         activations: str | Sequence[str] | None = None,
         hidden: int = 50,
         logits_key: NestedKey = keys.LOGITS,
@@ -95,9 +92,6 @@ class PWNet(StudentPolicy):
             fixed_weight=slot_weight,
             train_prototypes=False,
         )
-        if prototype_latents is None and dataset is not None:
-            warnings.warn("PWNet(dataset=) is deprecated: pass prototype_latents=", DeprecationWarning, stacklevel=2)
-            prototype_latents = dataset.latents(list(prototype_indices))
         if prototype_latents is not None:
             with torch.no_grad():
                 head.prototypes.copy_(prototype_latents)

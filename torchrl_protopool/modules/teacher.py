@@ -23,6 +23,7 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import QValueModule
 
 from torchrl_protopool import keys
+from torchrl_protopool.errors import ProtopoolError
 from torchrl_protopool.modules.tensor_out import TensorOutModule
 
 __all__ = ["SpecMismatchError", "Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
@@ -33,11 +34,11 @@ _OPTIONS = (
 )
 
 
-class SpecMismatchError(ValueError):
+class SpecMismatchError(ProtopoolError, ValueError):
     """A policy's actions, or a student's action spec, do not fit the env's action spec."""
 
 
-class TeacherSplitError(ValueError):
+class TeacherSplitError(ProtopoolError, ValueError):
     """The teacher actor cannot be split into an encoder and a head automatically."""
 
 

@@ -13,8 +13,8 @@ class TensorOutModule(TensorDictModule):
     """A :class:`~tensordict.nn.TensorDictModule` that sets its plain-tensor outputs as they are.
 
     TensorDictModule's writer passes every output through ``TensorDict.from_any``, which
-    runs importlib's ``find_spec("pandas")`` each time: measured 0.11 ms per output, i.e.
-    most of a student's forward at batch 1. Every module the library builds (the student's
+    runs importlib's ``find_spec("pandas")`` each time, most of a student's forward at
+    batch 1. Every module the library builds (the student's
     head, the encoder it splits off a teacher) uses this one; a teacher's own modules are
     left as they are.
     """

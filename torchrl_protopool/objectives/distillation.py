@@ -47,12 +47,7 @@ def slot_orthogonality(assignment: torch.Tensor) -> torch.Tensor:
 #: values (0.008 / 0.0008) for both. The cluster term is worth up to 0.008 × 11.5 (the
 #: similarity's ceiling) whatever the teacher, while the distillation term ends near 0.001
 #: (a continuous student's MSE) or 0.05 (a discrete one's cross-entropy): with the paper's
-#: values it outweighed the distillation. Measured on the TD3 LunarLander teacher (P8-S2,
-#: seed 0, 100 epochs): held-out MSE 0.020 with 0.008 / 0.0008, 0.0062 with 0.0008 / 0.00008,
-#: 0.0034 with no cluster and separation terms (an MLP head on the same latents: 0.0007). On
-#: the discrete actor-critic LunarLander teacher (``benchmarks/sizing.py``, 5 seeds × 10
-#: episodes, one machine), P8-S2 returned 0.824 ± 0.219 of the teacher's return with the
-#: paper's values (one seed crashed: −0.04) and 1.041 ± 0.025 (min 0.980) with a tenth.
+#: values it outweighed the distillation (the benchmarks page has the comparison).
 DEFAULT_CLUSTER_COEFFS: dict[str, tuple[float, float]] = {
     "discrete": (0.0008, 0.00008),
     "continuous": (0.0008, 0.00008),

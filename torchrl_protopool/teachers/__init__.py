@@ -62,8 +62,8 @@ TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., E
 BUNDLED_TEACHERS = {
     "demo": "lunarlander_ppo.pt",
     "carracing-ppo": "carracing_ppo.pt",
-    # MuJoCo HalfCheetah-v5 (6-d actions, needs gymnasium[mujoco]): halfcheetah_config(), seed 0;
-    # 1,207.2 ± 15.6 over 10 deterministic episodes (seeds from 10,000)
+    # MuJoCo HalfCheetah-v5 (6-d actions, needs gymnasium[mujoco]): halfcheetah_config(), seed 0
+    # (its return: the benchmarks page)
     "halfcheetah-ppo": "halfcheetah_ppo.pt",
 }
 

@@ -181,10 +181,9 @@ def load_pong_dqn(path: str | Path, per_frame_bn: bool = True) -> tuple[Teacher,
     Args:
         path: ``pong-cnn-900.pkl`` (saved from CUDA; loaded on the CPU).
         per_frame_bn: see :class:`DuelCNN`. The default is the original's per-frame
-            statistics: under the paper's protocol (2.5% random actions) it scored
-            13.5 ± 1.9 over 4 episodes against 8.0 ± 2.3 with the running statistics (the
-            paper: 11.94 ± 0.16); the running statistics reproduce the README's greedy 8
-            exactly (docs/benchmarks.md).
+            statistics, which score closer to the paper's teacher under its protocol; the
+            running statistics reproduce the original README's greedy score (both measured
+            on the benchmarks page).
     """
     net = DuelCNN(per_frame_bn=per_frame_bn)
     load_state_dict_checked(net, path, "pong-dqn")

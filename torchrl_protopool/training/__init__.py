@@ -1,15 +1,17 @@
 """Training: the distillation loop, online (DAgger) distillation, prototype init and push."""
 
 from torchrl_protopool.training.collapse import assignment_collapse, reseed_collapsed, worst_fit_states
-from torchrl_protopool.training.distiller import DistillConfig, Distiller, NonFiniteLossError
+from torchrl_protopool.training.config import DistillConfig
+from torchrl_protopool.training.distiller import HOOKS, Distiller, NonFiniteLossError
 from torchrl_protopool.training.gate import FidelityGate, LowFidelityWarning, reference_fidelity
 from torchrl_protopool.training.init import align_assignment, init_prototypes, kmeans_centroids
 from torchrl_protopool.training.online import MixturePolicy, OnlineConfig, OnlineDistiller
-from torchrl_protopool.training.push import nearest_states, project_prototypes, push_prototypes
-from torchrl_protopool.training.schedules import GumbelSchedule, ProjectionSchedule, PushSchedule
+from torchrl_protopool.training.push import nearest_states, push_prototypes
+from torchrl_protopool.training.schedules import GumbelSchedule, PushSchedule
 from torchrl_protopool.training.sizing import PoolSizeSearch, SizeSearchConfig
 
 __all__ = [
+    "HOOKS",
     "DistillConfig",
     "Distiller",
     "FidelityGate",
@@ -20,7 +22,6 @@ __all__ = [
     "OnlineConfig",
     "OnlineDistiller",
     "PoolSizeSearch",
-    "ProjectionSchedule",
     "PushSchedule",
     "SizeSearchConfig",
     "align_assignment",
@@ -28,7 +29,6 @@ __all__ = [
     "init_prototypes",
     "kmeans_centroids",
     "nearest_states",
-    "project_prototypes",
     "push_prototypes",
     "reference_fidelity",
     "reseed_collapsed",

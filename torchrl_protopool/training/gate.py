@@ -5,13 +5,10 @@ hidden layers of 50, the BC-MLP baseline's) trained on the same frozen latents a
 training episodes, scored on the same held-out episodes. A student far below it gets a
 :class:`LowFidelityWarning` that says how far and what to change.
 
-The thresholds were set on the one failure measured so far, a 4-d continuous TD3 walker: a
-Shared-PW-Net P8-S2 student at held-out MSE 0.0117 against 0.00016 for an MLP head fell
-after 84 steps (return −115 against the teacher's 312), while a P16-S3 student at 0.0090
-drove as the teacher did. The gate warns when the student's error is more than 5× the
-reference's *and* the gap is material: more than 0.05 of accuracy (discrete), or more than
-0.01 of MSE per action dimension (continuous). It is a warning, not a verdict: returns on
-the student's own states (``evaluate``) remain the test.
+The gate warns when the student's error is more than 5× the reference's *and* the gap is
+material: more than 0.05 of accuracy (discrete), or more than 0.01 of MSE per action
+dimension (continuous); the design notes say which failure set these thresholds. It is a
+warning, not a verdict: returns on the student's own states (``evaluate``) remain the test.
 """
 
 from __future__ import annotations

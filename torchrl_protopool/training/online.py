@@ -15,7 +15,6 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Literal
 
 import torch
@@ -31,8 +30,10 @@ from torchrl_protopool.data.episodes import agreement, fidelity_summary, run_epi
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import Teacher
-from torchrl_protopool.seeding import isolated_rng
-from torchrl_protopool.training.distiller import DistillConfig, Distiller, greedy_actions
+from torchrl_protopool.seeding import derive, isolated_rng
+from torchrl_protopool.training.config import DistillConfig
+from torchrl_protopool.training.distiller import Distiller
+from torchrl_protopool.training.validation import greedy_actions
 
 __all__ = ["MixturePolicy", "OnlineConfig", "OnlineDistiller"]
 
@@ -108,8 +109,28 @@ class MixturePolicy(TensorDictModuleBase):
         return tensordict
 
 
-class OnlineDistiller(Distiller):
-    """:class:`Distiller` followed by DAgger rounds (:class:`OnlineConfig`).
+def _check_online(online: OnlineConfig) -> None:
+    if online.keep not in KEEP:
+        raise ValueError(f"OnlineConfig.keep must be one of {', '.join(map(repr, KEEP))}, got {online.keep!r}.")
+    if online.keep == "faithful" and not 0.0 < online.val_fraction < 1.0:
+        raise ValueError(
+            f"OnlineConfig.keep='faithful' compares students on held-out visited states: set val_fraction in "
+            f"(0, 1), got {online.val_fraction}; or keep='retrain'."
+        )
+    if online.keep == "best" and online.eval_episodes < 1:
+        raise ValueError(
+            "OnlineConfig.keep='best' picks a round by its evaluation: set eval_episodes ≥ 1, or keep='last'."
+        )
+
+
+class OnlineDistiller:
+    """A :class:`Distiller` run followed by DAgger rounds (:class:`OnlineConfig`).
+
+    Built on the loop's public API only: the offline epochs are :meth:`Distiller.fit`; each
+    round grows the dataset (:meth:`Distiller.use_dataset`), trains with
+    :meth:`Distiller.train_epoch` and pushes with :meth:`Distiller.push`; the rounds' state
+    rides in the run's checkpoint (:meth:`Distiller.register_state`). :attr:`distiller` is
+    that run.
 
     Args:
         student, dataset, config: as :class:`Distiller` (one seed).
@@ -154,25 +175,20 @@ class OnlineDistiller(Distiller):
     ) -> None:
         if kwargs.get("seeds") is not None and len(list(kwargs["seeds"])) > 1:
             raise ValueError("online distillation trains one student: give one seed (each would drive its own env).")
-        online = online or OnlineConfig()
-        if online.keep not in KEEP:
-            raise ValueError(f"OnlineConfig.keep must be one of {', '.join(map(repr, KEEP))}, got {online.keep!r}.")
-        if online.keep == "faithful" and not 0.0 < online.val_fraction < 1.0:
-            raise ValueError(
-                f"OnlineConfig.keep='faithful' compares students on held-out visited states: set val_fraction in "
-                f"(0, 1), got {online.val_fraction}; or keep='retrain'."
-            )
-        if online.keep == "best" and online.eval_episodes < 1:
-            raise ValueError(
-                "OnlineConfig.keep='best' picks a round by its evaluation: set eval_episodes ≥ 1, or keep='last'."
-            )
+        self.online = online or OnlineConfig()
+        _check_online(self.online)
+        #: the offline run the rounds continue
+        self.distiller = Distiller(student, dataset, config, **kwargs)
+        self.distiller.register_state("online", self, config=asdict(self.online))
+        self.teacher, self.env_factory = teacher, env_factory
+        self.offline_size = len(dataset)
+        self._round_ops: list[Callable[[dict], None]] = []
+        self._reset_rounds()
+
+    def _reset_rounds(self) -> None:
+        self.rounds: list[dict] = []
         #: dataset rows of the rounds' held-out episodes (``keep="faithful"``): never trained on
         self.visited_val_rows = torch.empty(0, dtype=torch.long)
-        super().__init__(student, dataset, config, **kwargs)
-        self.teacher, self.env_factory = teacher, env_factory
-        self.online = online
-        self.rounds: list[dict] = []
-        self.offline_size = len(dataset)
         # (agreement on own states, round, head state) of the best round so far
         self.best_round: tuple[float, int, dict] | None = None
         #: the epochs of the final student's training (``keep="retrain"`` or ``"faithful"``)
@@ -182,60 +198,71 @@ class OnlineDistiller(Distiller):
         #: after :meth:`fit` with ``keep="faithful"``: each candidate's held-out fidelity and the kept one
         self.selection: dict | None = None
 
+    # the run's attributes, read through the offline run
+    student = property(lambda self: self.distiller.student, doc="The student.")
+    dataset = property(lambda self: self.distiller.dataset, doc="The dataset, grown by the rounds.")
+    history = property(lambda self: self.distiller.history, doc="The offline epochs' history.")
+    fidelity = property(lambda self: self.distiller.fidelity, doc="The offline run's fidelity gate reports.")
+    train_rows = property(lambda self: self.distiller.train_rows, doc="The rows the student trains on.")
+    config = property(lambda self: self.distiller.config, doc="The distillation settings.")
+    out_dir = property(lambda self: self.distiller.out_dir, doc="The run folder.")
+    device = property(lambda self: self.distiller.device, doc="Where the head trains.")
+    writer = property(lambda self: self.distiller.writer, doc="Whether this process writes the run's files.")
+
+    def register_op(self, dest: str, op: Callable) -> None:
+        """``dest="post_round"``: call ``op(report)`` after each round (its report, the
+        student as the round left it); any other ``dest`` goes to the offline run's
+        :meth:`Distiller.register_op`."""
+        if dest == "post_round":
+            self._round_ops.append(op)
+        else:
+            self.distiller.register_op(dest, op)
+
     @property
     def capacity(self) -> int:
         return self.offline_size + self.online.rounds * self.online.frames_per_round
 
-    def _config(self) -> dict:
-        return {**super()._config(), "online": asdict(self.online)}
-
-    def _state(self) -> dict:
+    def state_dict(self) -> dict:
+        """The rounds' state, saved in the run's checkpoint."""
         return {
-            **super()._state(),
             "rounds": self.rounds,
             "best_round": self.best_round,
             "visited_val_rows": self.visited_val_rows,
             "round_heads": self.round_heads,
         }
 
-    def _use_dataset(self, dataset: TeacherDataset) -> None:
-        """As :meth:`Distiller._use_dataset`, less the rounds' held-out visited rows."""
-        super()._use_dataset(dataset)
-        if len(self.visited_val_rows):
-            self.train_rows = self.train_rows[~torch.isin(self.train_rows, self.visited_val_rows)]
-            self._allowed[self.visited_val_rows] = False
-
-    def _restore(self, path: Path) -> dict:
-        ckpt = super()._restore(path)
-        self.rounds = ckpt.get("rounds", [])
-        self.best_round = ckpt.get("best_round")
-        self.visited_val_rows = ckpt.get("visited_val_rows", self.visited_val_rows)
-        self.round_heads = ckpt.get("round_heads", [])
-        if self.rounds:  # the dataset as it was after the last finished round
+    def load_state_dict(self, state: dict) -> None:
+        """Take the rounds up from a checkpoint, with the dataset as it was after the last one."""
+        self.rounds, self.best_round = state["rounds"], state["best_round"]
+        self.visited_val_rows, self.round_heads = state["visited_val_rows"], state["round_heads"]
+        if self.rounds:
             snapshot = TeacherDataset.load(self.out_dir / "online")
             # the snapshot is saved before the checkpoint: a kill between the two leaves the rows
             # of a round this checkpoint does not count, which the round collects again
-            self._use_dataset(snapshot.grown(self.capacity, size=self.rounds[-1]["dataset_size"]))
-        return ckpt
+            self._use(snapshot.grown(self.capacity, size=self.rounds[-1]["dataset_size"]))
+
+    def _use(self, dataset: TeacherDataset) -> None:
+        self.distiller.use_dataset(dataset, exclude=self.visited_val_rows)
 
     def fit(self, resume: bool = True, until_epoch: int | None = None, until_round: int | None = None) -> list[dict]:
         """Offline epochs (as :meth:`Distiller.fit`), then the rounds not done yet (up to
         ``until_round`` in total, as an interruption would). Returns the epoch history;
         the rounds are in :attr:`rounds`."""
-        history = super().fit(resume, until_epoch)
-        if self.epoch < self.config.epochs:
+        if not resume:
+            self._reset_rounds()
+        history = self.distiller.fit(resume, until_epoch)
+        if self.distiller.epoch < self.config.epochs:
             return history
-        lock = self.out_dir if self.writer else None
-        with run_lock(lock), isolated_rng():  # the rounds seed themselves: the caller's stream is left alone
+        with run_lock(self.out_dir if self.writer else None), isolated_rng():  # the rounds seed themselves
             self._fit_rounds(resume, until_round)
         return self.history
 
     def _fit_rounds(self, resume: bool, until_round: int | None) -> None:
         if not self.rounds and len(self.dataset) == self.offline_size:
-            self._use_dataset(self.dataset.grown(self.capacity))
+            self._use(self.dataset.grown(self.capacity))
         end = self.online.rounds if until_round is None else min(until_round, self.online.rounds)
         while len(self.rounds) < end:
-            self._round(len(self.rounds))
+            self.play_round(len(self.rounds))
         if len(self.rounds) < self.online.rounds:
             return
         if self.online.keep in ("retrain", "faithful"):
@@ -253,17 +280,18 @@ class OnlineDistiller(Distiller):
         ``out_dir/retrain``, so an interruption there resumes there); with
         ``keep="faithful"`` on this run's training rows only, validated on its held-out
         teacher episodes, so that the held-out visited states stay unseen."""
+        d = self.distiller
         final = Distiller(
             self.student,
             self.dataset,
             self.config,
             out_dir=self.out_dir / "retrain" if self.out_dir is not None else None,
             logger=None,
-            progress=self.progress,
-            device=self.device,
-            in_memory=self.in_memory,
-            split=(self.train_rows, self.val_rows, self.val_episodes) if self.online.keep == "faithful" else None,
-            compile=self.compile,
+            progress=d.progress,
+            device=d.device,
+            in_memory=d.in_memory,
+            split=(d.train_rows, d.val_rows, d.val_episodes) if self.online.keep == "faithful" else None,
+            compile=d.compile,
         )
         self.retrain_history = final.fit(resume=resume)
         if self.out_dir is not None and self.writer:
@@ -329,12 +357,12 @@ class OnlineDistiller(Distiller):
 
     def collect_round(self, r: int) -> TensorDictBase:
         """Collect round ``r``'s states with the β-mixture, labelled by the teacher."""
-        with isolated_rng(self.config.seed * 1_000_003 + 500_000 + r):  # β's draws: the caller's stream stays
+        with isolated_rng(derive(self.config.seed, "round_mixture", r)):  # β's draws: the caller's stream stays
             return self._collect_round(r)
 
     def _collect_round(self, r: int) -> TensorDictBase:
         env = self.env_factory()
-        env.set_seed(self.config.seed * 1_000 + 100_000 + r)
+        env.set_seed(derive(self.config.seed, "round_env", r))
         self.student.eval()
         collector = Collector(
             env,
@@ -353,51 +381,64 @@ class OnlineDistiller(Distiller):
         batch[keys.SOURCE] = torch.full((len(batch),), r + 1, dtype=torch.long)
         return batch
 
-    def _round(self, r: int) -> None:
-        cfg, on = self.config, self.online
+    def play_round(self, r: int) -> dict:
+        """Round ``r``: collect and label its states, train on the grown dataset, evaluate,
+        save; returns its report (also appended to :attr:`rounds`)."""
         batch, first_row = self.collect_round(r), len(self.dataset)
         self.dataset.append(batch)
-        if on.keep == "faithful":
+        if self.online.keep == "faithful":
             self._hold_out_episodes(r, batch.get(keys.EPISODE).reshape(-1), first_row)
-        self._use_dataset(self.dataset)
-        head = self.student.head.to(self.device)  # the offline phase left it on its encoder's device
-        self.student.train()
-        base = cfg.epochs + r * (on.epochs_per_round + 1)  # epoch numbers continue: distinct seeds
-        losses, reseeded = [], 0
-        for i in range(on.epochs_per_round + 1):
-            frozen = i == on.epochs_per_round
-            if self.has_prototypes:
-                head.freeze_representation(frozen)
-            losses.append(self._train_epoch(base + i)[0]["loss"])
-            if self.movable_prototypes and i == on.epochs_per_round - 1:
-                reseeded = self.push(head)  # onto training rows only, never held-out ones
-        head.to(self.home)
-        self.student.eval()
-        report = {"round": r, "beta": on.beta_at(r), "dataset_size": len(self.dataset), "loss": losses[-1]}
-        report["reseeded"] = reseeded
-        if on.keep == "faithful":
-            self.round_heads.append({k: v.clone() for k, v in head.state_dict().items()})
-        if on.eval_episodes > 0:
-            seed = cfg.seed + 30_000 + 1_000 * r
-            res = run_episodes(self.env_factory, self.student, on.eval_episodes, seed=seed, teacher=self.teacher)
-            report.update(return_mean=res["return_mean"], return_se=res["return_se"], fidelity=res["fidelity"])
-            score = res["fidelity"]["accuracy" if self.teacher.discrete else "mse"]
-            score = score if self.teacher.discrete else -score  # higher is better
-            if self.best_round is None or score > self.best_round[0]:
-                state = {k: v.clone() for k, v in head.state_dict().items()}
-                self.best_round = (score, r, state)
+        self._use(self.dataset)
+        report = self._train_round(r)
+        if self.online.keep == "faithful":
+            self.round_heads.append({k: v.clone() for k, v in self.student.head.state_dict().items()})
+        if self.online.eval_episodes > 0:
+            report.update(self._evaluate_round(r))
         self.rounds.append(report)
         # the kept model is now the latest: the offline best epoch must not come back on resume
-        self.best = [None] * len(self.seeds)
+        self.distiller.discard_kept()
         if self.out_dir is not None and self.writer:
             self._save_round()
+        for op in self._round_ops:
+            op(report)
+        return report
+
+    def _train_round(self, r: int) -> dict:
+        """The round's epochs with everything free, the push, one epoch frozen; its report."""
+        d, on = self.distiller, self.online
+        head = self.student.head.to(d.device)  # the offline phase left it on its encoder's device
+        self.student.train()
+        base = self.config.epochs + r * (on.epochs_per_round + 1)  # epoch numbers continue: distinct seeds
+        losses, reseeded = [], 0
+        for i in range(on.epochs_per_round + 1):
+            if d.has_prototypes:
+                head.freeze_representation(i == on.epochs_per_round)
+            losses.append(d.train_epoch(base + i)[0]["loss"])
+            if d.movable_prototypes and i == on.epochs_per_round - 1:
+                reseeded = d.push(head)  # onto training rows only, never held-out ones
+        head.to(d.home)
+        self.student.eval()
+        return {"round": r, "beta": on.beta_at(r), "dataset_size": len(self.dataset), "loss": losses[-1]} | {
+            "reseeded": reseeded
+        }
+
+    def _evaluate_round(self, r: int) -> dict:
+        """The round's student in the env: return, and agreement on its own states (the
+        best round so far is remembered for ``keep="best"``)."""
+        seed = derive(self.config.seed, "round_eval", r)
+        res = run_episodes(self.env_factory, self.student, self.online.eval_episodes, seed=seed, teacher=self.teacher)
+        score = res["fidelity"]["accuracy" if self.teacher.discrete else "mse"]
+        score = score if self.teacher.discrete else -score  # higher is better
+        if self.best_round is None or score > self.best_round[0]:
+            self.best_round = (score, r, {k: v.clone() for k, v in self.student.head.state_dict().items()})
+        return {"return_mean": res["return_mean"], "return_se": res["return_se"], "fidelity": res["fidelity"]}
 
     def _hold_out_episodes(self, r: int, episode: torch.Tensor, first_row: int) -> None:
         """Hold out ``ceil(val_fraction · episodes)`` whole episodes of round ``r`` (the
         rows from ``first_row``), drawn with the seed and the round; none of a one-episode round."""
         ids = torch.unique(episode)
         held = min(math.ceil(self.online.val_fraction * len(ids)), len(ids) - 1)
-        generator = torch.Generator().manual_seed(self.config.seed * 1_000_003 + 600_000 + r)
+        generator = torch.Generator().manual_seed(derive(self.config.seed, "round_holdout", r))
         chosen = ids[torch.randperm(len(ids), generator=generator)[:held]]
         rows = first_row + torch.isin(episode, chosen).nonzero().reshape(-1)
         self.visited_val_rows = torch.cat([self.visited_val_rows, rows])
@@ -408,4 +449,4 @@ class OnlineDistiller(Distiller):
         self.dataset.save(self.out_dir / "online")
         self.student.save(self.out_dir / "student.pt")
         write_text_atomic(self.out_dir / "online.json", json.dumps(self.rounds, indent=2))
-        self._save()
+        self.distiller.save_checkpoint()

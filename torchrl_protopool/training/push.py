@@ -3,8 +3,6 @@ nearest to it in φ space, so that every prototype *is* a state the teacher visi
 
 from __future__ import annotations
 
-import warnings
-
 import torch
 import torch.distributed as dist
 
@@ -12,7 +10,7 @@ from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.distributed import world
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
-__all__ = ["nearest_states", "project_prototypes", "push_prototypes"]
+__all__ = ["nearest_states", "push_prototypes"]
 
 
 @torch.no_grad()
@@ -63,9 +61,3 @@ def push_prototypes(
     head.prototypes.copy_(latents)
     head.prototype_index.copy_(index)
     return index
-
-
-def project_prototypes(head: PrototypeHead, dataset: TeacherDataset, chunk_size: int = 16384) -> torch.Tensor:
-    """Deprecated name of :func:`push_prototypes` (kept for one release)."""
-    warnings.warn("project_prototypes is now push_prototypes", DeprecationWarning, stacklevel=2)
-    return push_prototypes(head, dataset, chunk_size)

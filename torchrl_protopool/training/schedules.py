@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["GumbelSchedule", "ProjectionSchedule", "PushSchedule"]
+__all__ = ["GumbelSchedule", "PushSchedule"]
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,3 @@ class PushSchedule:
             return [last_free]
         stop = min(self.stop if self.stop is not None else last_free - 1, last_free)
         return sorted({*range(self.start, stop + 1, self.every), last_free})
-
-
-#: deprecated name of :class:`PushSchedule` (kept for one release)
-ProjectionSchedule = PushSchedule

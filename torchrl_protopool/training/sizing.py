@@ -7,9 +7,10 @@ compressed to a few epochs, and stops at the first candidate whose held-out fide
 a tolerance of the fidelity gate's reference (an MLP head on the same latents, scored on the
 same held-out episodes; measured once). That size is then trained with the full schedule, as an
 ordinary distillation run (its checkpoint, resume, fidelity gate and ``student.pt`` where they
-always are); when that run comes out less faithful on the held-out episodes than the candidate
-that chose its size (it happens: a different length of schedule, another draw of the Gumbel
-noise), the candidate's head is kept instead (:meth:`PoolSizeSearch.keep_more_faithful`).
+always are: :func:`~torchrl_protopool.workflows.distill_run` with ``size=SizeSearchConfig(...)``);
+when that run comes out less faithful on the held-out episodes than the candidate that chose
+its size (it happens: a different length of schedule, another draw of the Gumbel noise), the
+candidate's head is kept instead (:meth:`PoolSizeSearch.keep_more_faithful`).
 
 Candidates of different sizes have parameters of different shapes, so they cannot share the
 vmapped forward that trains several seeds of one student together: they train one after the
@@ -40,7 +41,8 @@ from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
-from torchrl_protopool.training.distiller import DistillConfig, Distiller, dataset_fingerprint
+from torchrl_protopool.training.config import DistillConfig, dataset_fingerprint
+from torchrl_protopool.training.distiller import Distiller
 from torchrl_protopool.training.gate import FidelityGate, LowFidelityWarning
 
 __all__ = ["SEARCH_FILE", "PoolSizeSearch", "SizeSearchConfig"]
@@ -68,19 +70,8 @@ class SizeSearchConfig:
     :class:`~torchrl_protopool.training.FidelityGate`, passes it against the reference: its
     held-out error (1 − accuracy, or MSE) is at most ``max(ratio × the reference's,
     the reference's + gap)``. The default (ratio 2, gaps 0.02 of accuracy and 0.0005 of MSE)
-    is tighter than the warning gate's (5, 0.05, 0.01), so a size that passes the search passes
-    the warning too. The MSE gap follows what continuous students reach: it was the gate's 0.01
-    at first, which on CarRacing let a P3-S2 pass at 0.0052 against the MLP head's 0.0005 (its
-    full run returned 0.57 of the teacher); then 0.002. Since continuous students train with a
-    tenth of the cluster coefficient (:data:`~torchrl_protopool.objectives.DEFAULT_CLUSTER_COEFFS`)
-    they are 3–6× more faithful, and 0.002 let CarRacing stop at P3-S2 / P3-S3 again (held-out
-    MSE 0.0011–0.0018 against the head's 0.0003–0.0005), returning 0.888 ± 0.047 of the teacher
-    (min 0.800) where the default P8-S2 returned 1.020 ± 0.039 (5 seeds, ``benchmarks/sizing.py``);
-    with 0.0005 the search's students returned 0.975 ± 0.062 (min 0.876) on CarRacing and
-    1.028 ± 0.023 (min 0.994) on the TD3 LunarLander. ``epochs`` was 30 at first: on
-    LunarLander (discrete) P8-S2 candidates then reached 0.87 and 0.84 held-out accuracy where
-    50 epochs reach 0.99 and 0.97 (the full run's), so the sizes were compared on under-trained
-    candidates.
+    is tighter than the warning gate's, so a size that passes the search passes the warning
+    too; the benchmarks page shows what the tolerance and ``epochs`` were chosen on.
 
     Examples:
         >>> SizeSearchConfig(max_prototypes=16).candidates(num_actions=4)
@@ -112,13 +103,14 @@ class SizeSearchConfig:
 
 
 class PoolSizeSearch:
-    """Find the smallest Shared-PW-Net pool within tolerance of an MLP head, then train it.
+    """Find the smallest Shared-PW-Net pool within tolerance of an MLP head.
 
     :meth:`search` trains the candidates of ``sizing`` in order (see
     :class:`SizeSearchConfig`) and returns the first within tolerance, or, when none is,
-    the most faithful one with a :class:`~torchrl_protopool.training.LowFidelityWarning`;
-    :meth:`fit` searches, then trains the chosen size with the full ``config``. Neither
-    touches the caller's ``torch`` random state.
+    the most faithful one with a :class:`~torchrl_protopool.training.LowFidelityWarning`,
+    without touching the caller's ``torch`` random state. The chosen size's full run is an
+    ordinary :class:`Distiller` run in ``out_dir``, after which :meth:`keep_more_faithful`
+    compares it with the candidate; :func:`~torchrl_protopool.workflows.distill_run` does both.
 
     Args:
         teacher: the wrapped teacher the students are built on.
@@ -131,8 +123,8 @@ class PoolSizeSearch:
     Keyword Args:
         out_dir: the run folder: ``size_search.json``, each candidate's run under
             ``size_search/P<P>-S<S>/`` and the final run's files (``student.pt``, ...).
-        logger: the final run's logger (as :class:`Distiller`'s); the candidates log nothing.
-        progress: a tqdm bar over the candidates, and the final run's.
+        logger: accepted for the workflow's sake; the candidates log nothing.
+        progress: a tqdm bar over the candidates.
         device: where the heads train (as :class:`Distiller`'s).
         in_memory: as :class:`Distiller`'s.
         compile: as :class:`Distiller`'s (each candidate compiles its own step).
@@ -142,9 +134,8 @@ class PoolSizeSearch:
             and ``error``, once measured.
         candidates: one record per finished candidate (the rows of ``size_search.json``).
         chosen: the chosen ``(P, S)``, once the search is over.
-        kept: after :meth:`fit`, whether the student is the chosen candidate's head or its
-            full run's, with both held-out fidelities (see :meth:`keep_more_faithful`).
-        distiller: the final run's :class:`Distiller`, after :meth:`fit`.
+        kept: after :meth:`keep_more_faithful`, whether the student is the chosen
+            candidate's head or its full run's, with both held-out fidelities.
 
     Examples:
         >>> config = DistillConfig(epochs=4, freeze_last=1, val_fraction=0.5)
@@ -183,7 +174,6 @@ class PoolSizeSearch:
         self.candidates: list[dict] = []
         self.chosen: tuple[int, int] | None = None
         self.kept: dict | None = None
-        self.distiller: Distiller | None = None
         self._heads: dict[tuple[int, int], tuple[float, dict] | None] = {}  # each candidate's kept head
 
     @property
@@ -294,41 +284,15 @@ class PoolSizeSearch:
             bar.close()
         return self.chosen
 
-    def fit(self, resume: bool = True) -> Distiller:
-        """Search (:meth:`search`), then train the chosen size with the full ``config`` in
-        ``out_dir``, as a :class:`Distiller` run (resumed from its checkpoint with ``resume``).
-
-        Returns:
-            The final run's :class:`Distiller` (also :attr:`distiller`): its ``student``, its
-            ``history`` and its fidelity gate's report.
-        """
-        with run_lock(self.out_dir if self.writer else None):
-            self.distiller = Distiller(
-                self._student(*self.search(resume)),
-                self.dataset,
-                self.config,
-                out_dir=self.out_dir,
-                logger=self.logger,
-                progress=self.progress,
-                device=self.device,
-                in_memory=self.in_memory,
-                compile=self.compile,
-            )
-            self.distiller.fit(resume=resume)
-            self.keep_more_faithful(self.distiller)
-        return self.distiller
-
     def keep_more_faithful(self, distiller: Distiller) -> dict:
         """After the chosen size's full run (``distiller``, finished in ``out_dir``), keep the
         chosen candidate's head instead when it was the more faithful of the two on the
         held-out episodes; the choice is recorded as :attr:`kept` (``from``: ``"candidate"``
-        or ``"final run"``, and both held-out fidelities). :meth:`fit` does it; call it after
-        a run of your own of the chosen size. Measured: the retrain of a chosen P3-S2
-        (CarRacing) reached a held-out MSE of 0.0104 where its candidate had 0.0052, and
-        returned 0.57 of the teacher."""
+        or ``"final run"``, and both held-out fidelities). Call it after the chosen size's run
+        (:func:`~torchrl_protopool.workflows.distill_run` does)."""
         if self.chosen is None:
             raise ValueError("keep_more_faithful() compares the chosen size's candidate: call search() first.")
-        own = distiller.best[0]
+        own = distiller.kept[0]
         candidate = self._candidate_head(*self.chosen)
         adopt = candidate is not None and own is not None and candidate[0] > own[0]
         if adopt:
@@ -346,9 +310,8 @@ class PoolSizeSearch:
         from the candidate's checkpoint (a resumed search); ``None`` when neither has it."""
         if (prototypes, slots) not in self._heads and self.out_dir is not None:
             distiller = self._candidate_distiller(prototypes, slots)
-            if distiller.checkpoint_path.is_file():
-                distiller.fit(until_epoch=0)  # restores its state, trains nothing
-                self._heads[prototypes, slots] = distiller.best[0]
+            if distiller.restore():
+                self._heads[prototypes, slots] = distiller.kept[0]
         return self._heads.get((prototypes, slots))
 
     def _student(self, prototypes: int, slots: int) -> SharedPWNet:
@@ -375,10 +338,13 @@ class PoolSizeSearch:
         if self.reference is None:
             self._measure_reference(distiller)
         start = time.perf_counter()
-        distiller.fit(resume=resume, until_epoch=0)  # restores the candidate's checkpoint, or initialises it
-        while (stopped := self._stop(distiller)) is None:
-            distiller.fit(until_epoch=distiller.epoch + 1)
-        self._heads[prototypes, slots] = distiller.best[0]
+        with run_lock(distiller.out_dir if self.writer else None):
+            distiller.restore(resume)  # the candidate's checkpoint, or its initialisation
+            while (stopped := self._stop(distiller)) is None:
+                distiller.run_epoch()
+            if distiller.epoch >= distiller.config.epochs:
+                distiller.finish()  # its files, as a whole run leaves them
+        self._heads[prototypes, slots] = distiller.kept[0]
         kept = self._kept_values(distiller)
         fidelity = max(kept or [h["val_fidelity"] for h in distiller.history])
         metric = "val_accuracy" if self.teacher.discrete else "val_mse"
@@ -418,7 +384,7 @@ class PoolSizeSearch:
         push, as :class:`Distiller` keeps them: their prototypes are real states), and of the
         last epoch once the schedule is done."""
         history = distiller.history
-        kept = [h["val_fidelity"] for h in history if h["epoch"] >= distiller.best_from and not h["pushed"]]
+        kept = [h["val_fidelity"] for h in history if distiller.keepable(h["epoch"])]
         done = distiller.epoch >= distiller.config.epochs
         return kept or ([history[-1]["val_fidelity"]] if done else [])
 
@@ -428,9 +394,8 @@ class PoolSizeSearch:
         held-out fidelity among the keepable epochs for ``patience`` of them.
 
         Only the epochs the run may keep count: before them the prototypes are still pushed
-        every epoch or two and the held-out fidelity swings. Counting those stopped most
-        candidates of a measured search (30-epoch schedule, patience 5) after 7 to 24 epochs,
-        before any keepable one, so the sizes were compared on half-trained models."""
+        every epoch or two and the held-out fidelity swings, and sizes would be compared on
+        half-trained models."""
         kept = self._kept_values(distiller)
         if kept and self._within(max(kept)):
             return "within tolerance"

@@ -1,0 +1,267 @@
+"""The ``protopool`` commands' flags: one function per command adds them, with argparse
+types that stop a bad value at the parser (exit 2) and defaults read from the config
+dataclasses (never typed twice)."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+from torchrl.envs import ExplorationType
+
+from torchrl_protopool.data.collect import BATCHED_ENVS, FRAMED_ENVS
+from torchrl_protopool.objectives import DEFAULT_CLUSTER_COEFFS
+from torchrl_protopool.runs import RUN_FILE
+from torchrl_protopool.teachers import DEMO_TEACHER_ENV
+from torchrl_protopool.training import DistillConfig, OnlineConfig, SizeSearchConfig
+from torchrl_protopool.training.online import KEEP
+from torchrl_protopool.workflows import DEFAULT_SIZE
+
+__all__ = [
+    "COUNT",
+    "EXPLORATION_TYPES",
+    "FRACTION",
+    "NON_NEGATIVE_FLOAT",
+    "POSITIVE_FLOAT",
+    "POSITIVE_INT",
+    "UNIT_INTERVAL",
+    "collect_flags",
+    "demo_flags",
+    "distill_flags",
+    "evaluate_flags",
+    "explain_flags",
+    "online_flags",
+    "out_seed",
+    "teacher_flags",
+    "train_teacher_flags",
+    "verify_flags",
+]
+
+TEACHER_HELP = (
+    "'demo' (the bundled LunarLander teacher), 'carracing-ppo' (the project's CarRacing PPO), a "
+    "third-party teacher (lunarlander-ac, lunarlander-td3, pong-dqn; see --weights), the teacher.pt "
+    "written by train-teacher, or train-teacher's --out folder"
+)
+WEIGHTS_HELP = (
+    "a third-party teacher's state dict (default: under $PROTOPOOL_TEACHERS_DIR), or a teacher.pt for carracing-ppo "
+    "(default: the shipped one)"
+)
+#: the errors a user can fix from the command line: printed as one line (``--debug``: traceback)
+EXPLORATION_TYPES = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
+
+
+def _bounded(
+    kind: type, low: float, *, strict: bool, high: float | None = None, closed: bool = False
+) -> Callable[[str], float]:
+    """An argparse type: ``kind(value)`` within [low, high) (``strict``: above ``low``;
+    ``closed``: up to ``high`` included), so a bad value stops at the parser (exit 2) with a
+    message, not deep in the library."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        above = value > high if closed else value >= high if high is not None else False
+        if (value <= low if strict else value < low) or above:
+            bound = f"> {low}" if strict else f">= {low}"
+            top = f" and {'<=' if closed else '<'} {high}" if high is not None else ""
+            raise argparse.ArgumentTypeError(f"must be {bound}{top}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+POSITIVE_INT = _bounded(int, 0, strict=True)
+COUNT = _bounded(int, 0, strict=False)
+POSITIVE_FLOAT = _bounded(float, 0.0, strict=True)
+FRACTION = _bounded(float, 0.0, strict=False, high=1.0)
+UNIT_INTERVAL = _bounded(float, 0.0, strict=False, high=1.0, closed=True)
+NON_NEGATIVE_FLOAT = _bounded(float, 0.0, strict=False)
+
+
+def out_seed(p: argparse.ArgumentParser, out: str) -> None:
+    p.add_argument("--out", default=out, help=f"output folder, where its {RUN_FILE} is written (default: {out})")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def teacher_flags(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
+    p.add_argument("--teacher", default=default, help=f"{TEACHER_HELP} (default: {default_help})")
+    p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
+
+
+def train_teacher_flags(p: argparse.ArgumentParser) -> None:
+    out_seed(p, "runs/teacher")
+    p.add_argument("--env", default=DEMO_TEACHER_ENV)
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="agent steps (the collector's frames, after action repeat); default 1,500,000 "
+        "(CarRacing-v3: 375,000, i.e. 3M game frames at action repeat 8; HalfCheetah-v5: 1,000,000)",
+    )
+    p.add_argument(
+        "--num-envs", type=POSITIVE_INT, default=None, help="default: 8 (CarRacing-v3: 4, in worker processes)"
+    )
+    p.add_argument(
+        "--frames-per-batch",
+        type=POSITIVE_INT,
+        default=None,
+        help="agent steps per PPO batch (default: 8192; CarRacing-v3: 2048; HalfCheetah-v5: 4096)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=POSITIVE_INT,
+        default=None,
+        help="batches between checkpoints, where a rerun resumes (default: 5; CarRacing-v3: 2)",
+    )
+    p.add_argument("--eval-episodes", type=COUNT, default=20)
+
+
+def collect_flags(p: argparse.ArgumentParser) -> None:
+    out_seed(p, "runs/collect")
+    teacher_flags(p, "demo", "demo")
+    p.add_argument("--episodes", type=POSITIVE_INT, default=30)
+    p.add_argument(
+        "--exploration",
+        choices=tuple(EXPLORATION_TYPES),
+        default="deterministic",
+        help="how the teacher acts: its mode / greedy action, or a draw from its distribution "
+        "(the stored label is always its deterministic answer)",
+    )
+    p.add_argument(
+        "--epsilon", type=UNIT_INTERVAL, default=None, help="epsilon-greedy on top (discrete teachers), in [0, 1]"
+    )
+    p.add_argument("--frame-size", default=None, help="store a small frame per state, e.g. 60x90")
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
+    p.add_argument("--workers", type=POSITIVE_INT, default=1, help="env worker processes (MultiSyncCollector)")
+    p.add_argument(
+        "--num-envs",
+        type=POSITIVE_INT,
+        default=None,
+        help=f"envs stepping together in this process (default: {BATCHED_ENVS}, {FRAMED_ENVS} with frames, "
+        "1 with workers)",
+    )
+    p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
+
+
+def distill_flags(p: argparse.ArgumentParser) -> None:
+    out_seed(p, "runs/distill")
+    teacher_flags(p, None, "the teacher in the run.json of --data or of its parent, else demo")
+    p.add_argument("--data", default="runs/collect", help="a run folder of collect, or its data folder")
+    p.add_argument("--eval-episodes", type=COUNT, default=30)
+    p.add_argument(
+        "--prototypes", type=POSITIVE_INT, default=None, help=f"P, a fixed pool size (default: {DEFAULT_SIZE[0]})"
+    )
+    p.add_argument("--slots", type=POSITIVE_INT, default=None, help=f"S, slots per action (default: {DEFAULT_SIZE[1]})")
+    p.add_argument(
+        "--size",
+        choices=("auto",),
+        default=None,
+        help="auto: train the smallest pool (P doubling from the number of actions, S 2 or 3) within tolerance "
+        "of an MLP head on held-out episodes (curve in size_search.json / .png); default: --prototypes/--slots",
+    )
+    sizing = SizeSearchConfig()
+    p.add_argument(
+        "--max-prototypes",
+        type=POSITIVE_INT,
+        default=sizing.max_prototypes,
+        help="with --size auto: the largest P tried",
+    )
+    p.add_argument(
+        "--search-epochs",
+        type=POSITIVE_INT,
+        default=sizing.epochs,
+        help="with --size auto: each candidate's (compressed) epochs",
+    )
+    cfg = DistillConfig()
+    p.add_argument("--init", choices=("kmeans", "random"), default=cfg.init)
+    p.add_argument("--distill", choices=("ce", "kl", "mse"), default=cfg.distill, help="default: ce / mse")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=cfg.epochs)
+    p.add_argument("--batch-size", type=POSITIVE_INT, default=cfg.batch_size)
+    p.add_argument("--lr", type=POSITIVE_FLOAT, default=cfg.lr)
+    p.add_argument("--freeze-last", type=COUNT, default=cfg.freeze_last)
+    p.add_argument(
+        "--val-fraction", type=FRACTION, default=cfg.val_fraction, help="episodes held out to choose the kept epoch"
+    )
+    cluster, separation = DEFAULT_CLUSTER_COEFFS["discrete"]  # the same for continuous students
+    p.add_argument("--cluster-coeff", type=NON_NEGATIVE_FLOAT, default=None, help=f"default: {cluster}")
+    p.add_argument("--separation-coeff", type=NON_NEGATIVE_FLOAT, default=None, help=f"default: {separation}")
+    p.add_argument("--push-start", type=COUNT, default=cfg.push.start, help="first push epoch")
+    p.add_argument("--push-every", type=POSITIVE_INT, default=cfg.push.every, help="epochs between pushes")
+    p.add_argument(
+        "--collapse-guard",
+        action=argparse.BooleanOptionalAction,
+        default=cfg.collapse_guard,
+        help="at each push, re-seed prototypes no slot uses while slots share others (DistillConfig.collapse_guard)",
+    )
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="compile the training step with torch.compile (faster steps after seconds of compiling; "
+        "on a CPU it needs a C++ compiler)",
+    )
+    p.add_argument("--logger", choices=("csv", "tensorboard"), default="csv")
+    p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+    online_flags(p)
+
+
+def online_flags(p: argparse.ArgumentParser) -> None:
+    online = OnlineConfig()
+    p.add_argument("--online", type=COUNT, default=0, help="DAgger rounds after the offline epochs (0: none)")
+    p.add_argument(
+        "--online-frames", type=POSITIVE_INT, default=online.frames_per_round, help="states collected per round"
+    )
+    p.add_argument(
+        "--online-eval-episodes",
+        type=COUNT,
+        default=online.eval_episodes,
+        help="student episodes after each round (0: none, no plot)",
+    )
+    p.add_argument(
+        "--beta",
+        type=UNIT_INTERVAL,
+        default=online.beta,
+        help=f"round 0's chance of the teacher's action, in [0, 1] (×{online.beta_decay} per round)",
+    )
+    p.add_argument(
+        "--keep",
+        choices=KEEP,
+        default=online.keep,
+        help="the student left after the rounds: of the rounds' and a fresh one trained on the aggregated dataset, "
+        "the most faithful on held-out visited episodes; the fresh one; the round agreeing most on its evaluation "
+        "episodes; or the last round's",
+    )
+
+
+def evaluate_flags(p: argparse.ArgumentParser) -> None:
+    out_seed(p, "runs/evaluate")
+    p.add_argument(
+        "--run",
+        default=None,
+        help=f"the run folder of distill whose {RUN_FILE} names the teacher, student and data not given as flags "
+        "(default: the folder of --student when it has one, else runs/distill)",
+    )
+    teacher_flags(p, None, "the run's")
+    p.add_argument("--student", default=None, help="a student.pt (default: the run's)")
+    p.add_argument("--data", default=None, help="teacher dataset for fidelity on its states (default: the run's)")
+    p.add_argument("--eval-episodes", type=COUNT, default=30)
+
+
+def explain_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", help=f"a run folder of distill or demo, e.g. runs/distill (reads its {RUN_FILE})")
+    teacher_flags(p, None, f"{RUN_FILE}'s")
+    p.add_argument("--student", default=None, help=f"default: {RUN_FILE}'s")
+    p.add_argument("--data", default=None, help=f"default: {RUN_FILE}'s")
+    p.add_argument("--out", default=None, help="default: RUN_DIR/report")
+    p.add_argument("--steps", type=POSITIVE_INT, default=400, help="steps of the explained evaluation episode")
+
+
+def demo_flags(p: argparse.ArgumentParser) -> None:
+    out_seed(p, "runs/demo")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=None, help="distillation epochs (default 100)")
+
+
+def verify_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("data", help="a teacher dataset folder, or the run folder of collect")
