@@ -27,10 +27,11 @@ from pathlib import Path
 import matplotlib
 import torch
 
-from torchrl_protopool import SharedPWNet, Teacher, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool import Teacher, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
-from torchrl_protopool.training import DistillConfig, Distiller, PoolSizeSearch, SizeSearchConfig
+from torchrl_protopool.training import DistillConfig, SizeSearchConfig
+from torchrl_protopool.workflows import distill_run
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -59,15 +60,13 @@ def _distilled(
     """One student (``size`` None: auto-sized with ``sizing``) trained in ``out``: the student and its facts."""
     cfg = DistillConfig(seed=seed)
     t0 = time.perf_counter()
-    if size is None:
-        search = PoolSizeSearch(teacher, dataset, cfg, sizing, out_dir=out, logger=None, progress=False, device="cpu")
-        distiller = search.fit()
-        size, curve, kept = search.chosen, search.candidates, search.kept
-    else:
-        student = SharedPWNet(teacher, *size)
-        distiller = Distiller(student, dataset, cfg, out_dir=out, logger=None, progress=False, device="cpu")
-        distiller.fit()
-        curve = kept = None
+    run = distill_run(
+        out, teacher, dataset, cfg, size=sizing or SizeSearchConfig() if size is None else size, logger=None,
+        progress=False, device="cpu",
+    )  # fmt: skip
+    distiller, search = run.distiller, run.search
+    size = search.chosen if search is not None else size
+    curve, kept = (search.candidates, search.kept) if search is not None else (None, None)
     gate = distiller.fidelity[0] if distiller.fidelity else None
     facts = {"prototypes": size[0], "slots": size[1], "seconds": time.perf_counter() - t0, "gate": gate}
     facts["coeffs"] = {k: distiller.loss_module.coeffs[k] for k in ("cluster", "separation")}

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
 from torchrl.envs import EnvBase
 from torchrl.record.loggers import Logger
 
@@ -67,7 +68,7 @@ def distill_run(
     run_fields: dict[str, Any] | None = None,
     logger: str | Logger | None = "csv",
     progress: bool = True,
-    device: Any = None,
+    device: torch.device | str | None = None,
     compile: bool = False,
     resume: bool = True,
 ) -> DistillRun | None:
@@ -92,7 +93,10 @@ def distill_run(
             ``seeding.derive(config.seed, "evaluation")``) into the metrics (needs ``env_factory``).
         run_fields: what ``run.json`` records beside the student (``teacher``, ``weights``,
             ``data``); ``None`` writes no ``run.json``.
-        logger, progress, device, compile: as :class:`~torchrl_protopool.training.Distiller`'s.
+        logger: as :class:`~torchrl_protopool.training.Distiller`'s.
+        progress: progress bars.
+        device: where the heads train (as :class:`~torchrl_protopool.training.Distiller`'s).
+        compile: as :class:`~torchrl_protopool.training.Distiller`'s.
         resume: take the run up from its checkpoints (``False``: start over).
 
     Returns:

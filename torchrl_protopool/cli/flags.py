@@ -32,6 +32,7 @@ __all__ = [
     "explain_flags",
     "online_flags",
     "out_seed",
+    "size_flags",
     "teacher_flags",
     "train_teacher_flags",
     "verify_flags",
@@ -146,11 +147,8 @@ def collect_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster (RayCollector)")
 
 
-def distill_flags(p: argparse.ArgumentParser) -> None:
-    out_seed(p, "runs/distill")
-    teacher_flags(p, None, "the teacher in the run.json of --data or of its parent, else demo")
-    p.add_argument("--data", default="runs/collect", help="a run folder of collect, or its data folder")
-    p.add_argument("--eval-episodes", type=COUNT, default=30)
+def size_flags(p: argparse.ArgumentParser) -> None:
+    """The pool's size: fixed, or searched (``--size auto``)."""
     p.add_argument(
         "--prototypes", type=POSITIVE_INT, default=None, help=f"P, a fixed pool size (default: {DEFAULT_SIZE[0]})"
     )
@@ -175,6 +173,14 @@ def distill_flags(p: argparse.ArgumentParser) -> None:
         default=sizing.epochs,
         help="with --size auto: each candidate's (compressed) epochs",
     )
+
+
+def distill_flags(p: argparse.ArgumentParser) -> None:
+    out_seed(p, "runs/distill")
+    teacher_flags(p, None, "the teacher in the run.json of --data or of its parent, else demo")
+    p.add_argument("--data", default="runs/collect", help="a run folder of collect, or its data folder")
+    p.add_argument("--eval-episodes", type=COUNT, default=30)
+    size_flags(p)
     cfg = DistillConfig()
     p.add_argument("--init", choices=("kmeans", "random"), default=cfg.init)
     p.add_argument("--distill", choices=("ce", "kl", "mse"), default=cfg.distill, help="default: ce / mse")
@@ -260,7 +266,9 @@ def explain_flags(p: argparse.ArgumentParser) -> None:
 
 def demo_flags(p: argparse.ArgumentParser) -> None:
     out_seed(p, "runs/demo")
-    p.add_argument("--epochs", type=POSITIVE_INT, default=None, help="distillation epochs (default 100)")
+    p.add_argument(
+        "--epochs", type=POSITIVE_INT, default=None, help=f"distillation epochs (default {DistillConfig().epochs})"
+    )
 
 
 def verify_flags(p: argparse.ArgumentParser) -> None:
