@@ -88,3 +88,45 @@ def test_actions_outside_the_env_spec_are_refused_with_the_fix():
         wrap_teacher(nn.Linear(4, 2), env=env)
     with pytest.raises(TeacherSplitError, match="got a function"):
         wrap_teacher(lambda td: td, env=env)
+
+
+class _QNet(nn.Module):
+    """A hand-written Q-network holding its nn.Sequential (the shape of SB3's QNetwork)."""
+
+    def __init__(self, scale: float = 1.0) -> None:
+        super().__init__()
+        self.q_net = nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Linear(16, 12), nn.ReLU(), nn.Linear(12, 3))
+        self.scale = scale
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.q_net(obs * self.scale)
+
+
+def test_a_custom_q_network_is_split_inside_and_checked():
+    spec = OneHot(3)
+    teacher = wrap_teacher(QValueActor(_QNet(), in_keys=["observation"], spec=spec))
+    obs = _obs()
+    assert teacher.latent_dim == 12
+    torch.testing.assert_close(
+        teacher.encoder(obs)["latent"], teacher.actor.module[0].module.q_net[:4](obs["observation"])
+    )
+    # a forward that does more than its nn.Sequential (here it scales the input) cannot be split there
+    with pytest.raises(TeacherSplitError, match=r"does more than the nn\.Sequential"):
+        wrap_teacher(QValueActor(_QNet(scale=2.0), in_keys=["observation"], spec=spec))
+
+
+def test_a_custom_q_network_splits_on_a_real_env():
+    from torchrl_protopool import make_env
+
+    env = make_env("CartPole-v1")
+
+    class Net(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.body = nn.Sequential(nn.Linear(4, 32), nn.Tanh(), nn.Linear(32, 2))
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.body(x)
+
+    teacher = wrap_teacher(QValueActor(Net(), in_keys=["observation"], spec=env.action_spec), env=env)
+    assert teacher.latent_dim == 32 and teacher.discrete

@@ -158,7 +158,49 @@ def _split_sequential(seq: nn.Sequential) -> tuple[nn.Module, nn.Module]:
     return nn.Sequential(*layers[:last]), nn.Sequential(*layers[last:])
 
 
-def _auto_encoder(actor: TensorDictModuleBase, latent_key: NestedKey) -> tuple[TensorDictModuleBase, nn.Module]:
+def _inner_sequential(module: nn.Module) -> nn.Sequential | None:
+    """The ``nn.Sequential`` inside ``module`` through containers of one child each (a
+    hand-written Q-net or SB3's ``QNetwork`` holding its ``nn.Sequential``), or ``None``."""
+    while not isinstance(module, nn.Sequential):
+        children = list(module.children())
+        if len(children) != 1:
+            return None
+        module = children[0]
+    return module
+
+
+@torch.no_grad()
+def _check_split(net: nn.Module, encoder: nn.Module, head: nn.Module, probe: torch.Tensor | None) -> None:
+    """A split found inside a custom module is only right if its forward is just that
+    ``nn.Sequential``: ``head(encoder(x))`` must equal ``net(x)`` on a random input."""
+    if probe is None:
+        raise TeacherSplitError(
+            f"{type(net).__name__} holds an nn.Sequential, but its input shape is unknown to check that its forward "
+            f"is only that: pass env= to wrap_teacher, or {_OPTIONS}."
+        )
+    was_training = net.training
+    net.eval()
+    same = torch.allclose(head(encoder(probe)), net(probe), atol=1e-5, rtol=1e-4)
+    net.train(was_training)
+    if not same:
+        raise TeacherSplitError(
+            f"{type(net).__name__}'s forward does more than the nn.Sequential it holds (the split would skip it): "
+            f"{_OPTIONS}."
+        )
+
+
+def _probe_input(net: nn.Module, in_keys: list[NestedKey], env: EnvBase | None) -> torch.Tensor | None:
+    """A random input for ``net``: from the env's observation spec, else from its first
+    ``nn.Linear`` (``None`` when neither tells its shape)."""
+    if env is not None and len(in_keys) == 1 and in_keys[0] in env.observation_spec.keys(True, True):
+        return torch.randn(2, *env.observation_spec[in_keys[0]].shape)  # shaped as the env's (its bounds may be ±3e38)
+    features = _first_in_features(net)
+    return torch.randn(2, features) if features is not None else None
+
+
+def _auto_encoder(
+    actor: TensorDictModuleBase, latent_key: NestedKey, env: EnvBase | None = None
+) -> tuple[TensorDictModuleBase, nn.Module]:
     net = _head_network(actor)
     if isinstance(net, TensorDictSequential) and len(net.module) >= 2:
         body, head = list(net.module[:-1]), net.module[-1]
@@ -169,8 +211,11 @@ def _auto_encoder(actor: TensorDictModuleBase, latent_key: NestedKey) -> tuple[T
             )
         return _rename_out(enc, head.in_keys[0], latent_key), head
     inner = getattr(net, "module", None)
-    if isinstance(net, TensorDictModule) and isinstance(inner, nn.Sequential):
-        enc_net, head = _split_sequential(inner)
+    seq = _inner_sequential(inner) if isinstance(net, TensorDictModule) and isinstance(inner, nn.Module) else None
+    if seq is not None:
+        enc_net, head = _split_sequential(seq)
+        if seq is not inner:  # found inside a custom module: its forward must be just the sequential
+            _check_split(inner, enc_net, head, _probe_input(inner, list(net.in_keys), env))
         return TensorOutModule(enc_net, in_keys=list(net.in_keys), out_keys=[latent_key]), head
     raise TeacherSplitError(
         f"cannot split {type(actor).__name__} (network {type(inner or net).__name__}) into encoder and head: "
@@ -201,12 +246,15 @@ def _find_spec(actor: TensorDictModuleBase) -> TensorSpec | None:
 
 
 def _encoder(
-    actor: TensorDictModuleBase, encoder: TensorDictModuleBase | nn.Module | str | None, latent_key: NestedKey
+    actor: TensorDictModuleBase,
+    encoder: TensorDictModuleBase | nn.Module | str | None,
+    latent_key: NestedKey,
+    env: EnvBase | None = None,
 ) -> tuple[TensorDictModuleBase, nn.Module | None]:
     """The encoder :func:`wrap_teacher` describes, and the head it split off (if it split)."""
     in_keys = list(_head_network(actor).in_keys)
     if encoder is None:
-        return _auto_encoder(actor, latent_key)
+        return _auto_encoder(actor, latent_key, env)
     if isinstance(encoder, str):
         if encoder != "identity":
             raise TeacherSplitError(f"unknown encoder {encoder!r}: {_OPTIONS}.")
@@ -269,7 +317,10 @@ def wrap_teacher(
     ``latent_key``, or a plain ``nn.Module`` applied to the actor's ``in_keys``); the string
     ``"identity"`` (distil from the observation itself); or split automatically: in a
     TensorDictSequential network everything before its last module, in a TensorDictModule
-    around an ``nn.Sequential`` everything before its last layer with parameters. Works on
+    around an ``nn.Sequential`` everything before its last layer with parameters (also when
+    the ``nn.Sequential`` sits inside a custom module of one child, e.g. a hand-written Q-net
+    or SB3's ``QNetwork``: then the split is checked to compute what the module does, on a
+    random input shaped by ``env``'s observation spec or the first ``nn.Linear``). Works on
     ``Actor``, ``ProbabilisticActor``, ``QValueActor`` and plain TensorDict modules.
 
     Args:
@@ -307,7 +358,7 @@ def wrap_teacher(
             "e.g. TensorDictModule(net, in_keys=['observation'], out_keys=['action'])."
         )
     _freeze(actor)
-    enc, head = _encoder(actor, encoder, latent_key)
+    enc, head = _encoder(actor, encoder, latent_key, env)
     _freeze(enc)
 
     spec = action_spec or (env.action_spec if env is not None else None) or _find_spec(actor)
