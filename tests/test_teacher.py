@@ -130,3 +130,37 @@ def test_a_custom_q_network_splits_on_a_real_env():
 
     teacher = wrap_teacher(QValueActor(Net(), in_keys=["observation"], spec=env.action_spec), env=env)
     assert teacher.latent_dim == 32 and teacher.discrete
+
+
+def test_an_actor_that_leaves_the_box_is_distilled_clipped_or_refused():
+    """An unbounded Gaussian mean (most PPO code lets the env clip it): by default the
+    teacher acts and labels through the clip the env applies, and says so; on request, refused."""
+    from torchrl_protopool import SpecMismatchError, keys, make_env
+
+    env = make_env("LunarLanderContinuous-v3")  # a [-1, 1]² box
+    net = nn.Sequential(nn.Linear(8, 16), nn.Tanh(), nn.Linear(16, 2))
+    with torch.no_grad():
+        net[-1].weight.zero_()
+        net[-1].bias.copy_(torch.tensor([3.0, -0.5]))  # the first dimension always outside the box
+    actor = Actor(net, spec=env.action_spec)
+    with pytest.warns(UserWarning, match="clipped into the box"):
+        teacher = wrap_teacher(actor, env=env)
+    label = teacher.label(env.reset())[keys.TEACHER_ACTION]
+    torch.testing.assert_close(label, torch.tensor([1.0, -0.5]))
+    assert teacher.action_clip.clipped >= 2 and teacher.action_clip.seen >= 4  # the probe and the label
+    with pytest.raises(SpecMismatchError, match="out_of_bounds='clip'"):
+        wrap_teacher(actor, env=env, out_of_bounds="error")
+    with pytest.raises(ValueError, match="'clip' or 'error'"):
+        wrap_teacher(actor, env=env, out_of_bounds="ignore")
+
+
+def test_an_actor_inside_its_box_is_left_as_it_is(continuous_teacher):
+    import warnings
+
+    from torchrl_protopool import make_env
+
+    env = make_env("LunarLanderContinuous-v3")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing to say
+        teacher = wrap_teacher(continuous_teacher.actor, env=env)
+    assert teacher.action_clip is not None and teacher.action_clip.clipped == 0

@@ -6,7 +6,9 @@ writes (``"latent"`` by default) and learn their own, interpretable head on top 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -18,7 +20,7 @@ from tensordict.nn import (
 )
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Categorical, OneHot, TensorSpec
+from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import QValueModule
 
@@ -26,7 +28,7 @@ from torchrl_protopool import keys
 from torchrl_protopool.errors import ProtopoolError
 from torchrl_protopool.modules.tensor_out import TensorOutModule
 
-__all__ = ["SpecMismatchError", "Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
+__all__ = ["ActionClip", "SpecMismatchError", "Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
 
 _OPTIONS = (
     "pass encoder=<a TensorDictModule writing the latent key, or an nn.Module applied to the "
@@ -40,6 +42,37 @@ class SpecMismatchError(ProtopoolError, ValueError):
 
 class TeacherSplitError(ProtopoolError, ValueError):
     """The teacher actor cannot be split into an encoder and a head automatically."""
+
+
+class ActionClip(TensorDictModuleBase):
+    """Clamp a continuous actor's ``"action"`` into the box ``[low, high]`` the env executes
+    (most PPO code leaves a Gaussian mean unbounded and lets the env clip), counting the
+    action entries it moved: ``clipped`` of ``seen``."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = [keys.ACTION], [keys.ACTION]
+        self.register_buffer("low", torch.as_tensor(low).clone())
+        self.register_buffer("high", torch.as_tensor(high).clone())
+        self.clipped, self.seen = 0, 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION)
+        inside = torch.maximum(torch.minimum(action, self.high), self.low)
+        self.clipped += int((inside != action).sum())
+        self.seen += action.numel()
+        return tensordict.set(keys.ACTION, inside)
+
+
+def _clipped(actor: TensorDictModuleBase, spec: TensorSpec) -> tuple[TensorDictModuleBase, ActionClip | None]:
+    """``actor`` followed by an :class:`ActionClip` to ``spec``'s box, where it is a finite box."""
+    if not isinstance(spec, Bounded) or not spec.dtype.is_floating_point:
+        return actor, None
+    low, high = spec.space.low, spec.space.high
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        return actor, None
+    clip = ActionClip(low, high).to(next(iter((*actor.parameters(), *actor.buffers())), low).device)
+    return TensorDictSequential(actor, clip), clip
 
 
 def _freeze(module: nn.Module) -> nn.Module:
@@ -64,6 +97,8 @@ class Teacher:
             loss reads as ``teacher_action``). Defaults to :data:`keys.TEACHER_ACTION`.
         teacher_logits_key: where :meth:`label` writes its logits (the loss's
             ``teacher_logits``). Defaults to :data:`keys.TEACHER_LOGITS`.
+        action_clip: the :class:`ActionClip` the actor acts through (continuous teachers
+            wrapped with ``out_of_bounds="clip"``), or ``None``; its counts say how often it clipped.
     """
 
     actor: TensorDictModuleBase
@@ -74,6 +109,7 @@ class Teacher:
     logits_key: NestedKey | None
     teacher_action_key: NestedKey = keys.TEACHER_ACTION
     teacher_logits_key: NestedKey = keys.TEACHER_LOGITS
+    action_clip: ActionClip | None = None
 
     @property
     def discrete(self) -> bool:
@@ -293,7 +329,10 @@ def _probe_actions(actor: TensorDictModuleBase, env: EnvBase) -> None:
     elif isinstance(spec, Categorical):
         fix = " The env expects an action index: use distribution_class=torch.distributions.Categorical."
     elif action.is_floating_point():
-        fix = " A continuous actor must keep its actions within the spec's bounds (e.g. a TanhNormal, or a clamp)."
+        fix = (
+            " A continuous actor must keep its actions within the spec's bounds (e.g. a TanhNormal, or a clamp): "
+            "wrap it with out_of_bounds='clip' to distil the clipped action the env executes."
+        )
     raise SpecMismatchError(
         f"the teacher's action {tuple(action.shape)} {action.dtype} (e.g. {action.reshape(-1)[:4].tolist()}) is not "
         f"in the env's action spec {type(spec).__name__}{tuple(spec.shape)} {spec.dtype}.{fix}"
@@ -310,6 +349,7 @@ def wrap_teacher(
     latent_dim: int | None = None,
     teacher_action_key: NestedKey = keys.TEACHER_ACTION,
     teacher_logits_key: NestedKey = keys.TEACHER_LOGITS,
+    out_of_bounds: Literal["clip", "error"] = "clip",
 ) -> Teacher:
     """Wrap a TorchRL actor as a :class:`Teacher` with a frozen encoder.
 
@@ -335,6 +375,10 @@ def wrap_teacher(
         teacher_action_key: where :meth:`Teacher.label` writes the label; set the loss's
             ``teacher_action`` key to the same (``loss.set_keys(teacher_action=...)``).
         teacher_logits_key: where it writes a discrete teacher's logits.
+        out_of_bounds: for a continuous teacher with a finite box: ``"clip"`` (default) acts
+            through an :class:`ActionClip` into the box, so that the label is the action the env
+            executes (a warning says so when the actor's action on a reset state left it);
+            ``"error"`` refuses an actor whose action there leaves the box.
 
     Raises:
         TeacherSplitError: the actor cannot be split (or is not a tensordict module); the
@@ -371,8 +415,19 @@ def wrap_teacher(
         latent_dim = _first_in_features(head)
     if latent_dim is None:
         raise ValueError("the latent size is unknown: pass env= or latent_dim= to wrap_teacher.")
+    if out_of_bounds not in ("clip", "error"):
+        raise ValueError(f"out_of_bounds must be 'clip' or 'error', got {out_of_bounds!r}.")
+    actor, clip = _clipped(actor, spec) if out_of_bounds == "clip" else (actor, None)
+    _freeze(actor)
     if env is not None:
         _probe_actions(actor, env)
+    if clip is not None and clip.clipped:
+        warnings.warn(
+            f"the teacher's actions leave the env's action box (on a reset state, {clip.clipped} of {clip.seen} "
+            "entries): it is distilled as the env executes it, clipped into the box (out_of_bounds='error' refuses "
+            "such an actor instead).",
+            stacklevel=2,
+        )
     return Teacher(
         actor=actor,
         encoder=enc,
@@ -382,4 +437,5 @@ def wrap_teacher(
         logits_key=_logits_key(actor),
         teacher_action_key=teacher_action_key,
         teacher_logits_key=teacher_logits_key,
+        action_clip=clip,
     )
