@@ -83,8 +83,8 @@ def write_synthetic(path: Path, size: int) -> None:
     template = collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 1, path.with_name(path.name + "-template"))
     rows = template.rows(torch.arange(CHUNK) % len(template)).exclude("index")
     head = torch.randn(LATENT_DIM, teacher.num_actions, generator=torch.Generator().manual_seed(1)) / LATENT_DIM**0.5
-    # the buffer's storage lives where the dataset is saved: dumps() then copies nothing
-    buffer = new_buffer(size, path / "buffer" / "storage", 32)
+    # the buffer's storage lives where the dataset is saved: saving it then copies nothing
+    buffer = new_buffer(size, path / "buffer" / "storage")
     gen = torch.Generator().manual_seed(0)
     for start in range(0, size, CHUNK):
         n = min(CHUNK, size - start)
@@ -96,9 +96,8 @@ def write_synthetic(path: Path, size: int) -> None:
         index = torch.arange(start, start + n)
         chunk["episode"], chunk["step"] = index // 1000, index % 1000
         buffer.extend(chunk)
-    buffer.dumps(path / "buffer")
     meta = {**template.meta, "size": size, "episodes": -(-size // 1000), "teacher_returns": [], "synthetic": True}
-    (path / "meta.json").write_text(json.dumps(meta, indent=2))
+    TeacherDataset(buffer, meta).save(path)
     shutil.rmtree(template.path)
 
 

@@ -19,7 +19,7 @@ from torchrl.envs import ExplorationType, GymWrapper, SerialEnv, set_exploration
 from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env, wrap_teacher
 from torchrl_protopool.data import collect
 from torchrl_protopool.data.collect import _shrink_frame
-from torchrl_protopool.data.teacher_dataset import FORMAT, new_buffer
+from torchrl_protopool.data.teacher_dataset import new_buffer
 from torchrl_protopool.envs import with_counters
 from torchrl_protopool.teachers import build_ppo_actor
 
@@ -43,12 +43,10 @@ def test_dataset_rows_are_the_teachers(dataset, teacher):
 
 
 def test_save_load_round_trip(dataset):
-    loaded = TeacherDataset.load(dataset.path, batch_size=7)
+    loaded = TeacherDataset.load(dataset.path)
     assert len(loaded) == len(dataset)
-    for key in ("latent", ("teacher", "action"), "episode", "step"):
+    for key in ("latent", ("teacher", "action"), "episode", "step", "index"):
         assert torch.equal(loaded.all_rows[key], dataset.all_rows[key])
-    seen = torch.cat([b["index"] for b in loaded.batches(7)])
-    assert sorted(seen.tolist()) == list(range(len(loaded)))  # one epoch = every row once
 
 
 def test_epsilon_greedy_keeps_greedy_labels(teacher, tmp_path):
@@ -94,19 +92,11 @@ def test_epsilon_needs_a_discrete_teacher(continuous_teacher):
         collect_teacher_dataset(make_env("LunarLanderContinuous-v3"), continuous_teacher, 1, epsilon=0.1)
 
 
-def test_deprecated_exploration_keyword_is_mapped(teacher):
-    with pytest.warns(DeprecationWarning, match="exploration_type"):
-        old = _collect(teacher, seed=4, exploration="sample")
-    assert _same_rows(old, _collect(teacher, seed=4, exploration_type=ExplorationType.RANDOM))
-    assert (old.meta["exploration_type"], old.meta["exploration"]) == ("random", "sample")
-    with pytest.warns(DeprecationWarning):
-        old = _collect(teacher, seed=4, exploration=0.3)
-    assert _same_rows(old, _collect(teacher, seed=4, epsilon=0.3))
-    assert (old.meta["exploration_type"], old.meta["epsilon"]) == ("deterministic", 0.3)
-    with pytest.raises(ValueError, match="not both"):
-        _collect(teacher, exploration=0.3, epsilon=0.3)
-    with pytest.raises(ValueError, match="'deterministic', 'sample' or a float"), pytest.warns(DeprecationWarning):
-        _collect(teacher, exploration="greedy")
+def test_sampling_without_epsilon_is_recorded_in_the_exploration_field_too(teacher):
+    sampled = _collect(teacher, seed=4, exploration_type=ExplorationType.RANDOM)
+    meta = sampled.meta
+    assert (meta["exploration_type"], meta["epsilon"], meta["exploration"]) == ("random", 0.0, "sample")
+    assert sampled.explored
 
 
 def test_a_seed_gives_the_same_dataset_and_leaves_the_callers_rng_alone(teacher):
@@ -179,9 +169,9 @@ def test_existing_dataset_is_not_overwritten_silently(dataset, teacher):
 def test_scratch_grows_with_the_rows_not_max_frames(teacher, tmp_path, monkeypatch):
     sizes = []
 
-    def spy(size, scratch_dir=None, batch_size=32):
+    def spy(size, scratch_dir=None):
         sizes.append(size)
-        return new_buffer(size, scratch_dir, batch_size)
+        return new_buffer(size, scratch_dir)
 
     monkeypatch.setattr(collect, "new_buffer", spy)
     (tmp_path / "d" / ".scratch").mkdir(parents=True)
@@ -227,7 +217,7 @@ def test_bad_folders_are_explained(dataset, tmp_path):
 
 def test_nan_in_dataset_is_found(dataset, tmp_path):
     copy = TeacherDataset.load(dataset.path).grown(len(dataset))  # a copy: a loaded dataset maps its files
-    copy.buffer.storage._storage["latent"][5, 3] = float("nan")
+    copy.all_rows["latent"][5, 3] = float("nan")  # a view of the copy's storage
     copy.save(tmp_path / "nan")
     with pytest.raises(DatasetError, match=r"NaN/inf in 'latent' at row 5"):
         TeacherDataset.load(tmp_path / "nan")
@@ -269,12 +259,10 @@ def _mapped_mib(root) -> float:
 @pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="reads Linux /proc/self/smaps")
 def test_reading_a_dataset_keeps_mapped_memory_bounded(tmp_path):
     rows, dim = 8192, 2048  # 64 MiB of latents on disk
-    buffer = new_buffer(rows, tmp_path / "scratch", 32)
+    buffer = new_buffer(rows, tmp_path / "big" / "buffer" / "storage")  # written in place, as collection does
     for start in range(0, rows, 1024):
         buffer.extend(TensorDict({"latent": torch.arange(start, start + 1024.0)[:, None].expand(1024, dim)}, [1024]))
-    (tmp_path / "big").mkdir()
-    buffer.dumps(tmp_path / "big" / "buffer")
-    (tmp_path / "big" / "meta.json").write_text(json.dumps({"format": FORMAT, "size": rows, "latent_key": "latent"}))
+    TeacherDataset(buffer, {"size": rows, "latent_key": "latent"}).save(tmp_path / "big")  # hashed in place
     del buffer
     gc.collect()
     loaded = TeacherDataset.load(tmp_path / "big", check_finite=False)

@@ -57,9 +57,9 @@ def _plant_pickles(folder: Path, marker: Path) -> None:
         (folder / rel).write_bytes(payload)
 
 
-def _legacy_copy(data: Path, path: Path) -> Path:
-    """The dataset as the first format wrote it: ``ReplayBuffer.dumps()`` output (pickles
-    included) and a meta.json without sizes or hashes."""
+def _retired_copy(data: Path, path: Path) -> Path:
+    """The dataset as a development version's format /1 wrote it: ``ReplayBuffer.dumps()``
+    output (pickles included) and a meta.json without sizes or hashes."""
     rows = TeacherDataset.load(data).all_rows.to_tensordict()
     buffer = new_buffer(len(rows), path / STORAGE)
     buffer.extend(rows.exclude("index"))
@@ -96,12 +96,14 @@ def test_a_crafted_pickle_in_the_buffer_is_never_run(data, tmp_path):
     pickle.loads(pickle.dumps(_CreatesFile(control)))
     assert control.exists()  # the payload does run when something unpickles it
     _plant_pickles(data / "buffer", marker)
-    legacy = _legacy_copy(data, tmp_path / "legacy")
-    _plant_pickles(legacy / "buffer", marker)
-    assert (legacy / "buffer" / "prefetch.pkl").exists()
-    for path in (data, legacy):
-        TeacherDataset.load(path, verify=True)
-        assert TeacherDataset.verify(path).ok
+    retired = _retired_copy(data, tmp_path / "retired")
+    _plant_pickles(retired / "buffer", marker)
+    assert (retired / "buffer" / "prefetch.pkl").exists()
+    TeacherDataset.load(data, verify=True)
+    assert TeacherDataset.verify(data).ok
+    with pytest.raises(DatasetError, match="no longer read"):
+        TeacherDataset.load(retired)
+    assert not TeacherDataset.verify(retired).ok
     assert not marker.exists()
     done = _cli_verify(data)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -109,35 +111,14 @@ def test_a_crafted_pickle_in_the_buffer_is_never_run(data, tmp_path):
     assert not marker.exists()
 
 
-def test_a_dataset_of_the_first_format_loads_and_verify_says_it_has_no_hashes(data, tmp_path):
-    legacy = _legacy_copy(data, tmp_path / "legacy")
-    original, loaded = TeacherDataset.load(data), TeacherDataset.load(legacy)
-    for key in ("latent", ("teacher", "action"), "step", "episode"):
-        assert torch.equal(loaded.all_rows[key], original.all_rows[key])
-    done = _cli_verify(legacy)
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert "no file sizes or hashes" in done.stdout and done.stdout.strip().endswith("files verified")
-    # saving it again writes the current format, hashes included, without the old pickles
-    loaded.save(legacy)
-    assert TeacherDataset.verify(legacy).ok and not TeacherDataset.verify(legacy).notes
-    assert not list(legacy.rglob("*.pkl"))
-    assert torch.equal(loaded.rows([0, 1])["latent"], original.rows([0, 1])["latent"])
-
-
-def test_a_damaged_dataset_of_the_first_format_is_refused(data, tmp_path):
-    """Without recorded sizes the files are checked against the shapes TensorDict recorded."""
-    legacy = _legacy_copy(data, tmp_path / "legacy")
-    latent = legacy / STORAGE / "latent.memmap"
-    os.truncate(latent, latent.stat().st_size // 2)
-    with pytest.raises(DatasetError, match=r"latent\.memmap \(entry 'latent'\) holds \d+ bytes, expected"):
-        TeacherDataset.load(legacy)
-    (legacy / STORAGE / "step.memmap").unlink()
-    assert any("(entry 'step') is missing" in p for p in TeacherDataset.verify(legacy).problems)
-    # a tensor TensorDict may have pickled is refused, not unpickled
-    meta = json.loads((legacy / STORAGE / "meta.json").read_text())
-    meta["extra"] = {"type": "NonTensorData"}
-    (legacy / STORAGE / "meta.json").write_text(json.dumps(meta))
-    assert any("entry 'extra' is not a plain tensor" in p for p in TeacherDataset.verify(legacy).problems)
+def test_a_dataset_of_a_retired_format_is_refused_with_the_fix(data, tmp_path):
+    retired = _retired_copy(data, tmp_path / "retired")
+    named = r"format 'torchrl_protopool\.teacher_dataset/1'.*no longer read.*collect it again with `protopool collect`"
+    with pytest.raises(DatasetError, match=named):
+        TeacherDataset.load(retired)
+    assert [re.search(named, p) is not None for p in TeacherDataset.verify(retired).problems] == [True]
+    done = _cli_verify(retired)
+    assert done.returncode == 1 and re.search(named, done.stdout), done.stdout + done.stderr
 
 
 @pytest.mark.parametrize("fraction", [0.0, 0.5])
@@ -186,6 +167,7 @@ def test_a_deleted_memmap_names_its_entry(data, file, key):
         ({"latent_key": "latents"}, r"field 'latent_key' names entry 'latents', which is not stored"),
         ({"teacher_returns": "high"}, r"field 'teacher_returns' should be a list of numbers"),
         ({"format": "other/9"}, r"format 'other/9'"),
+        ({"files": []}, r"field 'files' should be a non-empty list of the stored files"),
         ({"files": [{"key": "latent", "file": "../../../etc/passwd"}]}, r"'files' entry 0 names file '\.\./"),
     ],
 )
@@ -208,7 +190,7 @@ def test_a_meta_json_that_is_not_a_json_object_is_refused(data):
 
 def test_verify_finds_nan_in_any_entry(data, tmp_path):
     copy = TeacherDataset.load(data).grown(len(TeacherDataset.load(data)))
-    copy.buffer.storage._storage["observation"][7, 1] = float("inf")
+    copy.all_rows["observation"][7, 1] = float("inf")  # a view of the copy's storage
     copy.save(tmp_path / "inf")
     TeacherDataset.load(tmp_path / "inf")  # load checks the latents, labels and logits only
     assert TeacherDataset.verify(tmp_path / "inf").problems == [
@@ -237,5 +219,5 @@ def test_a_dataset_saved_loaded_grown_and_appended_round_trips(data, tmp_path):
     assert TeacherDataset.verify(tmp_path / "grown").ok
     assert torch.equal(back.rows([n, n + 29])["latent"], extra["latent"][[0, 29]])
     # a loaded dataset's files are mapped copy-on-write: writing into it never changes them
-    back.buffer.storage._storage["latent"][0] = 0.0
+    back.all_rows["latent"][0] = 0.0
     assert TeacherDataset.verify(tmp_path / "grown").ok

@@ -112,7 +112,7 @@ def _shrunk(teacher):
 
 def test_nan_latents_stop_training_clearly(dataset, teacher, tmp_path):
     bad = TeacherDataset.load(dataset.path).grown(len(dataset))  # a copy: a loaded dataset maps its files
-    bad.buffer.storage._storage["latent"][:] = float("nan")
+    bad.all_rows["latent"][:] = float("nan")
     distiller = Distiller(SharedPWNet(teacher, 4, 2), bad, _config(2, init="random"), logger=None, progress=False)
     with pytest.raises(NonFiniteLossError, match="non-finite"):
         distiller.fit()

@@ -16,7 +16,6 @@ import functools
 import itertools
 import math
 import shutil
-import warnings
 from collections import defaultdict
 from collections.abc import Callable, Collection, Iterable, Iterator
 from itertools import islice
@@ -44,7 +43,9 @@ from torchrl.modules import EGreedyModule
 from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
-from torchrl_protopool.data.teacher_dataset import FORMAT, DatasetError, TeacherDataset, new_buffer
+from torchrl_protopool.data.format import FORMAT, DatasetError
+from torchrl_protopool.data.storage import ensure_room, new_buffer
+from torchrl_protopool.data.teacher_dataset import TeacherDataset
 from torchrl_protopool.envs import keep_num_threads
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
@@ -54,12 +55,11 @@ __all__ = ["collect_teacher_dataset"]
 #: the two ways a teacher acts, as ``meta.json`` names them
 _MODES = {ExplorationType.DETERMINISTIC: "deterministic", ExplorationType.RANDOM: "random"}
 #: the fewest steps each of ``num_envs`` > 1 envs takes per collector batch: every batch costs
-#: the collector a fixed overhead, and 8 steps (250 frames over 32 envs) left LunarLander at
-#: 0.50 of a bare loop where 32 steps reached 0.76 (32 envs, 32 episodes, 2 cores)
+#: the collector a fixed overhead, which longer batches share
 _MIN_ENV_STEPS = 32
 #: envs to step together by default (``protopool collect``, the demo) without frames, and with
-#: them: on LunarLander-v3 with the demo teacher the fastest measured (``benchmarks/collect_speed.py``;
-#: see :func:`collect_teacher_dataset`)
+#: them (rendering makes each step dearer, so fewer envs pay off); ``benchmarks/collect_speed.py``
+#: measures the choice
 BATCHED_ENVS, FRAMED_ENVS = 128, 8
 #: where a TorchRL env built with ``from_pixels=True`` puts its rendered frame
 _PIXELS = "pixels"
@@ -74,9 +74,8 @@ def _area_interpolate(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tens
 def _shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """[B, H, W, C] uint8 → [B, h, w, C] uint8, each pixel the rounded mean of its area
     (``F.interpolate(mode="area")``'s values; no torchvision needed). Where ``size`` divides
-    the frame, the rows of each block are summed in int16 and its columns by one matmul:
-    3.4× faster than ``F.interpolate`` on LunarLander's 400×600 frames shrunk to 80×120
-    (0.48 against 1.6 ms a frame, one thread), which was a third of a framed collection."""
+    the frame, the rows of each block are summed in int16 and its columns by one matmul, which
+    is faster than ``F.interpolate`` and gives the same bytes."""
     batch, height, width, channels = pixels.shape
     (h, w), (fh, fw) = size, (height // size[0], width // size[1])
     if (h * fh, w * fw) != (height, width):
@@ -108,53 +107,20 @@ def collect_teacher_dataset(
     overwrite: bool = False,
     progress: bool = True,
     device: torch.device | str | None = None,
-    exploration: str | float | None = None,
 ) -> TeacherDataset:
     """Run the teacher with a TorchRL collector and store the states of its complete episodes.
 
-    The kept episodes are numbered in the order they end by the ``episode`` column
-    (``step`` counts from 0 within each). With one env, TorchRL's
-    :class:`~torchrl.collectors.Collector` assembles them itself (``trajs_per_batch=1``,
-    ``traj_format="cat"``: each whole trajectory, unpadded, as soon as it ends; checked to
-    give bit-identical rows to cutting its fixed-size batches). With ``num_envs`` > 1 on
-    gymnasium's vector env (below), the envs begin exactly ``episodes`` episodes and every
-    one is kept: an env whose episode ends begins the next while any is left, then idles
-    (:class:`_Budgeted`: not stepped, not rendered). No episode is played only to be dropped,
-    and long episodes are not under-represented, as they would be among the first to end
-    (those still running when the last kept one ends are the longer ones). The ``[num_envs,
-    T]`` batches are cut here, in the order the episodes end (those ending on the same step
-    by env index): the collector's own assembly hands the episodes ending within a batch
-    over in the order they *started*. In TorchRL's ``SerialEnv`` (envs gymnasium cannot
-    rebuild) and with ``workers``, the kept episodes are the first ``episodes`` to end.
-    With ``workers`` > 1 the worker batches are cut here too, worker by worker within each
-    batch: TorchRL numbers the workers' trajectories from a shared pool in the order they
-    *start*, as the workers race for it, so its trajectories come in an order that changes
-    from run to run; cutting each worker's stream keeps the dataset the same for a seed.
-    Nothing drawn from torch's global generator is left changed: the collection runs on it
-    seeded with ``seed`` and restores it afterwards. With ``frame_size``, each rendered frame is shrunk as soon as
-    the env returns it (:class:`_ShrinkPixels`), so no full-size frame is kept in a batch.
-
-    ``num_envs`` > 1 runs the envs in gymnasium's in-process ``SyncVectorEnv`` (under
-    TorchRL's :class:`~torchrl.envs.GymWrapper`) when the factory makes a TorchRL
-    ``GymEnv``/``GymWrapper`` that gymnasium can rebuild from its spec, else in TorchRL's
-    :class:`~torchrl.envs.SerialEnv`. Measured on LunarLander-v3 with the demo teacher on 2
-    CPU cores (``benchmarks/collect_speed.py``, kept states/s over those of a bare
-    single-env gymnasium loop of the same network, in the same run): without pixels (256
-    episodes) one env 0.083, the vector env 0.66 (16 envs), 0.94 (64) and 1.07 (128), as
-    TorchRL's step costs about 1 ms per batch whatever its size and more envs share it; with
-    80×120 frames (30 episodes) one env 0.57, 8 envs 0.97 and 16 envs 0.93 of a bare loop that
-    renders and shrinks each frame as the dataset does (1.22 and 1.31 of one shrinking with
-    ``F.interpolate``). Before the envs began only the episodes kept, the episodes still
-    running when the last kept one ended were played (and rendered) for nothing: 14% of the
-    steps at 64 envs and 128 episodes, and with frames more envs lost (0.63 with 16 envs,
-    0.61 with 30, against 0.72 with one, on another machine). Stepping the envs alone,
-    ``SerialEnv`` reached 0.11 (4) to 0.18 (16) where the vector env reached 0.25 to 0.73,
-    as each of its sub-envs keeps its TorchRL wrapper's per-step cost, and TorchRL's
-    ``GymEnv(name, num_envs=n)`` (gymnasium's subprocess ``AsyncVectorEnv``) 0.20 (8), and it
-    loses the state observation beside ``"pixels"``. ``num_envs`` stays 1 by default because
-    another value keeps other episodes: the same seed would give another dataset
-    (``protopool collect`` and the demo step ``BATCHED_ENVS``, or ``FRAMED_ENVS``
-    with frames).
+    The kept episodes are numbered by the ``episode`` column in the order they end (``step``
+    counts from 0 within each); every state's label is the teacher's deterministic answer,
+    whatever it executed. With one env, TorchRL's :class:`~torchrl.collectors.Collector`
+    hands each whole trajectory over as it ends. With ``num_envs`` > 1 the envs step together
+    in this process: in gymnasium's ``SyncVectorEnv`` (under TorchRL's
+    :class:`~torchrl.envs.GymWrapper`) when gymnasium can rebuild the factory's env from its
+    spec, and then they begin exactly ``episodes`` episodes and all are kept; else in TorchRL's
+    :class:`~torchrl.envs.SerialEnv`, which keeps the first ``episodes`` to end, as do the
+    ``workers``. The same arguments and seed give the same dataset; each ``num_envs`` or
+    ``workers`` keeps other episodes. Nothing drawn from torch's global generator is left
+    changed: the collection runs on it seeded with ``seed`` and restores it afterwards.
 
     Args:
         env: a single (unbatched) env of the teacher, e.g. ``make_env("LunarLander-v3")``,
@@ -168,7 +134,8 @@ def collect_teacher_dataset(
             distribution). The stored label is always the teacher's deterministic answer.
         epsilon: with a discrete teacher, the probability of executing a uniformly random
             action instead (TorchRL's ``EGreedyModule``; the paper's Pong protocol: 0.0495).
-        frame_size: (height, width) of a small frame stored per state for visualisation.
+        frame_size: (height, width) of a small frame stored per state for visualisation,
+            shrunk from each rendered frame as the env returns it.
         max_frames: safety bound on collected states (the scratch buffer grows with the
             rows actually kept, it is not allocated at this size).
         frames_per_batch: collector batch size (per worker; with ``num_envs`` > 1, split
@@ -177,8 +144,7 @@ def collect_teacher_dataset(
         seed: env and exploration seed.
         num_envs: envs stepping together in this process, the teacher acting on all of
             them in one batched call per step (at most ``episodes`` are made); > 1 needs an
-            env factory. Each value keeps its own episodes for a seed; LunarLander collected
-            12× faster with 128 envs than with 1 without frames, 1.5× with 8 and frames.
+            env factory.
         workers: env worker processes (TorchRL's ``MultiSyncCollector``, one env each).
         ray_address: run the ``workers`` on a Ray cluster instead (TorchRL's
             ``RayCollector``, one remote collector per worker, 1 CPU each), e.g.
@@ -188,12 +154,15 @@ def collect_teacher_dataset(
         device: where the teacher acts and labels (default: where its parameters are; a
             teacher elsewhere is refused: move it with ``teacher.to(device)``). The envs step
             and the rows are stored on the CPU.
-        exploration: deprecated: ``"deterministic"``, ``"sample"`` or a float epsilon; use
-            ``exploration_type`` and ``epsilon``.
+
+    Returns:
+        The dataset, saved at ``path`` when given.
 
     Raises:
         ValueError: an invalid request (see the arguments).
-        DatasetError: ``path`` holds a dataset and ``overwrite`` is not set.
+        DatasetError: ``path`` holds a dataset and ``overwrite`` is not set, or the disk has no
+            room for the rows; then nothing of the new dataset is left, and a dataset already
+            at ``path`` is kept.
         RuntimeError: fewer than ``episodes`` episodes ended within ``max_frames`` states.
 
     Examples:
@@ -211,11 +180,12 @@ def collect_teacher_dataset(
         >>> batched.meta["episodes"], batched.all_rows["episode"].unique().tolist()
         (8, [0, 1, 2, 3, 4, 5, 6, 7])
     """
-    exploration_type, epsilon = _acting_mode(exploration_type, epsilon, exploration, teacher)
+    exploration_type, epsilon = _acting_mode(exploration_type, epsilon, teacher)
     probe = _checked_env(env, episodes, num_envs, workers, ray_address, frame_size, path, overwrite)
     device = _teacher_device(teacher, device)
     policy, collector_mode = _acting_policy(teacher, exploration_type, epsilon)
     num_envs = min(num_envs, episodes)  # an env more than the episodes asked would only play unkept ones
+    made = path is not None and not Path(path).exists()  # a folder this call makes, gone again if it fails
     scratch = Path(path) / ".scratch" if path is not None else None
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
@@ -248,6 +218,10 @@ def collect_teacher_dataset(
         meta = _meta(teacher, len(rows), returns, exploration_type, epsilon, seed)
         meta.update(num_envs=num_envs, workers=workers)  # each count keeps other episodes for a seed
         return _saved(rows, meta, path, scratch)
+    except BaseException:
+        if made:
+            shutil.rmtree(path, ignore_errors=True)  # no half-made dataset folder is left
+        raise
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -310,24 +284,8 @@ def _teacher_device(teacher: Teacher, device: torch.device | str | None) -> torc
     return device
 
 
-def _acting_mode(
-    exploration_type: ExplorationType, epsilon: float, exploration: str | float | None, teacher: Teacher
-) -> tuple[ExplorationType, float]:
-    """Check how the teacher acts; map the deprecated ``exploration`` onto the new pair."""
-    if exploration is not None:
-        if exploration_type is not ExplorationType.DETERMINISTIC or epsilon != 0.0:
-            raise ValueError("pass exploration_type/epsilon or the deprecated exploration, not both.")
-        warnings.warn(
-            "collect_teacher_dataset(exploration=) is deprecated: use exploration_type= and epsilon=",
-            DeprecationWarning,
-            stacklevel=3,
-        )
-        if exploration == "sample":
-            exploration_type = ExplorationType.RANDOM
-        elif isinstance(exploration, (int, float)) and not isinstance(exploration, bool):
-            epsilon = float(exploration)
-        elif exploration != "deterministic":
-            raise ValueError(f"exploration must be 'deterministic', 'sample' or a float epsilon, got {exploration!r}.")
+def _acting_mode(exploration_type: ExplorationType, epsilon: float, teacher: Teacher) -> tuple[ExplorationType, float]:
+    """Check how the teacher acts; ``epsilon`` as a float, as ``meta.json`` records it."""
     if exploration_type not in _MODES:
         raise ValueError(f"exploration_type must be ExplorationType.DETERMINISTIC or RANDOM, got {exploration_type!r}.")
     if not 0.0 <= epsilon <= 1.0:
@@ -493,7 +451,9 @@ def _gym_vector_env(probe: EnvBase, n: int, budget: _EpisodeBudget) -> EnvBase |
     base = probe.base_env if isinstance(probe, TransformedEnv) else probe
     if type(base) not in (GymEnv, GymWrapper) or base.wrapper_frame_skip != 1:
         return None
-    made = base._env  # the gymnasium env the TorchRL wrapper steps
+    # GymWrapper keeps its gymnasium env and action encoding private, with no public accessor
+    # (pinned by tests/test_dataset_storage.py::test_the_private_fields_of_torchrl_gym_wrapper_that_collection_reads)
+    made = base._env
     if not isinstance(made, gymnasium.Env) or made.spec is None:
         return None
     spec = made.spec
@@ -637,8 +597,8 @@ def _episodes(
     begin no more episodes) after their last episode are dropped after each batch.
 
     Each batch is cut with one ``split`` of its stream-major rows and each episode is
-    concatenated once, when it ends: indexing and concatenating stream by stream on every
-    batch took a third of a 32-env LunarLander collection."""
+    concatenated once, when it ends, rather than indexing and concatenating stream by
+    stream on every batch."""
     if whole:
         yield from batches
         return
@@ -666,8 +626,8 @@ def _joined(parts: list[TensorDictBase]) -> TensorDictBase:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
-#: rows of ended episodes labelled and stored in one call: one call per episode was a fifth of
-#: a 64-env LunarLander collection (128 episodes of about 250 steps)
+#: rows of ended episodes labelled and stored in one call: a call per episode would pay the
+#: teacher's and the storage's per-call cost for each of many short episodes
 _LABEL_ROWS = 2048
 
 
@@ -724,13 +684,16 @@ class _ScratchRows:
         if needed > self.capacity:
             first = math.ceil(1.25 * self.episodes * len(rows) / episodes)
             estimate = first if self.buffer is None else 2 * self.capacity
-            self._grow(max(needed, estimate))
+            self._grow(max(needed, estimate), rows)
         self.buffer.extend(rows)
 
-    def _grow(self, capacity: int) -> None:
+    def _grow(self, capacity: int, layout: TensorDictBase) -> None:
+        """Move the rows into a buffer of ``capacity`` rows shaped as ``layout``'s, once the disk
+        is found to have room for it."""
         old, old_dir = self.buffer, self._dir()
         self._grown += 1
-        self.buffer, self.capacity = new_buffer(capacity, self._dir(), 32), capacity
+        ensure_room(self._dir(), capacity, layout)
+        self.buffer, self.capacity = new_buffer(capacity, self._dir()), capacity
         if old is not None:
             for _, chunk in TeacherDataset(old, {"size": len(old)}).iter_chunks():
                 self.buffer.extend(chunk)
@@ -747,8 +710,11 @@ def _compact(buffer: TensorDictReplayBuffer, meta: dict, path: Path | None) -> T
     the buffer's files are written where the dataset is saved (so saving copies nothing
     and no copy sits in RAM)."""
     size = len(buffer)
-    final = new_buffer(size, path / "buffer" / "storage" if path is not None else None, 32)
-    for _, chunk in TeacherDataset(buffer, {"size": size}).iter_chunks():
+    rows = TeacherDataset(buffer, {"size": size})
+    folder = path / "buffer" / "storage" if path is not None else None
+    ensure_room(folder, size, rows.all_rows)
+    final = new_buffer(size, folder)
+    for _, chunk in rows.iter_chunks():
         final.extend(chunk)
     return TeacherDataset(final, meta)
 

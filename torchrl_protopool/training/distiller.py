@@ -83,7 +83,7 @@ class Distiller:
             where its teacher does.
         in_memory: load the entries the loss reads into tensors on ``device`` once (default:
             when they take at most half the memory free there,
-            :func:`~torchrl_protopool.data.teacher_dataset.in_memory_limit`), or stream every
+            :func:`~torchrl_protopool.data.readers.in_memory_limit`), or stream every
             batch from the dataset's memory maps (``False``). The batches are the same either way.
         split: ``(training rows, held-out rows, held-out episodes)`` instead of
             :func:`~torchrl_protopool.data.episode_split`'s by ``config.val_fraction``: rows in
