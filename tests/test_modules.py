@@ -178,3 +178,29 @@ def test_sizes_must_be_ints(teacher):
     for bad in (2.5, True, "8"):
         with pytest.raises(TypeError, match="num_prototypes must be an int"):
             SharedPWNet(teacher, bad, 2)
+
+
+def test_a_box_other_than_minus_one_one_gets_a_scaled_tanh(tmp_path):
+    """A TD3 actor's ±0.4 box (or any finite one): the student's output stays in it, and
+    the activation survives a save and load; identity only where a dimension is unbounded."""
+    from torchrl.data import Bounded, Unbounded
+    from torchrl.modules import Actor
+
+    from torchrl_protopool import SharedPWNet, StudentPolicy, wrap_teacher
+    from torchrl_protopool.modules import activation, default_activations
+
+    net = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
+    teacher = wrap_teacher(Actor(net, spec=Bounded(torch.tensor([-0.4, 0.0]), torch.tensor([0.4, 2.0]))))
+    names = default_activations(teacher)
+    assert names[0].startswith("tanh:") and names[1] == "relu"
+    scaled = activation(names[0])
+    assert scaled(torch.tensor([-50.0, 0.0, 50.0])).tolist() == pytest.approx([-0.4, 0.0, 0.4], abs=1e-6)
+    student = SharedPWNet(teacher, 4, 2)
+    out = student.head(torch.randn(64, 16) * 100)[0]
+    assert out[:, 0].abs().max() <= 0.4 + 1e-6
+    student.save(tmp_path / "s.pt")
+    assert StudentPolicy.load(tmp_path / "s.pt", teacher).head.activations == names
+    unbounded = wrap_teacher(Actor(net, spec=Unbounded(2)))
+    assert default_activations(unbounded) == ["identity", "identity"]
+    with pytest.raises(ValueError, match="tanh:LOW:HIGH"):
+        activation("tanh:1:-1")

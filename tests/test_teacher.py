@@ -147,7 +147,8 @@ def test_an_actor_that_leaves_the_box_is_distilled_clipped_or_refused():
         teacher = wrap_teacher(actor, env=env)
     label = teacher.label(env.reset())[keys.TEACHER_ACTION]
     torch.testing.assert_close(label, torch.tensor([1.0, -0.5]))
-    assert teacher.action_clip.clipped >= 2 and teacher.action_clip.seen >= 4  # the probe and the label
+    assert teacher.action_clip.clipped == 2 and teacher.action_clip.seen == 4  # the probe, then the label
+    assert teacher.actor is actor  # the actor itself is the user's
     with pytest.raises(SpecMismatchError, match="out_of_bounds='clip'"):
         wrap_teacher(actor, env=env, out_of_bounds="error")
     with pytest.raises(ValueError, match="'clip' or 'error'"):

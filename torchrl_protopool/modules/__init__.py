@@ -15,6 +15,7 @@ from torchrl_protopool.modules.prototype_head import (
     ACTIVATIONS,
     PerPrototypeProjection,
     PrototypeHead,
+    activation,
     default_projection,
     log_similarity,
 )
@@ -35,6 +36,7 @@ __all__ = [
     "Teacher",
     "TeacherSplitError",
     "action_index",
+    "activation",
     "check_action_spec",
     "default_activations",
     "default_projection",

@@ -22,7 +22,7 @@ from torch import nn
 
 from torchrl_protopool import keys
 from torchrl_protopool.modules.policy import StudentPolicy, default_activations
-from torchrl_protopool.modules.prototype_head import ACTIVATIONS, PerPrototypeProjection, PrototypeHead
+from torchrl_protopool.modules.prototype_head import PerPrototypeProjection, PrototypeHead, activation
 from torchrl_protopool.modules.teacher import Teacher
 
 __all__ = ["BCMLP", "MLPHead", "PWNet", "PWNetStar", "slots_from_weight"]
@@ -176,6 +176,7 @@ class MLPHead(nn.Module):
             layers += [nn.Linear(a, b), nn.ReLU()]
         self.net = nn.Sequential(*layers, nn.Linear(sizes[-1], num_actions))
         self.latent_dim, self.num_actions, self.activations = latent_dim, num_actions, list(activations)
+        self._activation_fns = [activation(a) for a in self.activations]
 
     def reset_parameters(self) -> None:
         for m in self.net:
@@ -184,7 +185,7 @@ class MLPHead(nn.Module):
 
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
         out = self.net(latent)
-        return torch.stack([ACTIVATIONS[a](out[..., i]) for i, a in enumerate(self.activations)], -1)
+        return torch.stack([fn(out[..., i]) for i, fn in enumerate(self._activation_fns)], -1)
 
 
 class BCMLP(StudentPolicy):

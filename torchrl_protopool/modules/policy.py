@@ -89,13 +89,28 @@ class _ClampToSpec(nn.Module):
 
 
 def default_activations(teacher: Teacher) -> str | list[str]:
-    """Logits for discrete teachers; ``tanh`` on [-1, 1] action dimensions, ``relu`` on
-    [0, high] ones (an intensity, e.g. CarRacing's gas and brake, as the paper), else identity."""
+    """Logits for discrete teachers; per continuous action dimension, from its bounds:
+    ``tanh`` on [-1, 1], ``relu`` on [0, high] (an intensity, e.g. CarRacing's gas and brake,
+    as the paper), a tanh scaled onto any other finite box (``"tanh:LOW:HIGH"``), identity
+    only where unbounded."""
     if teacher.discrete:
         return "identity"
     low, high = teacher.action_spec.space.low, teacher.action_spec.space.high
-    bounds = zip(low.tolist(), high.tolist(), strict=True)
-    return ["tanh" if (lo == -1 and hi == 1) else "relu" if lo == 0 else "identity" for lo, hi in bounds]
+    return [_activation_for(lo, hi) for lo, hi in zip(low.tolist(), high.tolist(), strict=True)]
+
+
+#: a bound at least this large is no bound
+UNBOUNDED = 1e30
+
+
+def _activation_for(low: float, high: float) -> str:
+    if (low, high) == (-1, 1):
+        return "tanh"
+    if low == 0:
+        return "relu"
+    # TorchRL spells an unbounded dimension with float32's extremes, ±3.4e38
+    finite = abs(low) < UNBOUNDED and abs(high) < UNBOUNDED and low < high
+    return f"tanh:{low!r}:{high!r}" if finite else "identity"
 
 
 class StudentPolicy(TensorDictSequential):

@@ -16,6 +16,7 @@ __all__ = [
     "ACTIVATIONS",
     "PerPrototypeProjection",
     "PrototypeHead",
+    "activation",
     "default_projection",
     "log_similarity",
     "pairwise_sq_distance",
@@ -40,6 +41,26 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "relu": pass_through_relu,
     "sigmoid": torch.sigmoid,
 }
+
+
+def activation(name: str) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The function of an output activation: a name of :data:`ACTIVATIONS`, or
+    ``"tanh:LOW:HIGH"``, a tanh scaled onto the box [LOW, HIGH] (an action dimension with
+    finite bounds other than [-1, 1], e.g. a TD3 actor's ±0.4)."""
+    if name in ACTIVATIONS:
+        return ACTIVATIONS[name]
+    kind, *bounds = name.split(":")
+    try:
+        low, high = (float(b) for b in bounds)
+    except ValueError:
+        low = high = None
+    if kind != "tanh" or low is None or not low < high:
+        raise ValueError(
+            f"unknown activation {name!r}: activations are one of {sorted(ACTIVATIONS)} or 'tanh:LOW:HIGH' "
+            "(LOW < HIGH) per action dimension."
+        )
+    half, middle = (high - low) / 2, (high + low) / 2
+    return lambda x: middle + half * torch.tanh(x)
 
 
 def default_projection(latent_dim: int, hidden: int = 50) -> nn.Sequential:
@@ -128,7 +149,7 @@ class PrototypeHead(nn.Module):
         projection: φ, applied to latents and prototypes alike; defaults to
             :func:`default_projection`; a :class:`PerPrototypeProjection` gives each
             prototype its own.
-        activations: one name per action dimension among :data:`ACTIVATIONS`, or one name
+        activations: one name per action dimension (see :func:`activation`), or one name
             for all (``"identity"`` gives logits).
 
     Keyword Args:
@@ -164,12 +185,12 @@ class PrototypeHead(nn.Module):
                 f"need at least one prototype, slot and action; got M={num_prototypes}, K={num_slots}, N={num_actions}."
             )
         names = [activations] * num_actions if isinstance(activations, str) else list(activations)
-        unknown = [a for a in names if a not in ACTIVATIONS]
-        if len(names) != num_actions or unknown:
+        if len(names) != num_actions:
             raise ValueError(
-                f"activations must be one of {sorted(ACTIVATIONS)} per action dimension "
+                f"activations must be one of {sorted(ACTIVATIONS)} (or 'tanh:LOW:HIGH') per action dimension "
                 f"({num_actions}); got {list(names)}."
             )
+        self._activation_fns = [activation(a) for a in names]
         self.latent_dim, self.num_actions = latent_dim, num_actions
         self.num_prototypes, self.num_slots = num_prototypes, num_slots
         self.activations = names
@@ -305,7 +326,7 @@ class PrototypeHead(nn.Module):
         slot_sim = (sim @ self._slot_matrix(assign)).reshape(-1, n, k)
         out = slot_sim.flatten(1) @ self.weight.T
         if any(a != "identity" for a in self.activations):  # logits need no per-dimension pass
-            out = torch.stack([ACTIVATIONS[a](out[:, i]) for i, a in enumerate(self.activations)], -1)
+            out = torch.stack([fn(out[:, i]) for i, fn in enumerate(self._activation_fns)], -1)
         return (
             out.reshape(*batch, self.num_actions),
             sim.reshape(*batch, -1),

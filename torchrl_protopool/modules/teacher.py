@@ -64,15 +64,14 @@ class ActionClip(TensorDictModuleBase):
         return tensordict.set(keys.ACTION, inside)
 
 
-def _clipped(actor: TensorDictModuleBase, spec: TensorSpec) -> tuple[TensorDictModuleBase, ActionClip | None]:
-    """``actor`` followed by an :class:`ActionClip` to ``spec``'s box, where it is a finite box."""
+def _box_clip(spec: TensorSpec, device: torch.device) -> ActionClip | None:
+    """An :class:`ActionClip` to ``spec``'s box, where it is a finite continuous box."""
     if not isinstance(spec, Bounded) or not spec.dtype.is_floating_point:
-        return actor, None
+        return None
     low, high = spec.space.low, spec.space.high
     if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
-        return actor, None
-    clip = ActionClip(low, high).to(next(iter((*actor.parameters(), *actor.buffers())), low).device)
-    return TensorDictSequential(actor, clip), clip
+        return None
+    return ActionClip(low, high).to(device)
 
 
 def _freeze(module: nn.Module) -> nn.Module:
@@ -97,8 +96,9 @@ class Teacher:
             loss reads as ``teacher_action``). Defaults to :data:`keys.TEACHER_ACTION`.
         teacher_logits_key: where :meth:`label` writes its logits (the loss's
             ``teacher_logits``). Defaults to :data:`keys.TEACHER_LOGITS`.
-        action_clip: the :class:`ActionClip` the actor acts through (continuous teachers
-            wrapped with ``out_of_bounds="clip"``), or ``None``; its counts say how often it clipped.
+        action_clip: the :class:`ActionClip` :meth:`label` puts the actor's action through
+            (continuous teachers wrapped with ``out_of_bounds="clip"``: the label is the action
+            the env executes), or ``None``; its counts say how often it clipped.
     """
 
     actor: TensorDictModuleBase
@@ -135,6 +135,8 @@ class Teacher:
         """Move the actor and its encoder (a separate module when one was given) to ``device``."""
         self.actor.to(device)
         self.encoder.to(device)
+        if self.action_clip is not None:
+            self.action_clip.to(device)
         return self
 
     @torch.no_grad()
@@ -149,6 +151,8 @@ class Teacher:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             self.actor(td)
             self.encoder(td)
+        if self.action_clip is not None:
+            self.action_clip(td)
         tensordict.set(self.teacher_action_key, td.get(keys.ACTION).to(home))
         if self.logits_key is not None:
             tensordict.set(self.teacher_logits_key, td.get(self.logits_key).to(home))
@@ -309,14 +313,15 @@ def _encoder(
 
 
 @torch.no_grad()
-def _probe_actions(actor: TensorDictModuleBase, env: EnvBase) -> None:
+def _probe_actions(actor: TensorDictModuleBase, env: EnvBase, clip: ActionClip | None = None) -> None:
     """Run the actor once on a reset of ``env`` and refuse actions the env's spec does not
     hold: TorchRL envs accept, say, integer actions where they expect one-hot ones, and then
     play garbage (measured: a CartPole teacher scoring 9 instead of 500)."""
     spec = env.action_spec
     device = next(iter((*actor.parameters(), *actor.buffers())), torch.empty(0)).device
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        action = actor(env.reset().to(device)).get(keys.ACTION).cpu()
+        td = actor(env.reset().to(device))
+        action = (clip(td) if clip is not None else td).get(keys.ACTION).cpu()
     if spec.is_in(action):
         return
     fix = ""
@@ -375,10 +380,10 @@ def wrap_teacher(
         teacher_action_key: where :meth:`Teacher.label` writes the label; set the loss's
             ``teacher_action`` key to the same (``loss.set_keys(teacher_action=...)``).
         teacher_logits_key: where it writes a discrete teacher's logits.
-        out_of_bounds: for a continuous teacher with a finite box: ``"clip"`` (default) acts
-            through an :class:`ActionClip` into the box, so that the label is the action the env
-            executes (a warning says so when the actor's action on a reset state left it);
-            ``"error"`` refuses an actor whose action there leaves the box.
+        out_of_bounds: for a continuous teacher with a finite box: ``"clip"`` (default) labels
+            its actions clipped into the box (:class:`ActionClip`), the action the env executes
+            (a warning says so when the actor's action on a reset state left it; the actor
+            itself is left as it is); ``"error"`` refuses an actor whose action there leaves it.
 
     Raises:
         TeacherSplitError: the actor cannot be split (or is not a tensordict module); the
@@ -417,10 +422,10 @@ def wrap_teacher(
         raise ValueError("the latent size is unknown: pass env= or latent_dim= to wrap_teacher.")
     if out_of_bounds not in ("clip", "error"):
         raise ValueError(f"out_of_bounds must be 'clip' or 'error', got {out_of_bounds!r}.")
-    actor, clip = _clipped(actor, spec) if out_of_bounds == "clip" else (actor, None)
-    _freeze(actor)
+    device = next(iter((*actor.parameters(), *actor.buffers())), torch.empty(0)).device
+    clip = _box_clip(spec, device) if out_of_bounds == "clip" else None
     if env is not None:
-        _probe_actions(actor, env)
+        _probe_actions(actor, env, clip)
     if clip is not None and clip.clipped:
         warnings.warn(
             f"the teacher's actions leave the env's action box (on a reset state, {clip.clipped} of {clip.seen} "
