@@ -286,3 +286,15 @@ def test_distill_size_auto_end_to_end(dataset, tmp_path, capsys):
     assert "Pool size search" in page and (out / "report" / "size_search.png").is_file()
     assert main([*args, "--prototypes", "4"]) == 1
     assert "drop one or the other" in capsys.readouterr().err
+
+
+def test_the_default_sizes_follow_the_number_of_actions():
+    """A many-dimension teacher gets a default pool and a search range that grow with it; the
+    shipped teachers (at most 8 actions) keep theirs."""
+    from torchrl_protopool.modules.shared_pwnet import default_size
+
+    assert default_size(4) == (8, 2) and default_size(17) == (34, 2)
+    assert SizeSearchConfig().candidates(4)[-1] == (64, 3)  # LunarLander: 4 … 64, as always
+    sizes = sorted({p for p, _ in SizeSearchConfig().candidates(17)})
+    assert sizes == [17, 34, 68, 136]  # up to 8 per dimension
+    assert SizeSearchConfig(max_prototypes=40).candidates(17)[-1] == (34, 3)

@@ -36,10 +36,7 @@ from torchrl_protopool.training import (
 )
 from torchrl_protopool.training.sizing import SEARCH_FILE
 
-__all__ = ["DEFAULT_SIZE", "DistillRun", "distill_run"]
-
-#: the pool of a run that fixes its size: ``(P, S)``
-DEFAULT_SIZE = (8, 2)
+__all__ = ["DistillRun", "distill_run"]
 
 
 @dataclass
@@ -61,7 +58,7 @@ def distill_run(
     dataset: TeacherDataset,
     config: DistillConfig | None = None,
     *,
-    size: tuple[int, int] | SizeSearchConfig = DEFAULT_SIZE,
+    size: tuple[int | None, int | None] | SizeSearchConfig | None = None,
     online: OnlineConfig | None = None,
     env_factory: Callable[[], EnvBase] | None = None,
     eval_episodes: int = 0,
@@ -83,7 +80,8 @@ def distill_run(
         config: the training settings (default :class:`DistillConfig`).
 
     Keyword Args:
-        size: ``(P, S)``, or a :class:`SizeSearchConfig` to search the smallest pool within
+        size: ``(P, S)`` (``None`` for either: :func:`~torchrl_protopool.modules.shared_pwnet.default_size`'s,
+            which follows the number of actions), or a :class:`SizeSearchConfig` to search the smallest pool within
             tolerance of an MLP head (offline, the search's candidate is kept instead of its
             full run when it was the more faithful on the held-out episodes).
         online: DAgger rounds after the offline epochs (needs ``env_factory``).
@@ -119,7 +117,7 @@ def distill_run(
         search = _search(teacher, dataset, config, size, common, resume)
         size = search.chosen
     with isolated_rng():  # its initial weights draw from torch's generator (the Distiller re-draws them)
-        student = SharedPWNet(teacher, *size)
+        student = SharedPWNet(teacher, *(size or (None, None)))
     if env_factory is not None:
         student.check_env(env_factory())
     if online is None:

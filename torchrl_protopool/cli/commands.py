@@ -29,7 +29,7 @@ from torchrl_protopool.teachers.ppo import ENV_PRESETS, PPOConfig, ppo_teacher_e
 from torchrl_protopool.training import DistillConfig, OnlineConfig, PushSchedule, SizeSearchConfig
 from torchrl_protopool.training.config import dataset_fingerprint
 from torchrl_protopool.training.sizing import SEARCH_FILE
-from torchrl_protopool.workflows import DEFAULT_SIZE, distill_run
+from torchrl_protopool.workflows import distill_run
 
 __all__ = [
     "collect_command",
@@ -142,9 +142,10 @@ def _distill_config(args: argparse.Namespace) -> DistillConfig:
 
 
 def _size(args: argparse.Namespace) -> tuple[int, int] | SizeSearchConfig:
-    """``--prototypes``/``--slots`` (default :data:`DEFAULT_SIZE`), or with ``--size auto`` the search."""
+    """``--prototypes``/``--slots`` (either missing: the default size for the teacher's actions), or
+    with ``--size auto`` the search."""
     if args.size != "auto":
-        return (args.prototypes or DEFAULT_SIZE[0], args.slots or DEFAULT_SIZE[1])
+        return (args.prototypes, args.slots)
     if args.prototypes is not None or args.slots is not None:
         raise ValueError("--size auto searches the pool size that --prototypes/--slots fix: drop one or the other.")
     return SizeSearchConfig(max_prototypes=args.max_prototypes, epochs=args.search_epochs)

@@ -15,7 +15,6 @@ from torchrl_protopool.runs import RUN_FILE
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV
 from torchrl_protopool.training import DistillConfig, OnlineConfig, SizeSearchConfig
 from torchrl_protopool.training.online import KEEP
-from torchrl_protopool.workflows import DEFAULT_SIZE
 
 __all__ = [
     "COUNT",
@@ -150,9 +149,12 @@ def collect_flags(p: argparse.ArgumentParser) -> None:
 def size_flags(p: argparse.ArgumentParser) -> None:
     """The pool's size: fixed, or searched (``--size auto``)."""
     p.add_argument(
-        "--prototypes", type=POSITIVE_INT, default=None, help=f"P, a fixed pool size (default: {DEFAULT_SIZE[0]})"
+        "--prototypes",
+        type=POSITIVE_INT,
+        default=None,
+        help="P, a fixed pool size (default: max(8, 2 × the number of actions))",
     )
-    p.add_argument("--slots", type=POSITIVE_INT, default=None, help=f"S, slots per action (default: {DEFAULT_SIZE[1]})")
+    p.add_argument("--slots", type=POSITIVE_INT, default=None, help="S, slots per action (default: 2)")
     p.add_argument(
         "--size",
         choices=("auto",),
@@ -165,7 +167,7 @@ def size_flags(p: argparse.ArgumentParser) -> None:
         "--max-prototypes",
         type=POSITIVE_INT,
         default=sizing.max_prototypes,
-        help="with --size auto: the largest P tried",
+        help="with --size auto: the largest P tried (default: max(64, 8 × the number of actions))",
     )
     p.add_argument(
         "--search-epochs",

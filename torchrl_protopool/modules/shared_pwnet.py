@@ -13,7 +13,18 @@ from torchrl_protopool.modules.policy import StudentPolicy, default_activations
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import Teacher
 
-__all__ = ["SharedPWNet"]
+__all__ = ["SharedPWNet", "default_size"]
+
+
+def default_size(num_actions: int) -> tuple[int, int]:
+    """The pool a Shared-PW-Net gets when none is given: ``P = max(8, 2·N)`` prototypes (two
+    per action or action dimension, at least 8) and ``S = 2`` slots per action.
+
+    Examples:
+        >>> default_size(4), default_size(17)
+        ((8, 2), (34, 2))
+    """
+    return max(8, 2 * num_actions), 2
 
 
 class SharedPWNet(StudentPolicy):
@@ -32,7 +43,8 @@ class SharedPWNet(StudentPolicy):
 
     Args:
         teacher: the wrapped teacher (:func:`~torchrl_protopool.wrap_teacher`).
-        num_prototypes: M, size of the shared prototype pool. Defaults to 8.
+        num_prototypes: M, size of the shared prototype pool. Defaults to
+            :func:`default_size`'s: ``max(8, 2·N)`` for N actions or action dimensions.
         num_slots: K, slots per action. Defaults to 2.
 
     Keyword Args:
@@ -56,14 +68,17 @@ class SharedPWNet(StudentPolicy):
     def __init__(
         self,
         teacher: Teacher,
-        num_prototypes: int = 8,
-        num_slots: int = 2,
+        num_prototypes: int | None = None,
+        num_slots: int | None = None,
         *,
         projection: nn.Module | None = None,
         activations: str | Sequence[str] | None = None,
         logits_key: NestedKey = keys.LOGITS,
         default_projection: bool = True,
     ) -> None:
+        default_p, default_s = default_size(teacher.num_actions)
+        num_prototypes = default_p if num_prototypes is None else num_prototypes
+        num_slots = default_s if num_slots is None else num_slots
         if not default_projection and projection is None:
             raise CheckpointError("this student was trained with a custom projection: pass projection= to load it.")
         head = PrototypeHead(

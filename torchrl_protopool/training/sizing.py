@@ -60,9 +60,11 @@ class SizeSearchConfig:
     """Which pool sizes :class:`PoolSizeSearch` tries, and how it judges them.
 
     The candidates, smallest first, are every ``P`` of ``prototypes`` (default: doubling from
-    the number of actions, at least 2, up to ``max_prototypes``), each with every ``S`` of
-    ``slots``. A candidate trains the distillation schedule compressed to ``epochs`` (see
-    :meth:`PoolSizeSearch.candidate_config`) and stops early once it is within tolerance at an
+    the number of actions, at least 2, up to ``max_prototypes``; by default ``max(64, 8·N)``
+    for N actions or action dimensions, so that a many-dimension teacher gets pools of several
+    prototypes per dimension), each with every ``S`` of ``slots``. A candidate trains the
+    distillation schedule compressed to ``epochs`` (see :meth:`PoolSizeSearch.candidate_config`)
+    and stops early once it is within tolerance at an
     epoch the run may keep (after the last push), or when its held-out fidelity over those
     epochs, still short of it, has not improved for ``patience`` of them.
 
@@ -80,25 +82,29 @@ class SizeSearchConfig:
 
     slots: tuple[int, ...] = (2, 3)
     prototypes: tuple[int, ...] | None = None
-    max_prototypes: int = 64
+    max_prototypes: int | None = None
     epochs: int = 50
     patience: int = 5
     tolerance: FidelityGate = field(default_factory=_search_tolerance)
 
     def __post_init__(self) -> None:
-        sizes = [*self.slots, *(self.prototypes or ()), self.max_prototypes, self.epochs, self.patience]
+        sizes = [*self.slots, *(self.prototypes or ()), self.max_prototypes or 1, self.epochs, self.patience]
         if not self.slots or self.prototypes == () or min(sizes) < 1:
             raise ValueError(f"the size search needs sizes, epochs and patience of at least 1, got {self}.")
+
+    def largest_pool(self, num_actions: int) -> int:
+        """``max_prototypes``, or its default for ``num_actions``: ``max(64, 8·N)``."""
+        return self.max_prototypes if self.max_prototypes is not None else max(64, 8 * num_actions)
 
     def candidates(self, num_actions: int) -> list[tuple[int, int]]:
         """The ``(P, S)`` tried for a teacher with ``num_actions`` actions, smallest first."""
         if self.prototypes is not None:
             sizes = sorted(set(self.prototypes))
         else:
-            start = max(2, num_actions)
-            if start > self.max_prototypes:
-                raise ValueError(f"max_prototypes={self.max_prototypes} is below the start of the search ({start}).")
-            sizes = [start * 2**i for i in range(64) if start * 2**i <= self.max_prototypes]
+            start, cap = max(2, num_actions), self.largest_pool(num_actions)
+            if start > cap:
+                raise ValueError(f"max_prototypes={cap} is below the start of the search ({start}).")
+            sizes = [start * 2**i for i in range(64) if start * 2**i <= cap]
         return [(p, s) for p in sizes for s in sorted(set(self.slots))]
 
 
