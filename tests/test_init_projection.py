@@ -45,9 +45,26 @@ def test_continuous_groups_use_mean_magnitude():
 
 
 def test_too_few_states_for_slots(continuous_dataset, continuous_teacher):
-    student = SharedPWNet(continuous_teacher, 4, num_slots=len(continuous_dataset))
+    student = SharedPWNet(continuous_teacher, 4, num_slots=len(continuous_dataset) + 1)
     with pytest.raises(ValueError, match="fewer than num_slots"):
         init_prototypes(student.head, continuous_dataset, "kmeans")
+
+
+def test_an_action_with_too_few_states_is_topped_up_not_refused(dataset, teacher):
+    """A discrete action the teacher takes once (or a bang-bang dimension) still gets its
+    slots' prototypes: k-means never raises for a valid teacher."""
+    labels = dataset.labels()
+    rare = int(torch.bincount(labels, minlength=4).argmin())
+    rows = torch.cat([(labels != rare).nonzero().reshape(-1), (labels == rare).nonzero().reshape(-1)[:1]])
+    with pytest.warns(UserWarning, match=f"action {rare} has 1 state"):
+        centroids = kmeans_centroids(dataset, 3, seed=0, rows=rows)
+    assert centroids.shape == (4, 3, dataset.meta["latent_dim"]) and torch.isfinite(centroids).all()
+
+
+def test_a_saturated_dimension_groups_every_state():
+    bang_bang = torch.tensor([[0.4, -0.2], [-0.4, 0.3], [0.4, 0.1], [-0.4, 0.0]])
+    groups = action_groups(bang_bang, discrete=False, num_actions=2)
+    assert groups[0].tolist() == [0, 1, 2, 3] and groups[1].tolist() == [0, 1]
 
 
 def test_projection_moves_prototypes_onto_nearest_rows(dataset, teacher):

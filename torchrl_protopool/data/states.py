@@ -40,13 +40,23 @@ def action_groups(labels: torch.Tensor, discrete: bool, num_actions: int) -> lis
     Discrete: the states where the teacher chose that action. Continuous: per action
     dimension, the states whose |action| exceeds that dimension's mean |action| over the
     dataset (the paper's rule; the reference code takes the threshold from the last
-    transition only, which is a bug).
+    transition only, which is a bug); where none does (a saturated, bang-bang dimension whose
+    |action| is constant), the states at the mean, i.e. all of them.
+
+    Examples:
+        >>> bang_bang = torch.tensor([[0.4, 0.1], [-0.4, 0.9], [0.4, 0.0]])
+        >>> [g.tolist() for g in action_groups(bang_bang, discrete=False, num_actions=2)]
+        [[0, 1, 2], [1]]
     """
     if discrete:
         return [(labels == a).nonzero().reshape(-1) for a in range(num_actions)]
     magnitude = labels.abs()
     threshold = magnitude.mean(0)
-    return [(magnitude[:, n] > threshold[n]).nonzero().reshape(-1) for n in range(num_actions)]
+    groups = []
+    for n in range(num_actions):
+        above = magnitude[:, n] > threshold[n]
+        groups.append((above if above.any() else magnitude[:, n] >= threshold[n]).nonzero().reshape(-1))
+    return groups
 
 
 def select_pwnet_prototypes(dataset: TeacherDataset) -> tuple[list[int], list[list[float]]]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from sklearn.cluster import KMeans
@@ -22,29 +24,46 @@ def kmeans_centroids(
     """[N, K, D] k-means centroids of each action's latents (see :func:`action_groups`),
     over the dataset ``rows`` (default: all; the training rows when some are held out).
 
-    At most ``max_states`` states per action are clustered (a seeded subsample).
+    At most ``max_states`` states per action are clustered (a seeded subsample). An action
+    with fewer states than ``num_slots`` (a discrete action the teacher seldom takes) is topped
+    up with seeded training states, with a warning.
 
     Raises:
-        ValueError: an action has fewer states than ``num_slots``.
+        ValueError: the rows hold fewer states than ``num_slots``.
     """
     rows = torch.arange(len(dataset)) if rows is None else rows
+    if len(rows) < num_slots:
+        raise ValueError(
+            f"the dataset's training rows hold {len(rows)} state(s), fewer than num_slots={num_slots}: k-means "
+            "cannot place one centroid per slot. Collect more episodes, use fewer slots, or init='random'."
+        )
     groups = action_groups(dataset.labels()[rows], dataset.discrete, dataset.meta["num_actions"])
     groups = [rows[idx] for idx in groups]
     gen = torch.Generator().manual_seed(seed)
     centroids = []
     for action, idx in enumerate(groups):
         if len(idx) < num_slots:
-            raise ValueError(
-                f"action {action} has {len(idx)} state(s) in the dataset, fewer than num_slots={num_slots}: "
-                "k-means cannot place one centroid per slot. Collect more episodes, use fewer slots, "
-                "or init='random'."
-            )
+            idx = _topped_up(idx, rows, num_slots, gen, action)
         if len(idx) > max_states:
             idx = idx[torch.randperm(len(idx), generator=gen)[:max_states]]
         latents = dataset.latents(idx.sort().values).numpy()
         km = KMeans(n_clusters=num_slots, n_init=10, random_state=seed).fit(latents.astype(np.float64))
         centroids.append(torch.as_tensor(km.cluster_centers_, dtype=torch.float32))
     return torch.stack(centroids)
+
+
+def _topped_up(
+    idx: torch.Tensor, rows: torch.Tensor, num_slots: int, gen: torch.Generator, action: int
+) -> torch.Tensor:
+    """``idx`` with seeded other ``rows`` added up to ``num_slots`` states."""
+    others = rows[~torch.isin(rows, idx)]
+    extra = others[torch.randperm(len(others), generator=gen)[: num_slots - len(idx)]]
+    warnings.warn(
+        f"action {action} has {len(idx)} state(s) in the dataset for num_slots={num_slots}: its other slots start on "
+        "random training states. Collect more episodes (or use fewer slots) for prototypes of that action.",
+        stacklevel=4,
+    )
+    return torch.cat([idx, extra])
 
 
 @torch.no_grad()
