@@ -100,3 +100,20 @@ def test_a_student_split_across_devices_is_refused_clearly(teacher):
     student.head.to("meta")
     with pytest.raises(ValueError, match=r"head is on meta but its encoder .* on cpu: move the whole policy"):
         run_episodes(lambda: make_env("LunarLander-v3"), student, 1)
+
+
+def test_counters_are_added_once_and_only_where_missing():
+    """A user's env that already counts steps (or sums rewards) keeps its own transform; one
+    with neither gets both; an env of the project is left as it is."""
+    from torchrl.envs import GymEnv, StepCounter, TransformedEnv
+
+    from torchrl_protopool.envs import has_counters, make_env, with_counters
+
+    own = with_counters(TransformedEnv(GymEnv("CartPole-v1"), StepCounter()))
+    assert has_counters(own) and sum(isinstance(t, StepCounter) for t in own.transform) == 1
+    bare = GymEnv("CartPole-v1")
+    assert not has_counters(bare) and has_counters(with_counters(bare))
+    ours = make_env("CartPole-v1")
+    assert with_counters(ours) is ours and len(ours.transform) == 2
+    rollout = own.rollout(5)
+    assert rollout["next", "step_count"][-1].item() == 5 and ("next", "episode_reward") in rollout.keys(True)

@@ -18,7 +18,7 @@ BASE = {"errors", "keys", "seeding", "checkpoint", "distributed", "locking", "de
 ALLOWED: dict[str, set[str]] = {
     "errors": set(),
     **{name: {"errors"} for name in BASE - {"errors"}},
-    "envs": {"errors"},
+    "envs": {"errors", "keys"},
     "modules": {"errors", "keys", "checkpoint"},
     "objectives": {"errors", "keys", "modules"},
     "teachers": BASE | {"envs", "modules"},

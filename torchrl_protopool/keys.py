@@ -17,6 +17,7 @@ __all__ = [
     "ACTION",
     "ASSIGNMENT",
     "EPISODE",
+    "EPISODE_REWARD",
     "FRAME",
     "GREEDY_ACTION",
     "LATENT",
@@ -28,6 +29,7 @@ __all__ = [
     "SOURCE",
     "SQ_DISTANCE",
     "STEP",
+    "STEP_COUNT",
     "STUDENT_ACTION",
     "TEACHER_ACTION",
     "TEACHER_LOGITS",
@@ -68,3 +70,8 @@ EPISODE = "episode"
 STEP = "step"
 FRAME = "frame"
 SOURCE = "source"
+
+#: what the env's counters write (TorchRL's ``StepCounter`` and ``RewardSum`` defaults):
+#: the step within the episode, and the return so far
+STEP_COUNT = "step_count"
+EPISODE_REWARD = "episode_reward"

@@ -186,7 +186,7 @@ class _EpisodeTally:
             labels = self.teacher.label(rows).get(self.teacher.teacher_action_key)  # rows: a copy (mask)
             a, c = agreement(self.teacher.discrete, labels, rows.get(self.chosen_key))
             self.agree, self.count = self.agree + a, self.count + c
-        ends = batch["next", "episode_reward"][..., 0]
+        ends = batch["next", keys.EPISODE_REWARD][..., 0]
         for i in range(self.n):
             self.returns[i] += ends[i][done[i] & kept[i]].tolist()
         return sum(len(r) for r in self.returns)

@@ -13,9 +13,17 @@ import torch
 from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
 from torchrl_protopool.envs.carracing import make_carracing
-from torchrl_protopool.envs.counters import keep_num_threads, with_counters
+from torchrl_protopool.envs.counters import has_counters, keep_num_threads, with_counters
 
-__all__ = ["ENV_FACTORIES", "keep_num_threads", "make_carracing", "make_env", "make_lunarlander", "with_counters"]
+__all__ = [
+    "ENV_FACTORIES",
+    "has_counters",
+    "keep_num_threads",
+    "make_carracing",
+    "make_env",
+    "make_lunarlander",
+    "with_counters",
+]
 
 
 def make_lunarlander(continuous: bool = False, from_pixels: bool = False, **kwargs) -> TransformedEnv:

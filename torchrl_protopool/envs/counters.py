@@ -8,7 +8,9 @@ from contextlib import contextmanager
 import torch
 from torchrl.envs import EnvBase, RewardSum, StepCounter, TransformedEnv
 
-__all__ = ["keep_num_threads", "with_counters"]
+from torchrl_protopool import keys
+
+__all__ = ["has_counters", "keep_num_threads", "with_counters"]
 
 
 @contextmanager
@@ -24,10 +26,23 @@ def keep_num_threads() -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
-def with_counters(env: EnvBase) -> TransformedEnv:
-    """Append the ``StepCounter`` and ``RewardSum`` every env of the project carries."""
+def has_counters(env: EnvBase) -> bool:
+    """Whether ``env`` writes the step count and the episode's return the library reads."""
+    observed = env.observation_spec.keys(True, True)
+    return keys.STEP_COUNT in observed and keys.EPISODE_REWARD in observed
+
+
+def with_counters(env: EnvBase) -> EnvBase:
+    """``env`` with the ``StepCounter`` and ``RewardSum`` every env of the project carries,
+    added only where it lacks them (a user's own ``TransformedEnv`` may have either already):
+    ``env`` itself when it has both."""
+    if has_counters(env):
+        return env
+    observed = env.observation_spec.keys(True, True)
     if not isinstance(env, TransformedEnv):
         env = TransformedEnv(env)
-    env.append_transform(StepCounter())
-    env.append_transform(RewardSum())
+    if keys.STEP_COUNT not in observed:
+        env.append_transform(StepCounter())  # writes keys.STEP_COUNT, its default
+    if keys.EPISODE_REWARD not in observed:
+        env.append_transform(RewardSum())  # writes keys.EPISODE_REWARD, its default
     return env

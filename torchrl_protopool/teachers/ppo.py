@@ -436,7 +436,7 @@ def _train_batches(run: _Run, workers: int, progress: bool) -> float:
         scheduler.step()  # the next batch's rate
         collector.update_policy_weights_()
         done = data["next", "done"].squeeze(-1)
-        run.recent = (run.recent + data["next", "episode_reward"][done].squeeze(-1).tolist())[-100:]
+        run.recent = (run.recent + data["next", keys.EPISODE_REWARD][done].squeeze(-1).tolist())[-100:]
         mean_ret = sum(run.recent) / len(run.recent) if run.recent else float("nan")
         step = (i + 1) * cfg.frames_per_batch
         logger.log_scalar("train/return_mean100", mean_ret, step=step)

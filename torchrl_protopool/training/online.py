@@ -377,7 +377,7 @@ class OnlineDistiller:
         done = batch["next", "done"].reshape(-1)
         first = int(self.dataset.all_rows[keys.EPISODE].max()) + 1
         batch[keys.EPISODE] = first + torch.cumsum(done.long(), 0) - done.long()
-        batch[keys.STEP] = batch["step_count"].reshape(-1)
+        batch[keys.STEP] = batch[keys.STEP_COUNT].reshape(-1)
         batch[keys.SOURCE] = torch.full((len(batch),), r + 1, dtype=torch.long)
         return batch
 
