@@ -117,3 +117,12 @@ def test_counters_are_added_once_and_only_where_missing():
     assert with_counters(ours) is ours and len(ours.transform) == 2
     rollout = own.rollout(5)
     assert rollout["next", "step_count"][-1].item() == 5 and ("next", "episode_reward") in rollout.keys(True)
+
+
+def test_a_users_env_without_the_counters_evaluates(teacher):
+    """An env the library did not build (no RewardSum, no StepCounter) is evaluated as it is:
+    the counters the evaluation reads are added, not assumed."""
+    from torchrl.envs import GymEnv
+
+    res = run_episodes(lambda: GymEnv("LunarLander-v3"), teacher.actor, 2, seed=3)
+    assert res["episodes"] == 2 and len(res["returns"]) == 2 and res["steps"] > 0

@@ -6,6 +6,7 @@ evaluation and by online distillation, which is why it sits with the data layer.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -19,7 +20,7 @@ from torchrl.envs import EnvBase, ExplorationType, SerialEnv, set_exploration_ty
 from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
-from torchrl_protopool.envs import keep_num_threads
+from torchrl_protopool.envs import keep_num_threads, with_counters
 from torchrl_protopool.modules.policy import check_action_spec, module_device
 from torchrl_protopool.modules.teacher import Teacher, action_index
 from torchrl_protopool.seeding import isolated_rng
@@ -86,6 +87,12 @@ class EpsilonRandomAction(TensorDictModuleBase):
 
 
 @torch.no_grad()
+def counted_env(env_factory: Callable[[], EnvBase]) -> EnvBase:
+    """``env_factory()`` with the step counter and return sum the library reads, added where
+    a user's env lacks them (:func:`~torchrl_protopool.envs.with_counters`)."""
+    return with_counters(env_factory())
+
+
 def run_episodes(
     env_factory: Callable[[], EnvBase],
     policy: TensorDictModuleBase,
@@ -116,7 +123,7 @@ def run_episodes(
         ``"fidelity"`` when ``teacher`` is given.
     """
     n = min(num_envs, episodes)
-    env = SerialEnv(n, env_factory)
+    env = SerialEnv(n, functools.partial(counted_env, env_factory))
     env.set_seed(seed)
     for spec in (teacher.action_spec if teacher is not None else None, getattr(policy, "action_spec", None)):
         if spec is not None:
