@@ -27,6 +27,7 @@ from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.data.episodes import agreement, fidelity_summary, run_episodes
+from torchrl_protopool.envs import with_counters
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import Teacher
@@ -361,7 +362,7 @@ class OnlineDistiller:
             return self._collect_round(r)
 
     def _collect_round(self, r: int) -> TensorDictBase:
-        env = self.env_factory()
+        env = with_counters(self.env_factory())  # a user's env may lack the step counter read below
         env.set_seed(derive(self.config.seed, "round_env", r))
         self.student.eval()
         collector = Collector(
