@@ -22,6 +22,7 @@ __all__ = [
     "GREEDY_ACTION",
     "LATENT",
     "LOGITS",
+    "OBSERVATION",
     "OUTPUT",
     "PROTOPOOL",
     "SIMILARITY",
@@ -35,8 +36,9 @@ __all__ = [
     "TEACHER_LOGITS",
 ]
 
-#: the action an env executes (TorchRL's own convention)
+#: the action an env executes, and the observation it returns (TorchRL's own conventions)
 ACTION = "action"
+OBSERVATION = "observation"
 #: the frozen teacher encoder's output, the input of every student head
 LATENT = "latent"
 #: a discrete student's logits

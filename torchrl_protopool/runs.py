@@ -26,7 +26,7 @@ from typing import Any
 
 from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.errors import ProtopoolError
-from torchrl_protopool.teachers import BUNDLED_TEACHERS, TEACHER_LOADERS
+from torchrl_protopool.teachers import BUNDLED_TEACHERS, SB3_PREFIX, TEACHER_LOADERS
 
 __all__ = [
     "METRICS_FILE",
@@ -55,7 +55,13 @@ class RunError(ProtopoolError, FileNotFoundError):
 
 
 def _is_teacher_name(teacher: str) -> bool:
-    return teacher in BUNDLED_TEACHERS or teacher in TEACHER_LOADERS
+    return teacher in BUNDLED_TEACHERS or teacher in TEACHER_LOADERS or teacher.startswith(SB3_PREFIX)
+
+
+def _sb3_absolute(teacher: str) -> str:
+    """An ``sb3:ENV_ID:PATH`` spec with its path made absolute (the next command may run elsewhere)."""
+    env_id, _, path = teacher.removeprefix(SB3_PREFIX).partition(":")
+    return f"{SB3_PREFIX}{env_id}:{Path(path).resolve()}" if path else teacher
 
 
 def _store(folder: Path, path: str | Path) -> str:
@@ -79,7 +85,9 @@ def write_run(folder: str | Path, **fields: Any) -> Path:
         if record.get(key) is not None:
             record[key] = _store(folder, record[key])
     teacher = record.get("teacher")
-    if teacher is not None and not _is_teacher_name(str(teacher)):
+    if teacher is not None and str(teacher).startswith(SB3_PREFIX):
+        record["teacher"] = _sb3_absolute(str(teacher))
+    elif teacher is not None and not _is_teacher_name(str(teacher)):
         record["teacher"] = _store(folder, teacher)
     path = folder / RUN_FILE
     write_text_atomic(path, json.dumps(record, indent=2) + "\n")  # the next command never reads half of one

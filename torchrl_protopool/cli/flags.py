@@ -40,7 +40,8 @@ __all__ = [
 TEACHER_HELP = (
     "'demo' (the bundled LunarLander teacher), 'carracing-ppo' (the project's CarRacing PPO), a "
     "third-party teacher (lunarlander-ac, lunarlander-td3, pong-dqn; see --weights), the teacher.pt "
-    "written by train-teacher, or train-teacher's --out folder"
+    "written by train-teacher, train-teacher's --out folder, or sb3:ENV_ID:PATH (a Stable-Baselines3 .zip; "
+    "--weights: its VecNormalize statistics)"
 )
 WEIGHTS_HELP = (
     "a third-party teacher's state dict (default: under $PROTOPOOL_TEACHERS_DIR), or a teacher.pt for carracing-ppo "

@@ -24,11 +24,13 @@ from torchrl_protopool.teachers.ppo import (
     ppo_teacher_encoder,
     train_ppo_teacher,
 )
+from torchrl_protopool.teachers.sb3 import from_sb3
 from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lunarlander_td3
 
 __all__ = [
     "BUNDLED_TEACHERS",
     "DEMO_TEACHER_ENV",
+    "SB3_PREFIX",
     "TEACHERS_DIR_ENV",
     "TEACHER_LOADERS",
     "WEIGHT_FILES",
@@ -37,6 +39,7 @@ __all__ = [
     "carracing_config",
     "default_weights",
     "demo_teacher_path",
+    "from_sb3",
     "load_demo_teacher",
     "load_named_teacher",
     "load_ppo_teacher",
@@ -117,6 +120,18 @@ def _third_party_weights(name: str, weights: str | Path | None) -> Path:
     )
 
 
+#: how a teacher spec names a Stable-Baselines3 agent: ``sb3:ENV_ID:PATH``
+SB3_PREFIX = "sb3:"
+
+
+def _sb3_teacher(spec: str, vec_normalize: str | Path | None) -> tuple[Teacher, Callable[..., EnvBase]]:
+    env_id, sep, path = spec.removeprefix(SB3_PREFIX).partition(":")
+    if not sep or not env_id or not path:
+        raise ValueError(f"an SB3 teacher is named sb3:ENV_ID:PATH (e.g. sb3:CartPole-v1:dqn.zip), got {spec!r}.")
+    env_factory = functools.partial(make_env, env_id)
+    return from_sb3(path, env_factory(), vec_normalize=vec_normalize), env_factory
+
+
 def _known_names() -> str:
     return ", ".join(sorted([*TEACHER_LOADERS, *BUNDLED_TEACHERS]))
 
@@ -125,8 +140,10 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
     """Resolve a teacher by name: a third-party loader name (``lunarlander-ac``,
     ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to :func:`default_weights`, under
     ``$PROTOPOOL_TEACHERS_DIR``), a project-trained one (``demo``, ``carracing-ppo``, ``halfcheetah-ppo``:
-    :data:`BUNDLED_TEACHERS`, or the ``train-teacher`` checkpoint ``weights``), or the path
-    of a ``train-teacher`` checkpoint (``teacher.pt``).
+    :data:`BUNDLED_TEACHERS`, or the ``train-teacher`` checkpoint ``weights``), the path
+    of a ``train-teacher`` checkpoint (``teacher.pt``), or a Stable-Baselines3 agent,
+    ``sb3:ENV_ID:PATH`` (its ``.zip``, on the gymnasium env ``ENV_ID``; ``weights``: its
+    ``VecNormalize`` statistics, if any; see :func:`~torchrl_protopool.teachers.sb3.from_sb3`).
 
     Returns the wrapped teacher and a factory of its env (keyword arguments such as
     ``from_pixels=True`` or CarRacing's ``protocol="paper"`` go to the env).
@@ -136,6 +153,8 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
         ValueError: ``spec`` is neither a known name nor an existing file.
     """
     name = str(spec)
+    if name.startswith(SB3_PREFIX):
+        return _sb3_teacher(name, weights)
     if name in TEACHER_LOADERS:
         return TEACHER_LOADERS[name](_third_party_weights(name, weights))
     if name in BUNDLED_TEACHERS:
@@ -149,8 +168,8 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
         path = Path(name)
     else:
         raise ValueError(
-            f"unknown teacher {name!r}, and no file of that name exists: use one of {_known_names()}, or the path "
-            "of a teacher.pt written by `protopool train-teacher`."
+            f"unknown teacher {name!r}, and no file of that name exists: use one of {_known_names()}, the path "
+            "of a teacher.pt written by `protopool train-teacher`, or sb3:ENV_ID:PATH for a Stable-Baselines3 .zip."
         )
     cfg = PPOConfig(**load_checkpoint(path, ("teacher", "ppo_trainer"), required=("actor",), what="PPO teacher").config)
     env_factory = functools.partial(make_env, cfg.env_name, **cfg.env_kwargs())
