@@ -80,7 +80,7 @@ def distill_run(
         config: the training settings (default :class:`DistillConfig`).
 
     Keyword Args:
-        size: ``(P, S)`` (``None`` for either: :func:`~torchrl_protopool.modules.shared_pwnet.default_size`'s,
+        size: ``(P, S)`` (``None`` for either: :func:`~torchrl_protopool.modules.default_size`'s,
             which follows the number of actions), or a :class:`SizeSearchConfig` to search the smallest pool within
             tolerance of an MLP head (offline, the search's candidate is kept instead of its
             full run when it was the more faithful on the held-out episodes).

@@ -19,12 +19,13 @@ from torchrl_protopool.modules.prototype_head import (
     default_projection,
     log_similarity,
 )
-from torchrl_protopool.modules.shared_pwnet import SharedPWNet
-from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, action_index, wrap_teacher
+from torchrl_protopool.modules.shared_pwnet import SharedPWNet, default_size
+from torchrl_protopool.modules.teacher import ActionClip, Teacher, TeacherSplitError, action_index, wrap_teacher
 
 __all__ = [
     "ACTIVATIONS",
     "BCMLP",
+    "ActionClip",
     "MLPHead",
     "PWNet",
     "PWNetStar",
@@ -40,6 +41,7 @@ __all__ = [
     "check_action_spec",
     "default_activations",
     "default_projection",
+    "default_size",
     "log_similarity",
     "module_device",
     "slots_from_weight",
