@@ -126,3 +126,38 @@ def test_a_users_env_without_the_counters_evaluates(teacher):
 
     res = run_episodes(lambda: GymEnv("LunarLander-v3"), teacher.actor, 2, seed=3)
     assert res["episodes"] == 2 and len(res["returns"]) == 2 and res["steps"] > 0
+
+
+def test_the_closed_loop_gate_judges_the_return_beyond_the_noise():
+    from torchrl_protopool.training import ClosedLoopGate
+
+    gate = ClosedLoopGate()
+    teacher = {"return_mean": 200.0, "return_se": 5.0, "episodes": 10}
+    assert not gate.judge(teacher, {"return_mean": 150.0, "return_se": 5.0, "episodes": 10})["passed"]
+    assert gate.judge(teacher, {"return_mean": 195.0, "return_se": 5.0, "episodes": 10})["passed"]
+    assert gate.judge(teacher, {"return_mean": 150.0, "return_se": 40.0, "episodes": 10})["passed"]  # can't tell
+    # negative returns: 30% worse is short whatever the sign
+    below = gate.judge({"return_mean": -100.0, "return_se": 2.0, "episodes": 10},
+                       {"return_mean": -130.0, "return_se": 2.0, "episodes": 10})  # fmt: skip
+    assert not below["passed"] and below["shortfall"] == pytest.approx(0.3) and "30% short" in below["message"]
+    assert gate.judge(teacher, {"return_mean": 260.0, "return_se": 5.0, "episodes": 10})["shortfall"] < 0  # better
+
+
+def test_a_run_with_evaluation_warns_from_the_env_not_from_the_held_out_error(teacher, dataset, tmp_path):
+    """Where the student is evaluated, the warning says what it does in the env; the held-out
+    comparison is still reported."""
+    import warnings
+
+    from torchrl_protopool import DistillConfig
+    from torchrl_protopool.training import LowFidelityWarning
+    from torchrl_protopool.workflows import distill_run
+
+    config = DistillConfig(epochs=1, freeze_last=0, val_fraction=0.34, init="random")  # barely trained
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run = distill_run(tmp_path, teacher, dataset, config, env_factory=lambda: make_env("LunarLander-v3"),
+                          eval_episodes=2, logger=None, progress=False)  # fmt: skip
+    closed = run.metrics["closed_loop_gate"]
+    lows = [str(w.message) for w in caught if issubclass(w.category, LowFidelityWarning)]
+    assert "fidelity_gate" in run.metrics and closed["episodes"] == 2
+    assert lows == ([] if closed["passed"] else [closed["message"]])  # the env's verdict, and only it

@@ -7,6 +7,7 @@ run, the fidelity gate, the evaluation, the run folder.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.runs import write_run
 from torchrl_protopool.seeding import derive, isolated_rng
 from torchrl_protopool.training import (
+    ClosedLoopGate,
     DistillConfig,
     Distiller,
     OnlineConfig,
@@ -68,6 +70,7 @@ def distill_run(
     device: torch.device | str | None = None,
     compile: bool = False,
     resume: bool = True,
+    closed_loop: ClosedLoopGate | None = None,
 ) -> DistillRun | None:
     """Distil ``dataset`` into a Shared-PW-Net in ``out_dir``, end to end.
 
@@ -96,6 +99,11 @@ def distill_run(
         device: where the heads train (as :class:`~torchrl_protopool.training.Distiller`'s).
         compile: as :class:`~torchrl_protopool.training.Distiller`'s.
         resume: take the run up from its checkpoints (``False``: start over).
+        closed_loop: with ``eval_episodes``, when the student counts as falling short of
+            the teacher in the env (default :class:`~torchrl_protopool.training.ClosedLoopGate`):
+            a :class:`~torchrl_protopool.training.LowFidelityWarning` then, and
+            ``metrics["closed_loop_gate"]`` always; the offline gate's held-out comparison is
+            still reported (``metrics["fidelity_gate"]``) but warns only without evaluation.
 
     Returns:
         The :class:`DistillRun`; ``None`` on the ranks other than 0 under ``torch.distributed``
@@ -107,6 +115,9 @@ def distill_run(
         (['distill', 'fidelity_gate', 'stages'], (8, 2))
     """
     config = config or DistillConfig()
+    closed_loop = closed_loop or ClosedLoopGate()
+    if eval_episodes > 0:  # the student is judged in the env: the held-out error is reported, not warned on
+        config = dataclasses.replace(config, gate=dataclasses.replace(config.gate, warn_offline=False))
     out_dir = Path(out_dir)
     if (online is not None or eval_episodes > 0) and env_factory is None:
         raise ValueError("online rounds and the evaluation run in the env: pass env_factory.")
@@ -139,6 +150,8 @@ def distill_run(
         metrics.update(evaluate(env_factory, results, eval_episodes, seed=seed, teacher=teacher, dataset=dataset,
                                 progress=progress))  # fmt: skip
         metrics["stages"]["evaluate_s"] = time.perf_counter() - t0 - metrics["stages"]["distill_s"]
+        metrics["closed_loop_gate"] = closed = closed_loop.judge(metrics["teacher"], metrics["student"])
+        closed_loop.warn(closed)
     if run_fields is not None:
         size_fields = {}
         if search is not None:  # the size the search chose, and where its curve is

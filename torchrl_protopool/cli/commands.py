@@ -201,12 +201,16 @@ def _print_run(metrics: dict, out: Path) -> None:
                 f"kept the size search's candidate: held-out fidelity {kept['candidate_val_fidelity']:.4g} against "
                 f"{kept['final_val_fidelity']:.4g} for its full run"
             )
-    gate = metrics.get("fidelity_gate")
+    gate, closed = metrics.get("fidelity_gate"), metrics.get("closed_loop_gate")
     if gate is not None:
         held_out = f"{gate['metric']} {gate['student']:.4f} (MLP head {gate['reference']:.4f})"
         print(f"fidelity on held-out episodes: {held_out}: {'ok' if gate['passed'] else 'LOW'}")
-        if not gate["passed"]:
-            print(f"warning: {gate['message']}", file=sys.stderr)
+    if closed is not None:  # what the student does in the env decides the warning
+        verdict = "ok" if closed["passed"] else "SHORT"
+        print(f"in the env: {closed['shortfall']:.1%} short of the teacher (± {closed['shortfall_se']:.1%}): {verdict}")
+    warned = closed if closed is not None else gate
+    if warned is not None and not warned["passed"]:
+        print(f"warning: {warned['message']}", file=sys.stderr)
     if (out / "online_returns.png").is_file() and "online" in metrics:
         print(f"online rounds: {out / 'online_returns.png'}")
     if "student" in metrics:

@@ -3,7 +3,7 @@
 from torchrl_protopool.training.collapse import assignment_collapse, reseed_collapsed, worst_fit_states
 from torchrl_protopool.training.config import DistillConfig
 from torchrl_protopool.training.distiller import HOOKS, Distiller, NonFiniteLossError
-from torchrl_protopool.training.gate import FidelityGate, LowFidelityWarning, reference_fidelity
+from torchrl_protopool.training.gate import ClosedLoopGate, FidelityGate, LowFidelityWarning, reference_fidelity
 from torchrl_protopool.training.init import align_assignment, init_prototypes, kmeans_centroids
 from torchrl_protopool.training.online import MixturePolicy, OnlineConfig, OnlineDistiller
 from torchrl_protopool.training.push import nearest_states, push_prototypes
@@ -12,6 +12,7 @@ from torchrl_protopool.training.sizing import PoolSizeSearch, SizeSearchConfig
 
 __all__ = [
     "HOOKS",
+    "ClosedLoopGate",
     "DistillConfig",
     "Distiller",
     "FidelityGate",

@@ -13,6 +13,7 @@ warning, not a verdict: returns on the student's own states (``evaluate``) remai
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -24,7 +25,7 @@ from torchrl_protopool.modules.baselines import MLPHead
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import action_index
 
-__all__ = ["FidelityGate", "LowFidelityWarning", "reference_fidelity"]
+__all__ = ["ClosedLoopGate", "FidelityGate", "LowFidelityWarning", "reference_fidelity"]
 
 
 class LowFidelityWarning(UserWarning):
@@ -87,6 +88,8 @@ class FidelityGate:
     # 0.031 after 10 epochs (below the students'), 0.016 after 30 (8.5 s for 13,800 states), 0.009 after 60
     epochs: int = 30
     enabled: bool = True
+    # False: report only (the workflow does so where it judges the student in the env instead)
+    warn_offline: bool = True
 
     def bound(self, discrete: bool, reference_error: float) -> float:
         """The largest held-out error (1 − accuracy, or MSE) that passes against ``reference_error``:
@@ -112,6 +115,53 @@ class FidelityGate:
                 "same latents: it is far less faithful than it could be. Give it more prototypes or slots "
                 "(SharedPWNet(teacher, num_prototypes, num_slots)), let the size search pick them (--size auto, "
                 "PoolSizeSearch), or follow it with online rounds (--online)."
+            )
+        return report
+
+    def warn(self, report: dict) -> None:
+        if not report["passed"] and self.warn_offline:
+            warnings.warn(LowFidelityWarning(report["message"]), stacklevel=3)
+
+
+@dataclass(frozen=True)
+class ClosedLoopGate:
+    """When a student falls short of its teacher *in the env*: its return below ``ratio`` of
+    the teacher's beyond the noise, i.e. the shortfall ``(teacher − student) / |teacher|``
+    still above ``1 − ratio`` after ``z`` standard errors of the difference are taken off.
+
+    Held-out error does not predict the return well: this judges what the student does. The
+    workflow applies it to the evaluation episodes (teacher and student on the same seeds).
+
+    Examples:
+        >>> gate = ClosedLoopGate()
+        >>> gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10},
+        ...            {"return_mean": 150.0, "return_se": 5.0, "episodes": 10})["passed"]
+        False
+        >>> gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10},
+        ...            {"return_mean": 150.0, "return_se": 40.0, "episodes": 10})["passed"]  # too noisy to tell
+        True
+    """
+
+    ratio: float = 0.9
+    z: float = 2.0
+
+    def judge(self, teacher: dict, student: dict) -> dict:
+        """A report from two :func:`~torchrl_protopool.evaluate` results: both returns, the
+        shortfall and its standard error, ``passed``, and the message a failing student gets."""
+        t, s = teacher["return_mean"], student["return_mean"]
+        scale = max(abs(t), 1e-8)
+        se = math.hypot(teacher["return_se"] or 0.0, student["return_se"] or 0.0) / scale
+        shortfall = (t - s) / scale
+        report = {"teacher_return": t, "student_return": s, "shortfall": shortfall, "shortfall_se": se}
+        report.update(episodes=student["episodes"], passed=shortfall - self.z * se <= 1 - self.ratio)
+        if "fidelity" in student:  # agreement on the student's own states, what DAgger bounds
+            report["on_policy_fidelity"] = student["fidelity"]
+        if not report["passed"]:
+            report["message"] = (
+                f"in the env the student returned {s:.4g} against the teacher's {t:.4g} over {student['episodes']} "
+                f"episodes: {shortfall:.0%} short (± {se:.0%}), beyond the {1 - self.ratio:.0%} allowed. Let the size "
+                "search pick its pool (--size auto, PoolSizeSearch), give it more prototypes or slots, or follow it "
+                "with online rounds (--online), which train on the states it visits."
             )
         return report
 
