@@ -165,3 +165,19 @@ def test_an_actor_inside_its_box_is_left_as_it_is(continuous_teacher):
         warnings.simplefilter("error")  # nothing to say
         teacher = wrap_teacher(continuous_teacher.actor, env=env)
     assert teacher.action_clip is not None and teacher.action_clip.clipped == 0
+
+
+def test_action_spaces_and_memories_a_student_cannot_hold_are_refused_with_the_fix():
+    from torchrl.data import Binary, MultiOneHot
+    from torchrl.modules import LSTMModule
+
+    from torchrl_protopool import SpecMismatchError
+
+    net = nn.Sequential(nn.Linear(8, 16), nn.Tanh(), nn.Linear(16, 4))
+    for spec in (MultiOneHot([2, 2]), Binary(4)):
+        with pytest.raises(SpecMismatchError, match="Flatten the choices"):
+            wrap_teacher(TensorDictModule(net, ["observation"], ["action"]), action_spec=spec, latent_dim=16)
+    lstm = LSTMModule(input_size=8, hidden_size=16, in_key="observation", out_key="embed")
+    head = TensorDictModule(nn.Linear(16, 2), ["embed"], ["action"])
+    with pytest.raises(TeacherSplitError, match="recurrent"):
+        wrap_teacher(TensorDictSequential(lstm, head), action_spec=Bounded(-1.0, 1.0, (2,)))

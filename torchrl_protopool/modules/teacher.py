@@ -20,9 +20,9 @@ from tensordict.nn import (
 )
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
+from torchrl.data import Binary, Bounded, Categorical, MultiCategorical, MultiOneHot, OneHot, TensorSpec
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
-from torchrl.modules import QValueModule
+from torchrl.modules import GRUModule, LSTMModule, QValueModule
 
 from torchrl_protopool import keys
 from torchrl_protopool.errors import ProtopoolError
@@ -312,6 +312,28 @@ def _encoder(
     raise TeacherSplitError(f"encoder of type {type(encoder).__name__} is not supported: {_OPTIONS}.")
 
 
+def _check_action_space(spec: TensorSpec) -> None:
+    """Refuse, with what to do, actions a prototype student cannot represent yet: several
+    discrete choices at once, binary vectors."""
+    if isinstance(spec, (MultiOneHot, MultiCategorical, Binary)):
+        raise SpecMismatchError(
+            f"the teacher's action spec is {type(spec).__name__}{tuple(spec.shape)}: a student has one discrete choice "
+            "or a continuous box per action. Flatten the choices into one Categorical / OneHot action (e.g. a "
+            "product space), or distil one sub-action per student."
+        )
+
+
+def _check_feed_forward(actor: TensorDictModuleBase) -> None:
+    """Refuse a recurrent actor split automatically: its decision reads a memory, not a state."""
+    recurrent = [type(m).__name__ for m in actor.modules() if isinstance(m, (LSTMModule, GRUModule))]
+    if recurrent:
+        raise TeacherSplitError(
+            f"the teacher is recurrent ({recurrent[0]}): a prototype student's decision reads one state, not a "
+            "memory. Pass encoder= a module whose latent carries the memory (e.g. the recurrent module's output "
+            "read from the tensordict its rollout wrote), or distil a feed-forward teacher."
+        )
+
+
 @torch.no_grad()
 def _probe_actions(actor: TensorDictModuleBase, env: EnvBase, clip: ActionClip | None = None) -> None:
     """Run the actor once on a reset of ``env`` and refuse actions the env's spec does not
@@ -407,6 +429,8 @@ def wrap_teacher(
             "e.g. TensorDictModule(net, in_keys=['observation'], out_keys=['action'])."
         )
     _freeze(actor)
+    if encoder is None:
+        _check_feed_forward(actor)
     enc, head = _encoder(actor, encoder, latent_key, env)
     _freeze(enc)
 
@@ -420,6 +444,7 @@ def wrap_teacher(
         latent_dim = _first_in_features(head)
     if latent_dim is None:
         raise ValueError("the latent size is unknown: pass env= or latent_dim= to wrap_teacher.")
+    _check_action_space(spec)
     if out_of_bounds not in ("clip", "error"):
         raise ValueError(f"out_of_bounds must be 'clip' or 'error', got {out_of_bounds!r}.")
     device = next(iter((*actor.parameters(), *actor.buffers())), torch.empty(0)).device
