@@ -45,24 +45,17 @@ __all__ = ["HOOKS", "DistillConfig", "Distiller", "NonFiniteLossError"]
 class Distiller:
     """Distil a teacher dataset into a prototype student, or into several at once.
 
-    Epochs of shuffled batches (each member's own seeded permutation of the training rows
-    per epoch) with Adam and an exponential LR decay; the Gumbel schedule sharpens the slot
-    assignment; prototypes are pushed onto real states on the push schedule; the last
-    ``freeze_last`` epochs train only the assignment and W. After each epoch a checkpoint is
-    written atomically to ``out_dir/checkpoint.pt``, so :meth:`fit` resumes where an
-    interrupted run stopped and ends with the same weights as an uninterrupted one (each
-    epoch is seeded from the seed and its number, on a random stream of its own: the
-    caller's ``torch`` random state is left as it was).
+    Epochs of seeded shuffled batches with Adam and an exponential LR decay, the Gumbel
+    schedule sharpening the slot assignment, pushes onto real states on the push schedule,
+    and a last ``freeze_last`` epochs training only the assignment and W. A checkpoint after
+    each epoch (``out_dir/checkpoint.pt``) lets :meth:`fit` resume to the weights of an
+    uninterrupted run; the caller's ``torch`` random state is left as it was.
 
-    :meth:`fit` is the public loop :meth:`restore`, :meth:`run_epoch` until the schedule
-    is done, :meth:`finish`; drivers and users compose those rather than subclass it, attach
-    ops with :meth:`register_op` (at :data:`~torchrl_protopool.training.hooks.HOOKS`) and
-    their state with :meth:`register_state` (the design notes show the API).
-
-    With ``seeds``, one student per seed trains in the same process: independent
-    initialisation, batches and Gumbel noise, but one vmapped forward/backward for all
-    (TorchRL's ensemble idiom, ``convert_to_functional(..., expand_dim=n)``), which on a
-    CPU costs little more than one student: the per-step overhead is shared.
+    :meth:`fit` is :meth:`restore`, :meth:`run_epoch` until the schedule is done, then
+    :meth:`finish`: drivers and users compose those, attach ops with :meth:`register_op`
+    and their state with :meth:`register_state` (the design notes show the API). With
+    ``seeds``, one student per seed trains in one vmapped forward/backward (TorchRL's
+    ensemble idiom), each with its own initialisation, batches and Gumbel noise.
 
     Args:
         student: the student to train (its head is re-initialised from the seed); with
@@ -88,12 +81,9 @@ class Distiller:
         split: ``(training rows, held-out rows, held-out episodes)`` instead of
             :func:`~torchrl_protopool.data.episode_split`'s by ``config.val_fraction``: rows in
             neither are never trained on (e.g. states kept aside to compare this student with others).
-        compile: run the one-student step's loss and its backward through ``torch.compile``
-            (Inductor; on a CPU it needs a C++ compiler; the benchmarks page says when it
-            pays). Runs stay deterministic and resume bit-identically, and the Gumbel noise is
-            drawn as without it, but the fused arithmetic rounds differently: not the same
-            weights as an eager run, so a run should not change it midway. Several ``seeds``
-            (the vmapped step) are refused, as is the CPU without a C++ compiler.
+        compile: run the one-student step through ``torch.compile`` (on a CPU it needs a C++
+            compiler; one seed only): deterministic and resumable, but rounding differently
+            from an eager run (the design notes say more).
 
     Examples:
         >>> distiller = Distiller(student, dataset, DistillConfig(epochs=30), out_dir="runs/s0")
@@ -215,10 +205,9 @@ class Distiller:
                 call ``fit`` again to continue.
 
         Returns:
-            One dict per epoch trained so far: the loss terms and ``loss`` (averaged over
-            the members when several seeds train), ``member_loss`` (each member's total),
-            ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``pushed``, ``reseeded``
-            (per member, the prototypes the collapse guard re-seeded after that epoch's push).
+            The history: per epoch, the loss terms and ``loss`` (the members' mean),
+            ``member_loss``, ``epoch``, ``lr``, ``gumbel_scale``, ``gumbel_tau``, ``pushed``,
+            ``reseeded`` (per member, the prototypes the collapse guard re-seeded).
         """
         with run_lock(self.out_dir if self.writer else None):  # one writer per run folder
             if not (self._started and resume):  # a second fit() on this object just continues
@@ -317,12 +306,9 @@ class Distiller:
                 write_text_atomic(self.out_dir / "fidelity.json", json.dumps(self.fidelity, indent=2))
 
     def adopt(self, head_state: dict, val_fidelity: float) -> None:
-        """Keep ``head_state`` as the run's student instead of its own best epoch, then
-        :meth:`finish` with it (``student.pt``, the fidelity gate).
-
-        For a head of the same student trained elsewhere on the same held-out split (the
-        size search's candidate, when it came out more faithful than its full retrain). The
-        checkpoint keeps the run's own best: a resumed ``fit()`` ends with it again."""
+        """:meth:`finish` with ``head_state`` (of the same student, trained elsewhere on the
+        same split: the size search's candidate) instead of the run's own best epoch, which
+        the checkpoint keeps."""
         if self.stacked:
             raise ValueError("adopt() replaces the one student of a run; this run trains several seeds.")
         self._kept[0] = (val_fidelity, head_state)
