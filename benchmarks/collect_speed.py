@@ -32,7 +32,7 @@ import matplotlib
 import torch
 
 from torchrl_protopool import Teacher, collect_teacher_dataset, make_env, wrap_teacher
-from torchrl_protopool.data.collect import _area_interpolate, _shrink_frame
+from torchrl_protopool.data.frames import area_interpolate, shrink_frame
 from torchrl_protopool.evaluation import mean_se
 from torchrl_protopool.teachers import load_demo_teacher
 
@@ -47,7 +47,7 @@ def plain_gym_fps(
     steps: int,
     seed: int,
     frame_size: tuple[int, int] | None,
-    shrink: Callable[[torch.Tensor, tuple[int, int]], torch.Tensor] = _shrink_frame,
+    shrink: Callable[[torch.Tensor, tuple[int, int]], torch.Tensor] = shrink_frame,
 ) -> float:
     """Steps/s of a bare gymnasium loop: obs → teacher logits → argmax → step; with
     ``frame_size``, each step's frame rendered and shrunk by ``shrink``."""
@@ -94,7 +94,7 @@ def sweep(args: argparse.Namespace, teacher: Teacher) -> dict:
                 row = {"envs": envs, "collect_fps": fps, "plain_fps": plain, "ratio": fps / plain, "states": states}
                 if frame_size is not None:
                     # shrinking as a plain loop would write it: F.interpolate(mode="area")
-                    slower = plain_gym_fps(net, states, args.seed + repeat, frame_size, _area_interpolate)
+                    slower = plain_gym_fps(net, states, args.seed + repeat, frame_size, area_interpolate)
                     row.update(plain_interpolate_fps=slower, ratio_interpolate=fps / slower)
                 runs[kind][n].append(row)
                 print(f"repeat {repeat} {kind} num_envs={n}: {fps:.0f} vs {plain:.0f} states/s = {fps / plain:.3f}")

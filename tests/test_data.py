@@ -17,9 +17,12 @@ from tensordict import TensorDict
 from torchrl.envs import ExplorationType, GymWrapper, SerialEnv, set_exploration_type
 
 from torchrl_protopool import DatasetError, TeacherDataset, collect_teacher_dataset, make_env, wrap_teacher
-from torchrl_protopool.data import collect
-from torchrl_protopool.data.collect import _shrink_frame
+from torchrl_protopool.data import scratch_rows
+from torchrl_protopool.data.collectors import whole_episodes
+from torchrl_protopool.data.frames import framed, shrink_frame
+from torchrl_protopool.data.scratch_rows import ScratchRows
 from torchrl_protopool.data.teacher_dataset import new_buffer
+from torchrl_protopool.data.vector_envs import EpisodeBudget, batched_env
 from torchrl_protopool.envs import with_counters
 from torchrl_protopool.teachers import build_ppo_actor
 
@@ -118,7 +121,7 @@ def test_frames_are_stored_small(tmp_path):
     assert frames.shape == (len(data), 20, 30, 3) and frames.dtype == torch.uint8
     assert frames.float().std() > 0
     pixels = torch.arange(4 * 6 * 3, dtype=torch.uint8).reshape(1, 4, 6, 3)
-    assert torch.equal(_shrink_frame(pixels, (2, 3))[0, 0, 0], pixels[0, :2, :2].float().mean((0, 1)).round().byte())
+    assert torch.equal(shrink_frame(pixels, (2, 3))[0, 0, 0], pixels[0, :2, :2].float().mean((0, 1)).round().byte())
 
 
 @pytest.mark.parametrize(
@@ -130,7 +133,7 @@ def test_frames_shrink_to_the_area_means_interpolate_gives(shape, size):
     int16 could sum), F.interpolate elsewhere: the same bytes as F.interpolate(mode="area")."""
     pixels = torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
     area = torch.nn.functional.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
-    assert torch.equal(_shrink_frame(pixels, size), area.round().byte().permute(0, 2, 3, 1))
+    assert torch.equal(shrink_frame(pixels, size), area.round().byte().permute(0, 2, 3, 1))
 
 
 def test_batched_envs_play_only_the_episodes_they_keep(teacher, monkeypatch):
@@ -156,9 +159,9 @@ def test_batched_envs_play_only_the_episodes_they_keep(teacher, monkeypatch):
     assert data.meta["episodes"] == 5 and calls["reset"] == 9 and calls["step"] == len(data) + 9
     calls.update(step=0, reset=0, render=0)
     factory = functools.partial(make_env, "LunarLander-v3", from_pixels=True)
-    framed = collect_teacher_dataset(factory, teacher, 3, seed=2, num_envs=2, frame_size=(20, 30), progress=False)
+    with_frames = collect_teacher_dataset(factory, teacher, 3, seed=2, num_envs=2, frame_size=(20, 30), progress=False)
     # with frames the envs reset once more each when they are built, and render on every step
-    assert calls["step"] == len(framed) + calls["reset"] and calls["render"] == calls["step"]
+    assert calls["step"] == len(with_frames) + calls["reset"] and calls["render"] == calls["step"]
 
 
 def test_existing_dataset_is_not_overwritten_silently(dataset, teacher):
@@ -173,7 +176,7 @@ def test_scratch_grows_with_the_rows_not_max_frames(teacher, tmp_path, monkeypat
         sizes.append(size)
         return new_buffer(size, scratch_dir)
 
-    monkeypatch.setattr(collect, "new_buffer", spy)
+    monkeypatch.setattr(scratch_rows, "new_buffer", spy)  # the scratch buffers and the final one
     (tmp_path / "d" / ".scratch").mkdir(parents=True)
     (tmp_path / "d" / ".scratch" / "left-over").write_bytes(b"0" * 1024)  # an interrupted run's
     data = collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 2, tmp_path / "d", progress=False)
@@ -185,13 +188,13 @@ def test_scratch_grows_with_the_rows_not_max_frames(teacher, tmp_path, monkeypat
 
 
 def test_scratch_rows_double_when_full(tmp_path):
-    rows = collect._ScratchRows(tmp_path / "scratch", episodes=2)
+    rows = ScratchRows(tmp_path / "scratch", episodes=2)
     for start in range(0, 70, 10):  # a first "episode" of 10 rows: room for 25, then 50, then 100
         rows.extend(TensorDict({"x": torch.arange(start, start + 10.0)}, [10]))
     assert rows.capacity == 100 and len(rows) == 70
     assert torch.equal(rows.buffer.storage[:70]["x"], torch.arange(70.0))
     assert [p.name for p in (tmp_path / "scratch").iterdir()] == ["rows-3"]  # the smaller ones are deleted
-    stored_together = collect._ScratchRows(None, episodes=8)
+    stored_together = ScratchRows(None, episodes=8)
     stored_together.extend(TensorDict({"x": torch.arange(40.0)}, [40]), episodes=4)  # 10 rows per episode
     assert stored_together.capacity == 100  # 8 episodes of 10 rows, +25 %
 
@@ -301,7 +304,7 @@ def test_batched_envs_keep_whole_episodes_deterministically(teacher):
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         assert torch.equal(teacher.actor(obs.clone())["action"], rows["teacher", "action"].as_subclass(torch.Tensor))
     assert len(set(first.meta["teacher_returns"])) == 6  # the envs play different episodes
-    batched = collect._batched_env(_FACTORY, _FACTORY(), 3, collect._EpisodeBudget(3))
+    batched = batched_env(_FACTORY, _FACTORY(), 3, EpisodeBudget(3))
     assert isinstance(batched.base_env._env, gymnasium.vector.SyncVectorEnv) and batched.batch_size == (3,)
     batched.close()
 
@@ -322,7 +325,7 @@ def _unrecorded_env():
 
 
 def test_envs_gymnasium_cannot_rebuild_step_in_a_serial_env(teacher):
-    batched = collect._batched_env(_unrecorded_env, _unrecorded_env(), 2, collect._EpisodeBudget(2))
+    batched = batched_env(_unrecorded_env, _unrecorded_env(), 2, EpisodeBudget(2))
     assert isinstance(batched, SerialEnv)  # not started yet: nothing to close
     threads = torch.get_num_threads()
     data = collect_teacher_dataset(_unrecorded_env, teacher, 2, seed=1, num_envs=2, progress=False)
@@ -343,27 +346,27 @@ def test_batched_episodes_come_in_the_order_they_end():
     batches = [
         TensorDict({"t": steps[:, s : s + 4], ("next", "done"): done[:, s : s + 4, None]}, [3, 4]) for s in (0, 4)
     ]
-    ends = [episode["t"].tolist() for episode in collect._episodes(batches, whole=False, by_time=True)]
+    ends = [episode["t"].tolist() for episode in whole_episodes(batches, whole=False, by_time=True)]
     assert ends == [[8, 9], [0, 1, 2], [16, 17, 18], [3, 4, 5], [10, 11, 12, 13]]
     # the workers' order (stream by stream within a batch) is kept for their old datasets
-    streams = [episode["t"].tolist() for episode in collect._episodes(batches, whole=False)]
+    streams = [episode["t"].tolist() for episode in whole_episodes(batches, whole=False)]
     assert streams == [[0, 1, 2], [8, 9], [16, 17, 18], [3, 4, 5], [10, 11, 12, 13]]
 
 
 def test_frames_are_shrunk_on_every_step_as_stored_before():
-    """_ShrinkPixels keeps the frame of each state, shrunk as an episode's frames were
+    """ShrinkPixels keeps the frame of each state, shrunk as an episode's frames were
     afterwards, and drops the full one; a batched collection stores frames too."""
-    plain, framed = make_env("LunarLander-v3", from_pixels=True), make_env("LunarLander-v3", from_pixels=True)
-    framed = collect._framed(framed, (20, 30))
-    assert "pixels" not in framed.observation_spec.keys() and framed.observation_spec["frame"].shape == (20, 30, 3)
+    plain = make_env("LunarLander-v3", from_pixels=True)
+    shrunk = framed(make_env("LunarLander-v3", from_pixels=True), (20, 30))
+    assert "pixels" not in shrunk.observation_spec.keys() and shrunk.observation_spec["frame"].shape == (20, 30, 3)
     plain.set_seed(4)
-    framed.set_seed(4)
+    shrunk.set_seed(4)
     torch.manual_seed(0)
     full = plain.rollout(5)
     torch.manual_seed(0)
-    small = framed.rollout(5)
-    assert "pixels" not in small.keys(True) and torch.equal(small["frame"], _shrink_frame(full["pixels"], (20, 30)))
-    assert torch.equal(small["next", "frame"], _shrink_frame(full["next", "pixels"], (20, 30)))
+    small = shrunk.rollout(5)
+    assert "pixels" not in small.keys(True) and torch.equal(small["frame"], shrink_frame(full["pixels"], (20, 30)))
+    assert torch.equal(small["next", "frame"], shrink_frame(full["next", "pixels"], (20, 30)))
     factory = functools.partial(make_env, "LunarLander-v3", from_pixels=True)
     torch.manual_seed(0)
     crasher = wrap_teacher(build_ppo_actor(plain), env=plain)

@@ -176,7 +176,7 @@ def test_read_only_maps_keep_their_file_and_pickle_as_from_filename(tmp_path):
 
 
 def test_the_private_fields_of_torchrl_gym_wrapper_that_collection_reads():
-    """``collect._gym_vector_env`` rebuilds the vector env from the wrapper's gymnasium env and
+    """``vector_envs.gym_vector_env`` rebuilds the vector env from the wrapper's gymnasium env and
     action encoding, which ``GymWrapper`` keeps only as ``_env`` and
     ``_categorical_action_encoding`` (it has no public accessor): they must still be those."""
     made = gymnasium.make("CartPole-v1")
