@@ -408,3 +408,18 @@ def test_overwrite_builds_the_new_dataset_aside(teacher, tmp_path, monkeypatch):
     assert torch.equal(kept.all_rows["latent"].as_subclass(torch.Tensor), old_latents)
     new = collect_teacher_dataset(make_env("LunarLander-v3"), teacher, 2, path, seed=1, overwrite=True, progress=False)
     assert new.meta["episodes"] == 2 and TeacherDataset.load(path).meta["episodes"] == 2
+
+
+def test_a_users_env_without_the_counters_is_collected(teacher, tmp_path):
+    """An env the library did not build (no RewardSum, no StepCounter), alone or as a factory
+    of batched envs: the counters collection reads are added, not assumed."""
+    import functools
+
+    from torchrl.envs import GymEnv
+
+    alone = collect_teacher_dataset(GymEnv("LunarLander-v3"), teacher, 1, tmp_path / "alone", seed=2, progress=False)
+    factory = functools.partial(GymEnv, "LunarLander-v3")
+    batched = collect_teacher_dataset(factory, teacher, 2, tmp_path / "batched", seed=2, num_envs=2, progress=False)
+    for data in (alone, batched):
+        assert len(data) > 0 and len(data.meta["teacher_returns"]) == data.meta["episodes"]
+        assert data.all_rows["step"].min() == 0

@@ -12,6 +12,7 @@ dataset (:mod:`~torchrl_protopool.data.scratch_rows`, :func:`_saved`), with its 
 
 from __future__ import annotations
 
+import functools
 import shutil
 from collections.abc import Callable, Iterator
 from itertools import islice
@@ -26,12 +27,13 @@ from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
 from torchrl_protopool.data.collectors import acting_policy, local_collector, whole_episodes, worker_collector
+from torchrl_protopool.data.episodes import counted_env
 from torchrl_protopool.data.format import FORMAT, DatasetError
 from torchrl_protopool.data.frames import PIXELS, framed_factory
 from torchrl_protopool.data.scratch_rows import ScratchRows, compact
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
 from torchrl_protopool.data.vector_envs import EpisodeBudget
-from torchrl_protopool.envs import keep_num_threads
+from torchrl_protopool.envs import keep_num_threads, with_counters
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
 
@@ -140,6 +142,8 @@ def collect_teacher_dataset(
         (8, [0, 1, 2, 3, 4, 5, 6, 7])
     """
     exploration_type, epsilon = _acting_mode(exploration_type, epsilon, teacher)
+    # a user's env may lack the step counter and return sum read below: added where missing
+    env = with_counters(env) if isinstance(env, EnvBase) else functools.partial(counted_env, env)
     probe = _checked_env(env, episodes, num_envs, workers, ray_address, frame_size, path, overwrite)
     device = _teacher_device(teacher, device)
     policy, collector_mode = acting_policy(teacher, exploration_type, epsilon)
@@ -202,7 +206,7 @@ def _gather(
     returns, waiting = [], []  # waiting: ended episodes, labelled and stored together
     try:
         for index, episode in enumerate(tqdm(islice(stream, episodes), total=episodes, disable=not progress)):
-            returns.append(float(episode["next", "episode_reward"][-1]))
+            returns.append(float(episode["next", keys.EPISODE_REWARD][-1]))
             waiting.append(_numbered(episode, index))
             if sum(len(e) for e in waiting) >= _LABEL_ROWS:
                 _store(rows, waiting, teacher, frame_size)
@@ -292,7 +296,7 @@ def _checked_env(
 def _numbered(episode: TensorDictBase, index: int) -> TensorDictBase:
     """``episode`` with its index and the step of each state in it."""
     episode[keys.EPISODE] = torch.full((len(episode),), index, dtype=torch.long)
-    episode[keys.STEP] = episode["step_count"].reshape(-1)
+    episode[keys.STEP] = episode[keys.STEP_COUNT].reshape(-1)
     return episode
 
 
