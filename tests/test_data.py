@@ -423,3 +423,27 @@ def test_a_users_env_without_the_counters_is_collected(teacher, tmp_path):
     for data in (alone, batched):
         assert len(data) > 0 and len(data.meta["teacher_returns"]) == data.meta["episodes"]
         assert data.all_rows["step"].min() == 0
+
+
+def test_the_dataset_records_how_often_the_labels_were_clipped(continuous_teacher, tmp_path):
+    """A continuous actor whose actions leave the box: collected labels are clipped (the
+    action the env executes), the dataset says how often, and a warning says so."""
+    from torch import nn
+    from torchrl.modules import Actor
+
+    from torchrl_protopool import wrap_teacher
+
+    env = make_env("LunarLanderContinuous-v3")
+    net = nn.Sequential(nn.Linear(8, 16), nn.Tanh(), nn.Linear(16, 2))
+    with torch.no_grad():
+        net[-1].weight.zero_()
+        net[-1].bias.copy_(torch.tensor([3.0, -0.5]))  # the main engine always beyond its bound
+    with pytest.warns(UserWarning, match="clipped into the box"):
+        leaving = wrap_teacher(Actor(net, spec=env.action_spec), env=env)
+    with pytest.warns(UserWarning, match=r"on 50\.0% of the action entries"):
+        data = collect_teacher_dataset(env, leaving, 1, tmp_path / "clipped", seed=0, progress=False)
+    assert data.meta["clipped_labels"] == pytest.approx(0.5)
+    assert data.labels()[:, 0].max() == 1.0
+    inside = collect_teacher_dataset(make_env("LunarLanderContinuous-v3"), continuous_teacher, 1, tmp_path / "in",
+                                     seed=0, progress=False)  # fmt: skip
+    assert inside.meta["clipped_labels"] == 0.0

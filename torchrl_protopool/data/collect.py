@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import shutil
+import warnings
 from collections.abc import Callable, Iterator
 from itertools import islice
 from pathlib import Path
@@ -153,6 +154,7 @@ def collect_teacher_dataset(
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # left by an interrupted collection
     rows = ScratchRows(scratch, episodes)
+    clipped = _clip_counts(teacher)
     try:
         with isolated_rng(seed):
             common = {
@@ -162,15 +164,12 @@ def collect_teacher_dataset(
             }
             remote = workers > 1 or ray_address is not None
             budget = EpisodeBudget(episodes)  # the in-process vector env's (not the workers')
-            if remote:
-                framed = framed_factory(env, frame_size)
-                collector = worker_collector(
-                    framed, probe, policy, frames_per_batch, seed, workers, ray_address, common
-                )
-            else:
-                collector = local_collector(
-                    env, probe, policy, frames_per_batch, seed, num_envs, frame_size, common, budget
-                )
+            collector = (
+                worker_collector(framed_factory(env, frame_size), probe, policy, frames_per_batch, seed, workers,
+                                 ray_address, common)
+                if remote
+                else local_collector(env, probe, policy, frames_per_batch, seed, num_envs, frame_size, common, budget)
+            )  # fmt: skip
             stream = whole_episodes(
                 collector, whole=not remote and num_envs == 1, by_time=num_envs > 1, idle=budget.idle
             )
@@ -182,6 +181,7 @@ def collect_teacher_dataset(
             )
         meta = _meta(teacher, len(rows), returns, exploration_type, epsilon, seed)
         meta.update(num_envs=num_envs, workers=workers)  # each count keeps other episodes for a seed
+        meta.update(_clip_record(teacher, clipped))
         return _saved(rows, meta, path, scratch)
     except BaseException:
         if made:
@@ -342,6 +342,28 @@ def _meta(
         "exploration": epsilon if epsilon > 0 else legacy,
         "seed": seed,
     }
+
+
+def _clip_counts(teacher: Teacher) -> tuple[int, int]:
+    clip = teacher.action_clip
+    return (clip.clipped, clip.seen) if clip is not None else (0, 0)
+
+
+def _clip_record(teacher: Teacher, before: tuple[int, int]) -> dict:
+    """How often the labels were clipped into the env's box since ``before`` (``meta.json``'s
+    ``clipped_labels``, with a warning when any was): a teacher wrapped without a clip records nothing."""
+    if teacher.action_clip is None:
+        return {}
+    clipped, seen = (now - then for now, then in zip(_clip_counts(teacher), before, strict=True))
+    fraction = clipped / max(seen, 1)
+    if clipped:
+        warnings.warn(
+            f"the teacher's actions left the env's action box on {fraction:.1%} of the action entries collected: "
+            "they are labelled clipped into it, as the env executes them (wrap_teacher(out_of_bounds='error') "
+            "refuses such a teacher).",
+            stacklevel=3,
+        )
+    return {"clipped_labels": fraction}
 
 
 def _jsonable(key: NestedKey) -> str | list[str]:
