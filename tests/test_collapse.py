@@ -8,7 +8,7 @@ import torch
 from torchrl_protopool import CheckpointError, DistillConfig, Distiller, PushSchedule, SharedPWNet
 from torchrl_protopool.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_protopool.explain import interpretability_metrics
-from torchrl_protopool.training import distiller as distiller_module
+from torchrl_protopool.training import init as init_module
 from torchrl_protopool.training.collapse import assignment_collapse, reseed_collapsed, worst_fit_states
 from torchrl_protopool.training.init import init_prototypes
 
@@ -98,7 +98,7 @@ def test_a_healthy_student_is_left_untouched(teacher, dataset):
 
 def _collapsing_start(monkeypatch):
     """Distiller's k-means start, then every action's slots on the same prototypes."""
-    monkeypatch.setattr(distiller_module, "align_assignment", _collapse)
+    monkeypatch.setattr(init_module, "align_assignment", _collapse)
 
 
 def _config(guard):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -34,8 +33,9 @@ from torchrl_protopool.training.config import (
 )
 from torchrl_protopool.training.ensemble import from_stacked, to_stacked
 from torchrl_protopool.training.hooks import HOOKS, Hooks, make_logger
-from torchrl_protopool.training.init import align_assignment, init_prototypes
+from torchrl_protopool.training.init import initialise_heads
 from torchrl_protopool.training.push import push_prototypes
+from torchrl_protopool.training.schedules import push_plan
 from torchrl_protopool.training.steps import NonFiniteLossError, check_finite, checked_loss, epoch_batches, member_means
 from torchrl_protopool.training.validation import HeldOut
 
@@ -180,20 +180,12 @@ class Distiller:
             if resumed:
                 self._restore(ckpt)
             else:
-                self._initialise()
-        self._to_stacked()
+                self._reset_state()
+                heads = [s.head for s in self.students]
+                initialise_heads(heads, self.seeds, self.dataset, self.config, self.train_rows, self.movable_prototypes)
+        to_stacked(self.loss_module, self.students)
         self._started = True
         return resumed
-
-    def _initialise(self) -> None:
-        self._reset_state()
-        for student, seed in zip(self.students, self.seeds, strict=True):
-            torch.manual_seed(seed)
-            student.head.reset_parameters()
-            if self.movable_prototypes:
-                init_prototypes(student.head, self.dataset, self.config.init, seed, rows=self.train_rows)
-                if self.config.init == "kmeans" and self.config.align_assignment:
-                    align_assignment(student.head)
 
     def fit(self, resume: bool = True, until_epoch: int | None = None) -> list[dict]:
         """Train: :meth:`restore`, :meth:`run_epoch` until the schedule is done, :meth:`finish`.
@@ -254,11 +246,11 @@ class Distiller:
 
     def _push_scheduled(self, e: int) -> tuple[bool, list[int]]:
         """Push every student if epoch ``e`` is a push epoch; per student, the re-seeded count."""
-        self._from_stacked()
+        from_stacked(self.loss_module, self.students)
         pushed = e in self.push_epochs
         reseeded = [self.push(student.head) if pushed else 0 for student in self.students]
         if pushed:
-            self._to_stacked()
+            to_stacked(self.loss_module, self.students)
         return pushed, reseeded
 
     def _record(self, stats: dict) -> None:
@@ -298,7 +290,7 @@ class Distiller:
             if self.out_dir is not None and self.writer:
                 student.trained_on = self.fingerprint
                 student.save(self.out_dir / ("student.pt" if not self.stacked else f"student_seed{seed}.pt"))
-        self._to_stacked()
+        to_stacked(self.loss_module, self.students)
         self.fidelity = self._gate()
         if self.out_dir is not None and self.writer:
             write_text_atomic(self.out_dir / "history.json", json.dumps(self.history, indent=2))
@@ -369,7 +361,7 @@ class Distiller:
             for student in self.students:
                 student.head.set_gumbel(scale, tau)
                 student.head.freeze_representation(e >= cfg.epochs - cfg.freeze_last)
-            self._to_stacked()
+            to_stacked(self.loss_module, self.students)
         return scale, tau
 
     def push(self, head: PrototypeHead) -> int:
@@ -444,19 +436,13 @@ class Distiller:
         return self.students[0]
 
     def _plan_pushes(self, student: StudentPolicy) -> None:
-        """The epochs that push the prototypes, and the first epoch the kept one may be."""
-        cfg, head = self.config, student.head
         # prototype machinery only where there are prototypes that move (not PW-Net, not BC-MLP)
-        self.has_prototypes = isinstance(head, PrototypeHead)
-        self.movable_prototypes = self.has_prototypes and head.train_prototypes
-        push = cfg.push
-        if getattr(student, "push_at_end_only", False):  # PW-Net*: defined by its one push, at the end
-            push = dataclasses.replace(push, final_only=True)
-        schedule = push.epochs(cfg.epochs, cfg.freeze_last)
-        self.push_epochs = set(schedule) if self.movable_prototypes else set()
-        last_push = max(self.push_epochs, default=-1)
-        #: the first epoch :meth:`keepable` may accept
-        self.first_keepable = max(last_push + 1, cfg.epochs - cfg.freeze_last)
+        self.has_prototypes = isinstance(student.head, PrototypeHead)
+        self.movable_prototypes = self.has_prototypes and student.head.train_prototypes
+        #: the epochs that push, and the first epoch :meth:`keepable` may accept
+        self.push_epochs, self.first_keepable = push_plan(
+            self.config, self.movable_prototypes, getattr(student, "push_at_end_only", False)
+        )
 
     def _reset_state(self) -> None:
         cfg = self.config
@@ -469,14 +455,6 @@ class Distiller:
         self._kept: list[tuple[float, dict] | None] = [None] * len(self.seeds)
         self.epoch = 0
         self._started = False
-
-    def _to_stacked(self) -> None:
-        if self.stacked:  # one student: the loss holds its own parameters
-            to_stacked(self.loss_module, self.students)
-
-    def _from_stacked(self) -> None:
-        if self.stacked:
-            from_stacked(self.loss_module, self.students)
 
     @property
     def checkpoint_path(self) -> Path | None:

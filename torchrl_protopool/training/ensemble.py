@@ -17,7 +17,10 @@ __all__ = ["from_stacked", "to_stacked"]
 @torch.no_grad()
 def to_stacked(loss_module: PrototypeDistillationLoss, students: Sequence[StudentPolicy]) -> None:
     """Copy the students' parameters, buffers and trainable flags into the loss's stacked
-    parameters (after per-student work: init, push, schedules)."""
+    parameters (after per-student work: init, push, schedules); nothing for one student,
+    whose own parameters the loss holds."""
+    if len(students) == 1:
+        return
     stacked = loss_module.student_network_params
     for i, student in enumerate(students):
         for key, value in TensorDict.from_module(student.prototype_module).items(True, True):
@@ -29,7 +32,9 @@ def to_stacked(loss_module: PrototypeDistillationLoss, students: Sequence[Studen
 
 @torch.no_grad()
 def from_stacked(loss_module: PrototypeDistillationLoss, students: Sequence[StudentPolicy]) -> None:
-    """Copy the trained stacked parameters back into each student."""
+    """Copy the trained stacked parameters back into each student (nothing for one)."""
+    if len(students) == 1:
+        return
     stacked = loss_module.student_network_params
     for i, student in enumerate(students):
         for key, value in TensorDict.from_module(student.prototype_module).items(True, True):

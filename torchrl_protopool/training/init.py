@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -11,7 +13,7 @@ from sklearn.cluster import KMeans
 from torchrl_protopool.data import TeacherDataset, action_groups
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 
-__all__ = ["align_assignment", "init_prototypes", "kmeans_centroids"]
+__all__ = ["align_assignment", "init_prototypes", "initialise_heads", "kmeans_centroids"]
 
 
 def kmeans_centroids(
@@ -114,3 +116,20 @@ def align_assignment(head: PrototypeHead, strength: float = 1.0) -> None:
     n_actions = head.num_actions
     for m in range(min(head.num_prototypes, n_actions * head.num_slots)):
         head.assignment_logits[m % n_actions, m, m // n_actions] += strength
+
+
+def initialise_heads(
+    heads: Sequence[PrototypeHead], seeds: Sequence[int], dataset: TeacherDataset, config: Any, rows: torch.Tensor,
+    movable: bool,
+) -> None:  # fmt: skip
+    """Re-initialise each head from its seed (torch's global generator: call it inside
+    :func:`~torchrl_protopool.seeding.isolated_rng`); with ``movable`` prototypes, place them
+    on the dataset ``rows`` as ``config.init`` says, and with k-means and
+    ``config.align_assignment`` start each slot on the prototype made for it."""
+    for head, seed in zip(heads, seeds, strict=True):
+        torch.manual_seed(seed)
+        head.reset_parameters()
+        if movable:
+            init_prototypes(head, dataset, config.init, seed, rows=rows)
+            if config.init == "kmeans" and config.align_assignment:
+                align_assignment(head)

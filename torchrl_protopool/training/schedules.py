@@ -3,10 +3,12 @@ prototypes onto real states."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
-__all__ = ["GumbelSchedule", "PushSchedule"]
+__all__ = ["GumbelSchedule", "PushSchedule", "push_plan"]
 
 
 @dataclass(frozen=True)
@@ -83,3 +85,20 @@ class PushSchedule:
             return [last_free]
         stop = min(self.stop if self.stop is not None else last_free - 1, last_free)
         return sorted({*range(self.start, stop + 1, self.every), last_free})
+
+
+def push_plan(config: Any, movable: bool, final_only: bool = False) -> tuple[set[int], int]:
+    """``(push epochs, first keepable epoch)`` of a run with ``config`` (a
+    :class:`~torchrl_protopool.training.DistillConfig`): no push where the prototypes do not
+    move (``movable=False``: PW-Net, BC-MLP), only the last one for ``final_only`` (PW-Net*);
+    the kept model is from an epoch after the last push and in the frozen phase.
+
+    Examples:
+        >>> from torchrl_protopool.training import DistillConfig
+        >>> pushes, first = push_plan(DistillConfig(epochs=10, freeze_last=2), movable=True, final_only=True)
+        >>> sorted(pushes), first
+        ([7], 8)
+    """
+    push = dataclasses.replace(config.push, final_only=True) if final_only else config.push
+    epochs = set(push.epochs(config.epochs, config.freeze_last)) if movable else set()
+    return epochs, max(max(epochs, default=-1) + 1, config.epochs - config.freeze_last)
