@@ -29,7 +29,7 @@ from torchrl_protopool import (
 from torchrl_protopool.cli import main
 from torchrl_protopool.data.teacher_dataset import new_buffer
 from torchrl_protopool.explain import plot_size_search
-from torchrl_protopool.training import LowFidelityWarning
+from torchrl_protopool.training import FidelityGate, LowFidelityWarning
 from torchrl_protopool.training.sizing import SEARCH_FILE
 from torchrl_protopool.workflows import distill_run
 
@@ -298,3 +298,28 @@ def test_the_default_sizes_follow_the_number_of_actions():
     sizes = sorted({p for p, _ in SizeSearchConfig().candidates(17)})
     assert sizes == [17, 34, 68, 136]  # up to 8 per dimension
     assert SizeSearchConfig(max_prototypes=40).candidates(17)[-1] == (34, 3)
+
+
+def test_with_an_env_a_candidate_must_also_hold_against_the_teacher_in_it(teacher, dataset, tmp_path):
+    """Offline is the fast filter; the env has the last word: a candidate within tolerance is
+    played against the teacher, and counts only if it does not fall short there."""
+    from torchrl_protopool import make_env
+    from torchrl_protopool.training import ClosedLoopGate
+
+    config = DistillConfig(epochs=4, freeze_last=1, val_fraction=0.5)
+    lenient = FidelityGate(ratio=100.0, accuracy_gap=1.0, mse_gap=1.0)  # every candidate passes offline
+
+    def search(gate: ClosedLoopGate, out: str) -> PoolSizeSearch:
+        sizing = SizeSearchConfig(prototypes=(4, 8), slots=(2,), epochs=2, tolerance=lenient, closed_loop=gate,
+                                  closed_loop_episodes=2)  # fmt: skip
+        return PoolSizeSearch(teacher, dataset, config, sizing, out_dir=tmp_path / out, logger=None, progress=False,
+                              env_factory=lambda: make_env("LunarLander-v3"))  # fmt: skip
+
+    judged = search(ClosedLoopGate(), "judged")
+    judged.search()
+    first = judged.candidates[0]
+    assert first["within_tolerance"] == first["closed_loop"]["passed"] and first["closed_loop"]["episodes"] == 2
+    impossible = search(ClosedLoopGate(ratio=5.0), "impossible")  # five times the teacher's return
+    with pytest.warns(LowFidelityWarning, match="held in the env"):
+        impossible.search()
+    assert [c["closed_loop"]["passed"] for c in impossible.candidates] == [False, False]

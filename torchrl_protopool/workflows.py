@@ -125,7 +125,7 @@ def distill_run(
     common = {"out_dir": out_dir, "logger": logger, "progress": progress, "device": device, "compile": compile}
     search = None
     if isinstance(size, SizeSearchConfig):
-        search = _search(teacher, dataset, config, size, common, resume)
+        search = _search(teacher, dataset, config, size, common | {"env_factory": env_factory}, resume)
         size = search.chosen
     with isolated_rng():  # its initial weights draw from torch's generator (the Distiller re-draws them)
         student = SharedPWNet(teacher, *(size or (None, None)))

@@ -27,23 +27,26 @@ import dataclasses
 import json
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from torchrl.envs import EnvBase
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
 from torchrl_protopool.checkpoint import CheckpointError, write_text_atomic
 from torchrl_protopool.data import TeacherDataset
+from torchrl_protopool.data.episodes import run_episodes
 from torchrl_protopool.distributed import world
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import Teacher
-from torchrl_protopool.seeding import isolated_rng
+from torchrl_protopool.seeding import derive, isolated_rng
 from torchrl_protopool.training.config import DistillConfig, dataset_fingerprint
 from torchrl_protopool.training.distiller import Distiller
-from torchrl_protopool.training.gate import FidelityGate, LowFidelityWarning
+from torchrl_protopool.training.gate import ClosedLoopGate, FidelityGate, LowFidelityWarning
 
 __all__ = ["SEARCH_FILE", "PoolSizeSearch", "SizeSearchConfig"]
 
@@ -86,6 +89,10 @@ class SizeSearchConfig:
     epochs: int = 50
     patience: int = 5
     tolerance: FidelityGate = field(default_factory=_search_tolerance)
+    # with an env (PoolSizeSearch(env_factory=)), a candidate within tolerance must also pass
+    # this in that many episodes of it and of the teacher (0: judged offline only)
+    closed_loop: ClosedLoopGate = field(default_factory=ClosedLoopGate)
+    closed_loop_episodes: int = 5
 
     def __post_init__(self) -> None:
         sizes = [*self.slots, *(self.prototypes or ()), self.max_prototypes or 1, self.epochs, self.patience]
@@ -134,6 +141,9 @@ class PoolSizeSearch:
         device: where the heads train (as :class:`Distiller`'s).
         in_memory: as :class:`Distiller`'s.
         compile: as :class:`Distiller`'s (each candidate compiles its own step).
+        env_factory: an env of the teacher: a candidate within tolerance offline is then also
+            played against the teacher (``sizing.closed_loop``, ``closed_loop_episodes``), and
+            counts as within tolerance only if it does not fall short there.
 
     Attributes:
         reference: the reference's held-out metric (``"accuracy"`` or ``"mse"``), ``value``
@@ -166,6 +176,7 @@ class PoolSizeSearch:
         device: torch.device | str | None = None,
         in_memory: bool | None = None,
         compile: bool = False,
+        env_factory: Callable[[], EnvBase] | None = None,
     ) -> None:
         self.teacher, self.dataset = teacher, dataset
         self.config = config or DistillConfig()
@@ -181,6 +192,8 @@ class PoolSizeSearch:
         self.chosen: tuple[int, int] | None = None
         self.kept: dict | None = None
         self._heads: dict[tuple[int, int], tuple[float, dict] | None] = {}  # each candidate's kept head
+        self.env_factory = env_factory
+        self._teacher_episodes: dict | None = None
 
     @property
     def path(self) -> Path | None:
@@ -354,16 +367,27 @@ class PoolSizeSearch:
         kept = self._kept_values(distiller)
         fidelity = max(kept or [h["val_fidelity"] for h in distiller.history])
         metric = "val_accuracy" if self.teacher.discrete else "val_mse"
-        return {
+        record = {
             "prototypes": prototypes,
             "slots": slots,
             metric: fidelity if self.teacher.discrete else -fidelity,
             "reference": self.reference["value"],
             "within_tolerance": bool(kept) and self._within(max(kept)),
-            "seconds": time.perf_counter() - start,
-            "epochs": distiller.epoch,
-            "stopped": stopped,
         }
+        if record["within_tolerance"] and self.env_factory is not None and self.sizing.closed_loop_episodes:
+            record["closed_loop"] = self._closed_loop(distiller)  # offline was the fast filter
+            record["within_tolerance"] = record["closed_loop"]["passed"]
+        return record | {"seconds": time.perf_counter() - start, "epochs": distiller.epoch, "stopped": stopped}
+
+    def _closed_loop(self, distiller: Distiller) -> dict:
+        """The candidate (its kept head) and the teacher in the env, judged by ``sizing.closed_loop``."""
+        if distiller.epoch < distiller.config.epochs:
+            distiller.finish()  # its kept head into its student, at home
+        seed, episodes = derive(self.config.seed, "evaluation"), self.sizing.closed_loop_episodes
+        if self._teacher_episodes is None:  # the same for every candidate: played once
+            self._teacher_episodes = run_episodes(self.env_factory, self.teacher.actor, episodes, seed=seed)
+        student = run_episodes(self.env_factory, distiller.student, episodes, seed=seed, teacher=self.teacher)
+        return self.sizing.closed_loop.judge(self._teacher_episodes, student)
 
     def _measure_reference(self, distiller: Distiller) -> None:
         """The reference's held-out error, measured once for the whole search (and saved)."""
@@ -421,7 +445,8 @@ class PoolSizeSearch:
         warnings.warn(
             LowFidelityWarning(
                 f"no pool up to P{self.candidates[-1]['prototypes']}-S{self.candidates[-1]['slots']} came within "
-                f"tolerance of the MLP head's held-out {metric} ({self.reference['value']:.4g}): chose the most "
+                f"tolerance of the MLP head's held-out {metric} ({self.reference['value']:.4g})"
+                f"{' and held in the env' if any('closed_loop' in c for c in self.candidates) else ''}: chose the most "
                 f"faithful, P{best['prototypes']}-S{best['slots']} ({best['val_' + metric]:.4g}). Allow larger pools "
                 "(max_prototypes, --max-prototypes), train candidates longer, or follow with online rounds (--online)."
             ),
