@@ -26,7 +26,7 @@ from typing import Any
 
 from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.errors import ProtopoolError
-from torchrl_protopool.teachers import BUNDLED_TEACHERS, SB3_PREFIX, TEACHER_LOADERS
+from torchrl_protopool.teachers import BUNDLED_TEACHERS, SB3_PREFIX, TEACHER_LOADERS, parse_sb3_spec
 
 __all__ = [
     "METRICS_FILE",
@@ -60,8 +60,8 @@ def _is_teacher_name(teacher: str) -> bool:
 
 def _sb3_absolute(teacher: str) -> str:
     """An ``sb3:ENV_ID:PATH`` spec with its path made absolute (the next command may run elsewhere)."""
-    env_id, _, path = teacher.removeprefix(SB3_PREFIX).partition(":")
-    return f"{SB3_PREFIX}{env_id}:{Path(path).resolve()}" if path else teacher
+    env_id, path = parse_sb3_spec(teacher)
+    return f"{SB3_PREFIX}{env_id}:{Path(path).resolve()}"
 
 
 def _store(folder: Path, path: str | Path) -> str:

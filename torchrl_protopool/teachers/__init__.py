@@ -43,6 +43,7 @@ __all__ = [
     "load_demo_teacher",
     "load_named_teacher",
     "load_ppo_teacher",
+    "parse_sb3_spec",
     "train_ppo_teacher",
 ]
 
@@ -124,10 +125,21 @@ def _third_party_weights(name: str, weights: str | Path | None) -> Path:
 SB3_PREFIX = "sb3:"
 
 
-def _sb3_teacher(spec: str, vec_normalize: str | Path | None) -> tuple[Teacher, Callable[..., EnvBase]]:
+def parse_sb3_spec(spec: str) -> tuple[str, str]:
+    """``(env id, path)`` of an ``sb3:ENV_ID:PATH`` teacher spec.
+
+    Examples:
+        >>> parse_sb3_spec("sb3:CartPole-v1:runs/dqn.zip")
+        ('CartPole-v1', 'runs/dqn.zip')
+    """
     env_id, sep, path = spec.removeprefix(SB3_PREFIX).partition(":")
-    if not sep or not env_id or not path:
+    if not spec.startswith(SB3_PREFIX) or not sep or not env_id or not path:
         raise ValueError(f"an SB3 teacher is named sb3:ENV_ID:PATH (e.g. sb3:CartPole-v1:dqn.zip), got {spec!r}.")
+    return env_id, path
+
+
+def _sb3_teacher(spec: str, vec_normalize: str | Path | None) -> tuple[Teacher, Callable[..., EnvBase]]:
+    env_id, path = parse_sb3_spec(spec)
     env_factory = functools.partial(make_env, env_id)
     return from_sb3(path, env_factory(), vec_normalize=vec_normalize), env_factory
 

@@ -150,8 +150,11 @@ def from_sb3(model_or_path: Any, env: EnvBase, *, vec_normalize: str | Path | No
             observation, gSDE squashing), with what to do instead.
 
     Examples:
-        >>> from stable_baselines3 import DQN  # doctest: +SKIP
-        >>> teacher = from_sb3("dqn-cartpole.zip", make_env("CartPole-v1"))  # doctest: +SKIP
+        >>> from stable_baselines3 import DQN
+        >>> model = DQN("MlpPolicy", "CartPole-v1", policy_kwargs={"net_arch": [32, 32]})  # or DQN.load(path)
+        >>> teacher = from_sb3(model, make_env("CartPole-v1"))  # or from_sb3("dqn_cartpole.zip", ...)
+        >>> teacher.latent_dim, teacher.num_actions
+        (32, 2)
     """
     try:
         import stable_baselines3  # noqa: F401

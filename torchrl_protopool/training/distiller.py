@@ -41,6 +41,9 @@ from torchrl_protopool.training.validation import HeldOut
 
 __all__ = ["HOOKS", "DistillConfig", "Distiller", "NonFiniteLossError"]
 
+#: the entries of a run's checkpoint state that are the distiller's own
+OWN_STATE = ("validation_episodes", "heads", "optimizer", "scheduler", "epoch", "history", "best")
+
 
 class Distiller:
     """Distil a teacher dataset into a prototype student, or into several at once.
@@ -167,7 +170,7 @@ class Distiller:
         """Save ``obj.state_dict()`` in every checkpoint under ``name``, and hand it back to
         ``obj.load_state_dict`` when :meth:`restore` resumes (as TorchRL's
         ``Trainer.register_module``); ``config``, recorded beside the run's settings."""
-        if name in self.state_dict(registered=False):
+        if name in OWN_STATE:
             raise ValueError(f"{name!r} is a key of the distiller's own state: register under another name.")
         self._registered[name] = (obj, config)
 
@@ -473,20 +476,12 @@ class Distiller:
             **{name: config for name, (_, config) in self._registered.items() if config is not None},
         }
 
-    def state_dict(self, registered: bool = True) -> dict:
-        """The run's state as its checkpoint holds it (with the registered states)."""
-        state = {
-            "validation_episodes": self.val_episodes,
-            "heads": [s.head.state_dict() for s in self.students],
-            "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.scheduler.state_dict(),
-            "epoch": self.epoch,
-            "history": self.history,
-            "best": self._kept,
-        }
-        if registered:
-            state.update({name: obj.state_dict() for name, (obj, _) in self._registered.items()})
-        return state
+    def state_dict(self) -> dict:
+        """The run's state as its checkpoint holds it: :data:`OWN_STATE`, and the registered states."""
+        own = (self.val_episodes, [s.head.state_dict() for s in self.students], self.optimizer.state_dict(),
+               self.scheduler.state_dict(), self.epoch, self.history, self._kept)  # fmt: skip
+        state = dict(zip(OWN_STATE, own, strict=True))
+        return state | {name: obj.state_dict() for name, (obj, _) in self._registered.items()}
 
     def save_checkpoint(self) -> None:
         """Write ``out_dir/checkpoint.pt`` atomically (rank 0 only; nothing without ``out_dir``)."""
