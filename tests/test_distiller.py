@@ -18,6 +18,7 @@ from torchrl_protopool import (
     TeacherDataset,
 )
 from torchrl_protopool.evaluation import dataset_fidelity
+from torchrl_protopool.seeding import derive
 from torchrl_protopool.training import compile as compile_module
 from torchrl_protopool.training.compile import cpp_compiler
 
@@ -201,6 +202,8 @@ def test_held_out_episodes_choose_the_kept_epoch(dataset, teacher, tmp_path):
     cfg = _config(8, val_fraction=0.34, seed=5)
     distiller = Distiller(student, dataset, cfg, out_dir=tmp_path, progress=False)
     history = distiller.fit()
+    train, _, episodes = episode_split(dataset, 0.34, seed=derive(5, "split"))  # the run's own split
+    assert torch.equal(distiller.train_rows, train) and distiller.val_episodes == episodes
     window = [h for h in history if distiller.keepable(h["epoch"])]
     best = max(window, key=lambda h: h["val_accuracy"])
     assert distiller.validation_fidelity(student)["val_accuracy"] == best["val_accuracy"]

@@ -10,7 +10,7 @@ import torch
 
 from torchrl_protopool import DistillConfig, Distiller, SharedPWNet, make_env
 from torchrl_protopool.evaluation import run_episodes
-from torchrl_protopool.seeding import derive
+from torchrl_protopool.seeding import STREAMS, TORCH_STREAMS, derive
 
 
 def _stream_after(fn) -> torch.Tensor:
@@ -51,8 +51,28 @@ def test_every_derived_seed_comes_from_derive():
     assert not hits, f"derive these with seeding.derive(seed, purpose, ...): {hits}"
 
 
-def test_derive_keeps_the_streams_the_results_were_made_with():
-    assert derive(3, "shuffle", 7) == 3 * 1_000_003 + 7 and derive(3, "gumbel", 7) == 3 * 1_000_003 + 8
+def test_derive_pins_the_streams_the_results_were_made_with():
+    assert derive(3, "shuffle", 7) == 3 * 1_000_003 + 7 and derive(3, "gumbel", 7) == 3 * 1_000_003 + 700_007
     assert derive(3, "evaluation") == 10_003 and derive(3, "round_env", 2) == 103_002
     with pytest.raises(ValueError, match="unknown seed purpose"):
         derive(0, "nothing")
+
+
+def _torch_seeds(members: range, epochs: int, rounds: int) -> list[int]:
+    """Every seed a run with these members draws torch's generator from."""
+    counts = {"shuffle": epochs, "gumbel": epochs, "round_mixture": rounds, "round_holdout": rounds}
+    return [
+        derive(seed, purpose, *([i] if purpose in counts else []))
+        for seed in members
+        for purpose in TORCH_STREAMS
+        for i in range(counts.get(purpose, 1))
+    ]
+
+
+@pytest.mark.parametrize("first", [0, 1, 7, 1234])
+def test_no_two_torch_streams_of_a_run_share_a_seed(first):
+    """Epoch e's Gumbel noise once reused member 0's shuffle of epoch e + 1, and seed 0's
+    initial weights its first shuffle: a run's streams must be apart at any epoch and round."""
+    seeds = _torch_seeds(range(first, first + 5), epochs=3_000, rounds=50)
+    assert len(set(seeds)) == len(seeds)
+    assert set(TORCH_STREAMS) <= set(STREAMS)

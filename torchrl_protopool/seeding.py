@@ -19,22 +19,29 @@ from contextlib import contextmanager
 
 import torch
 
-__all__ = ["STREAMS", "derive", "isolated_rng"]
+__all__ = ["STREAMS", "TORCH_STREAMS", "derive", "isolated_rng"]
 
-#: purpose → the seed derived from a run's ``seed`` and the purpose's integers. These are the
-#: derivations the committed results were produced with; "gumbel" of epoch e equals "shuffle"
-#: of member 0 at epoch e + 1 (the two streams overlap), which changing would change every
-#: committed distillation result.
+#: purpose → the seed derived from a run's ``seed`` and the purpose's integers. Each purpose
+#: has its own offset so that no two streams of a run share a seed at any epoch or round a run
+#: can reach (a test checks it): a stream that repeats another's seed repeats its draws.
 STREAMS: dict[str, Callable[..., int]] = {
+    # torch's generator, within one distillation run (a member's seed; epochs and rounds < 100,000)
     "shuffle": lambda seed, epoch: seed * 1_000_003 + epoch,  # a member's permutation of an epoch
-    "gumbel": lambda seed, epoch: seed * 1_000_003 + epoch + 1,  # an epoch's Gumbel noise
-    "reference": lambda seed: seed + 7,  # the fidelity gate's MLP head
-    "evaluation": lambda seed: seed + 10_000,  # evaluation episodes, apart from the collected ones
+    "split": lambda seed: seed * 1_000_003 + 200_000,  # the held-out episodes
+    "prototypes": lambda seed: seed * 1_000_003 + 300_000,  # where a member's prototypes start
     "round_mixture": lambda seed, r: seed * 1_000_003 + 500_000 + r,  # an online round's β draws
+    "round_holdout": lambda seed, r: seed * 1_000_003 + 600_000 + r,  # an online round's held-out episodes
+    "gumbel": lambda seed, epoch: seed * 1_000_003 + 700_000 + epoch,  # an epoch's Gumbel noise
+    "reference": lambda seed: seed * 1_000_003 + 800_000,  # the fidelity gate's MLP head
+    "init": lambda seed: seed * 1_000_003 + 900_000,  # a member's initial weights
+    # env seeds (a space of their own), apart from the collected episodes' seed, seed + i
+    "evaluation": lambda seed: seed + 10_000,  # evaluation episodes
     "round_env": lambda seed, r: seed * 1_000 + 100_000 + r,  # an online round's env
     "round_eval": lambda seed, r: seed + 30_000 + 1_000 * r,  # an online round's evaluation episodes
-    "round_holdout": lambda seed, r: seed * 1_000_003 + 600_000 + r,  # an online round's held-out episodes
 }
+
+#: the purposes whose seeds feed torch's generator (the others seed envs)
+TORCH_STREAMS = ("shuffle", "split", "prototypes", "round_mixture", "round_holdout", "gumbel", "reference", "init")
 
 
 def derive(seed: int, purpose: str, *ints: int) -> int:

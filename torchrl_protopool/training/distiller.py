@@ -133,7 +133,7 @@ class Distiller:
         self.fingerprint = dataset_fingerprint(dataset)  # of the dataset given: online rounds grow it
         self.offline_size = len(dataset)
         self.train_rows, self.val_rows, self.val_episodes = split or episode_split(
-            dataset, self.config.val_fraction, self.config.seed
+            dataset, self.config.val_fraction, derive(self.config.seed, "split")
         )
         self.students = [student] + [copy.deepcopy(student) for _ in self.seeds[1:]]
         self.stacked = len(self.seeds) > 1

@@ -12,6 +12,7 @@ from sklearn.cluster import KMeans
 
 from torchrl_protopool.data import TeacherDataset, action_groups
 from torchrl_protopool.modules.prototype_head import PrototypeHead
+from torchrl_protopool.seeding import derive
 
 __all__ = ["align_assignment", "init_prototypes", "initialise_heads", "kmeans_centroids"]
 
@@ -127,9 +128,9 @@ def initialise_heads(
     on the dataset ``rows`` as ``config.init`` says, and with k-means and
     ``config.align_assignment`` start each slot on the prototype made for it."""
     for head, seed in zip(heads, seeds, strict=True):
-        torch.manual_seed(seed)
+        torch.manual_seed(derive(seed, "init"))
         head.reset_parameters()
         if movable:
-            init_prototypes(head, dataset, config.init, seed, rows=rows)
+            init_prototypes(head, dataset, config.init, derive(seed, "prototypes"), rows=rows)
             if config.init == "kmeans" and config.align_assignment:
                 align_assignment(head)
