@@ -15,6 +15,12 @@ from torchrl_protopool.teachers.sb3 import from_sb3  # noqa: E402
 NET = {"net_arch": [16, 16]}  # copied per model: SB3 writes into the dict it is given
 
 
+@pytest.fixture(autouse=True)
+def _sb3_logs_in_tmp(tmp_path, monkeypatch):
+    """SB3's ``learn`` makes a log folder (under /tmp unless SB3_LOGDIR says where), even silent."""
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3_logs"))
+
+
 def _trained(algo: str, env_id: str, tmp_path):
     cls = getattr(sb3, algo)
     kwargs = {"DQN": {"learning_starts": 20}, "SAC": {"learning_starts": 20}, "TD3": {"learning_starts": 20}}
@@ -92,3 +98,25 @@ def test_the_cli_collects_and_distils_an_sb3_zip(tmp_path):
     distill = ["--epochs", "2", "--freeze-last", "1", "--eval-episodes", "1", "--out", str(tmp_path / "d")]
     assert main(["distill", "--data", str(tmp_path / "c"), *distill]) == 0
     assert main(["collect", "--teacher", "sb3:nothing", "--out", str(tmp_path / "bad")]) == 1
+
+
+def test_an_unbounded_ppo_mean_is_clipped_or_refused_on_the_command_line(tmp_path, capsys):
+    """SB3's PPO mean is unbounded (the env clips it): collect distils it clipped with a
+    warning by default, and ``--out-of-bounds error`` refuses it in one line."""
+    from torchrl_protopool import TeacherDataset
+    from torchrl_protopool.cli import main
+
+    model, _ = _trained("PPO", "Pendulum-v1", tmp_path)
+    with torch.no_grad():
+        model.policy.action_net.bias.fill_(5.0)  # Pendulum's box is [-2, 2]: every mean leaves it
+    path = tmp_path / "ppo_out.zip"
+    model.save(path)
+    spec = f"sb3:Pendulum-v1:{path}"
+    with pytest.warns(UserWarning, match="leave the env's action box"):
+        assert main(["collect", "--teacher", spec, "--episodes", "1", "--out", str(tmp_path / "c")]) == 0
+    data = TeacherDataset.load(tmp_path / "c" / "data")
+    assert data.meta["clipped_labels"] > 0.9 and float(data.labels().max()) <= 2.0
+    refused = ["collect", "--teacher", spec, "--out-of-bounds", "error", "--out", str(tmp_path / "e")]
+    assert main(refused) == 1
+    assert "out_of_bounds='clip'" in capsys.readouterr().err
+    assert not (tmp_path / "e" / "data").exists()

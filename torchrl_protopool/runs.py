@@ -26,7 +26,10 @@ from typing import Any
 
 from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.errors import ProtopoolError
-from torchrl_protopool.teachers import BUNDLED_TEACHERS, SB3_PREFIX, TEACHER_LOADERS, parse_sb3_spec
+from torchrl_protopool.teachers import BUNDLED_TEACHERS, CLEANRL_PREFIX, SB3_PREFIX, TEACHER_LOADERS, parse_checkpoint_spec
+
+#: teacher specs that carry a checkpoint path after an env id (``PREFIX:ENV_ID:PATH``)
+_SPEC_PREFIXES = (SB3_PREFIX, CLEANRL_PREFIX)
 
 __all__ = [
     "METRICS_FILE",
@@ -55,13 +58,15 @@ class RunError(ProtopoolError, FileNotFoundError):
 
 
 def _is_teacher_name(teacher: str) -> bool:
-    return teacher in BUNDLED_TEACHERS or teacher in TEACHER_LOADERS or teacher.startswith(SB3_PREFIX)
+    return teacher in BUNDLED_TEACHERS or teacher in TEACHER_LOADERS or teacher.startswith(_SPEC_PREFIXES)
 
 
-def _sb3_absolute(teacher: str) -> str:
-    """An ``sb3:ENV_ID:PATH`` spec with its path made absolute (the next command may run elsewhere)."""
-    env_id, path = parse_sb3_spec(teacher)
-    return f"{SB3_PREFIX}{env_id}:{Path(path).resolve()}"
+def _spec_absolute(teacher: str) -> str:
+    """An ``sb3:`` / ``cleanrl:`` ``ENV_ID:PATH`` spec with its path made absolute (the next
+    command may run elsewhere)."""
+    prefix = next(p for p in _SPEC_PREFIXES if teacher.startswith(p))
+    env_id, path = parse_checkpoint_spec(teacher, prefix)
+    return f"{prefix}{env_id}:{Path(path).resolve()}"
 
 
 def _store(folder: Path, path: str | Path) -> str:
@@ -85,8 +90,8 @@ def write_run(folder: str | Path, **fields: Any) -> Path:
         if record.get(key) is not None:
             record[key] = _store(folder, record[key])
     teacher = record.get("teacher")
-    if teacher is not None and str(teacher).startswith(SB3_PREFIX):
-        record["teacher"] = _sb3_absolute(str(teacher))
+    if teacher is not None and str(teacher).startswith(_SPEC_PREFIXES):
+        record["teacher"] = _spec_absolute(str(teacher))
     elif teacher is not None and not _is_teacher_name(str(teacher)):
         record["teacher"] = _store(folder, teacher)
     path = folder / RUN_FILE

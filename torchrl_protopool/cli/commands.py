@@ -11,8 +11,6 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from torchrl_protopool.cli.flags import EXPLORATION_TYPES
 from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.data.collect import BATCHED_ENVS, FRAMED_ENVS
@@ -83,7 +81,7 @@ def exploration_kwargs(args: argparse.Namespace) -> dict:
 
 def collect_command(args: argparse.Namespace) -> dict:
     spec = _teacher_spec(args.teacher)
-    teacher, env_factory = load_named_teacher(spec, args.weights)
+    teacher, env_factory = load_named_teacher(spec, args.weights, out_of_bounds=args.out_of_bounds)
     teacher.to(args.device)
     env_kwargs = {"from_pixels": True} if args.frame_size is not None else {}
     if args.num_envs is None:  # batched envs pay TorchRL's per-step cost once for all
@@ -166,7 +164,7 @@ def _online(args: argparse.Namespace) -> OnlineConfig | None:
 def distill_command(args: argparse.Namespace) -> dict | None:
     init_from_env()  # under torchrun (WORLD_SIZE > 1) every rank trains on its slice of each batch
     teacher_spec, weights, data = _distill_inputs(args)
-    teacher, env_factory = load_named_teacher(teacher_spec, weights)
+    teacher, env_factory = load_named_teacher(teacher_spec, weights, out_of_bounds=args.out_of_bounds)
     teacher.to(args.device)
     run = distill_run(
         args.out,
@@ -248,10 +246,10 @@ def _run_inputs(args: argparse.Namespace, folder: Path, need_data: bool) -> tupl
     return teacher, weights, student, data
 
 
-def _loaded(spec: str, weights: str | Path | None, device: torch.device) -> tuple[Teacher, Any]:
-    """The named teacher on ``device``, and its env factory."""
-    teacher, env_factory = load_named_teacher(spec, weights)
-    return teacher.to(device), env_factory
+def _loaded(spec: str, weights: str | Path | None, args: argparse.Namespace) -> tuple[Teacher, Any]:
+    """The named teacher on ``args.device``, and its env factory."""
+    teacher, env_factory = load_named_teacher(spec, weights, out_of_bounds=args.out_of_bounds)
+    return teacher.to(args.device), env_factory
 
 
 def _check_trained_on(student: StudentPolicy, dataset: TeacherDataset | None) -> None:
@@ -270,7 +268,7 @@ def evaluate_command(args: argparse.Namespace) -> dict:
         beside = Path(args.student).parent if args.student else None
         folder = beside if beside is not None and (beside / RUN_FILE).is_file() else "runs/distill"
     teacher_spec, weights, student_path, data = _run_inputs(args, Path(folder), need_data=False)
-    teacher, env_factory = _loaded(teacher_spec, weights, args.device)
+    teacher, env_factory = _loaded(teacher_spec, weights, args)
     student = StudentPolicy.load(student_path, teacher, map_location=args.device)
     dataset = TeacherDataset.load(data) if data is not None else None
     _check_trained_on(student, dataset)
@@ -294,7 +292,7 @@ def demo_command(args: argparse.Namespace) -> None:
 def explain_command(args: argparse.Namespace) -> None:
     run_dir = Path(args.run_dir)
     teacher_spec, weights, student_path, data = _run_inputs(args, run_dir, need_data=True)
-    teacher, env_factory = _loaded(teacher_spec, weights, args.device)
+    teacher, env_factory = _loaded(teacher_spec, weights, args)
     student = StudentPolicy.load(student_path, teacher, map_location=args.device)
     dataset = TeacherDataset.load(data)
     _check_trained_on(student, dataset)

@@ -40,8 +40,8 @@ __all__ = [
 TEACHER_HELP = (
     "'demo' (the bundled LunarLander teacher), 'carracing-ppo' (the project's CarRacing PPO), a "
     "third-party teacher (lunarlander-ac, lunarlander-td3, pong-dqn; see --weights), the teacher.pt "
-    "written by train-teacher, train-teacher's --out folder, or sb3:ENV_ID:PATH (a Stable-Baselines3 .zip; "
-    "--weights: its VecNormalize statistics)"
+    "written by train-teacher, train-teacher's --out folder, sb3:ENV_ID:PATH (a Stable-Baselines3 .zip; "
+    "--weights: its VecNormalize statistics), or cleanrl:ENV_ID:PATH (a CleanRL agent's .cleanrl_model state dict)"
 )
 WEIGHTS_HELP = (
     "a third-party teacher's state dict (default: under $PROTOPOOL_TEACHERS_DIR), or a teacher.pt for carracing-ppo "
@@ -90,6 +90,13 @@ def out_seed(p: argparse.ArgumentParser, out: str) -> None:
 def teacher_flags(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
     p.add_argument("--teacher", default=default, help=f"{TEACHER_HELP} (default: {default_help})")
     p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
+    p.add_argument(
+        "--out-of-bounds",
+        choices=("clip", "error"),
+        default="clip",
+        help="a continuous teacher whose actions leave the env's box (an unbounded Gaussian mean): 'clip' distils "
+        "the clipped action the env executes (default, with a warning saying how often), 'error' refuses it",
+    )
 
 
 def train_teacher_flags(p: argparse.ArgumentParser) -> None:

@@ -28,7 +28,18 @@ from torchrl_protopool import keys
 from torchrl_protopool.errors import ProtopoolError
 from torchrl_protopool.modules.tensor_out import TensorOutModule
 
-__all__ = ["ActionClip", "SpecMismatchError", "Teacher", "TeacherSplitError", "action_index", "wrap_teacher"]
+__all__ = [
+    "ActionClip",
+    "OutOfBounds",
+    "SpecMismatchError",
+    "Teacher",
+    "TeacherSplitError",
+    "action_index",
+    "wrap_teacher",
+]
+
+#: what :func:`wrap_teacher` does with a continuous actor whose actions leave the env's box
+OutOfBounds = Literal["clip", "error"]
 
 _OPTIONS = (
     "pass encoder=<a TensorDictModule writing the latent key, or an nn.Module applied to the "
@@ -376,7 +387,7 @@ def wrap_teacher(
     latent_dim: int | None = None,
     teacher_action_key: NestedKey = keys.TEACHER_ACTION,
     teacher_logits_key: NestedKey = keys.TEACHER_LOGITS,
-    out_of_bounds: Literal["clip", "error"] = "clip",
+    out_of_bounds: OutOfBounds = "clip",
 ) -> Teacher:
     """Wrap a TorchRL actor as a :class:`Teacher` with a frozen encoder.
 

@@ -14,7 +14,8 @@ from torchrl.modules import ProbabilisticActor
 
 from torchrl_protopool.checkpoint import load_checkpoint
 from torchrl_protopool.envs import make_env
-from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
+from torchrl_protopool.modules.teacher import OutOfBounds, Teacher, wrap_teacher
+from torchrl_protopool.teachers.cleanrl import from_cleanrl
 from torchrl_protopool.teachers.pong import load_pong_dqn
 from torchrl_protopool.teachers.ppo import (
     PPOConfig,
@@ -29,6 +30,7 @@ from torchrl_protopool.teachers.third_party import load_lunarlander_ac, load_lun
 
 __all__ = [
     "BUNDLED_TEACHERS",
+    "CLEANRL_PREFIX",
     "DEMO_TEACHER_ENV",
     "SB3_PREFIX",
     "TEACHERS_DIR_ENV",
@@ -39,11 +41,12 @@ __all__ = [
     "carracing_config",
     "default_weights",
     "demo_teacher_path",
+    "from_cleanrl",
     "from_sb3",
     "load_demo_teacher",
     "load_named_teacher",
     "load_ppo_teacher",
-    "parse_sb3_spec",
+    "parse_checkpoint_spec",
     "train_ppo_teacher",
 ]
 
@@ -56,8 +59,8 @@ WEIGHT_FILES: dict[str, str] = {
     "lunarlander-td3": "lunarlandercont_td3/TD3_LunarLanderContinuous-v2_0_solved_actor.pth",
     "pong-dqn": "pong_dqn/pong-cnn-900.pkl",
 }
-#: third-party teachers by name: ``loader(weights_path) -> (Teacher, env_factory)``
-TEACHER_LOADERS: dict[str, Callable[[str | Path], tuple[Teacher, Callable[..., EnvBase]]]] = {
+#: third-party teachers by name: ``loader(weights_path, out_of_bounds="clip") -> (Teacher, env_factory)``
+TEACHER_LOADERS: dict[str, Callable[..., tuple[Teacher, Callable[..., EnvBase]]]] = {
     "lunarlander-ac": load_lunarlander_ac,
     "lunarlander-td3": load_lunarlander_td3,
     "pong-dqn": load_pong_dqn,
@@ -123,42 +126,70 @@ def _third_party_weights(name: str, weights: str | Path | None) -> Path:
 
 #: how a teacher spec names a Stable-Baselines3 agent: ``sb3:ENV_ID:PATH``
 SB3_PREFIX = "sb3:"
+#: how a teacher spec names a CleanRL checkpoint: ``cleanrl:ENV_ID:PATH``
+CLEANRL_PREFIX = "cleanrl:"
+#: each ``PREFIX:ENV_ID:PATH`` spec's agent and an example file, for the parser's message
+_SPEC_KINDS = {SB3_PREFIX: ("an SB3", "dqn.zip"), CLEANRL_PREFIX: ("a CleanRL", "dqn.cleanrl_model")}
 
 
-def parse_sb3_spec(spec: str) -> tuple[str, str]:
-    """``(env id, path)`` of an ``sb3:ENV_ID:PATH`` teacher spec.
+def parse_checkpoint_spec(spec: str, prefix: str = SB3_PREFIX) -> tuple[str, str]:
+    """``(env id, path)`` of an ``sb3:ENV_ID:PATH`` teacher spec, or of the same spec under
+    another ``prefix`` (:data:`CLEANRL_PREFIX`).
 
     Examples:
-        >>> parse_sb3_spec("sb3:CartPole-v1:runs/dqn.zip")
+        >>> parse_checkpoint_spec("sb3:CartPole-v1:runs/dqn.zip")
         ('CartPole-v1', 'runs/dqn.zip')
+        >>> parse_checkpoint_spec("cleanrl:CartPole-v1:runs/dqn.cleanrl_model", CLEANRL_PREFIX)
+        ('CartPole-v1', 'runs/dqn.cleanrl_model')
     """
-    env_id, sep, path = spec.removeprefix(SB3_PREFIX).partition(":")
-    if not spec.startswith(SB3_PREFIX) or not sep or not env_id or not path:
-        raise ValueError(f"an SB3 teacher is named sb3:ENV_ID:PATH (e.g. sb3:CartPole-v1:dqn.zip), got {spec!r}.")
+    env_id, sep, path = spec.removeprefix(prefix).partition(":")
+    if not spec.startswith(prefix) or not sep or not env_id or not path:
+        agent, example = _SPEC_KINDS[prefix]
+        raise ValueError(
+            f"{agent} teacher is named {prefix}ENV_ID:PATH (e.g. {prefix}CartPole-v1:{example}), got {spec!r}."
+        )
     return env_id, path
 
 
-def _sb3_teacher(spec: str, vec_normalize: str | Path | None) -> tuple[Teacher, Callable[..., EnvBase]]:
-    env_id, path = parse_sb3_spec(spec)
+def _sb3_teacher(
+    spec: str, vec_normalize: str | Path | None, out_of_bounds: OutOfBounds
+) -> tuple[Teacher, Callable[..., EnvBase]]:
+    env_id, path = parse_checkpoint_spec(spec)
     env_factory = functools.partial(make_env, env_id)
-    return from_sb3(path, env_factory(), vec_normalize=vec_normalize), env_factory
+    return from_sb3(path, env_factory(), vec_normalize=vec_normalize, out_of_bounds=out_of_bounds), env_factory
+
+
+def _cleanrl_teacher(
+    spec: str, weights: str | Path | None, out_of_bounds: OutOfBounds
+) -> tuple[Teacher, Callable[..., EnvBase]]:
+    if weights is not None:  # the checkpoint is the spec's PATH: a second file would be ignored
+        raise ValueError(f"a {CLEANRL_PREFIX} teacher takes no weights (--weights): its checkpoint is the spec's PATH.")
+    env_id, path = parse_checkpoint_spec(spec, CLEANRL_PREFIX)
+    env_factory = functools.partial(make_env, env_id)
+    return from_cleanrl(path, env_factory(), out_of_bounds=out_of_bounds), env_factory
 
 
 def _known_names() -> str:
     return ", ".join(sorted([*TEACHER_LOADERS, *BUNDLED_TEACHERS]))
 
 
-def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> tuple[Teacher, Callable[..., EnvBase]]:
+def load_named_teacher(
+    spec: str | Path, weights: str | Path | None = None, *, out_of_bounds: OutOfBounds = "clip"
+) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Resolve a teacher by name: a third-party loader name (``lunarlander-ac``,
     ``lunarlander-td3``, ``pong-dqn``; ``weights`` defaults to :func:`default_weights`, under
     ``$PROTOPOOL_TEACHERS_DIR``), a project-trained one (``demo``, ``carracing-ppo``, ``halfcheetah-ppo``:
     :data:`BUNDLED_TEACHERS`, or the ``train-teacher`` checkpoint ``weights``), the path
-    of a ``train-teacher`` checkpoint (``teacher.pt``), or a Stable-Baselines3 agent,
+    of a ``train-teacher`` checkpoint (``teacher.pt``), a Stable-Baselines3 agent,
     ``sb3:ENV_ID:PATH`` (its ``.zip``, on the gymnasium env ``ENV_ID``; ``weights``: its
-    ``VecNormalize`` statistics, if any; see :func:`~torchrl_protopool.teachers.sb3.from_sb3`).
+    ``VecNormalize`` statistics, if any; see :func:`~torchrl_protopool.teachers.sb3.from_sb3`),
+    or a CleanRL checkpoint, ``cleanrl:ENV_ID:PATH`` (its ``.cleanrl_model``; no ``weights``;
+    see :func:`~torchrl_protopool.teachers.cleanrl.from_cleanrl`).
 
     Returns the wrapped teacher and a factory of its env (keyword arguments such as
-    ``from_pixels=True`` or CarRacing's ``protocol="paper"`` go to the env).
+    ``from_pixels=True`` or CarRacing's ``protocol="paper"`` go to the env). ``out_of_bounds``
+    is :func:`~torchrl_protopool.wrap_teacher`'s: what a continuous actor whose actions leave
+    the env's box gets (``"clip"``: distilled as the env executes it; ``"error"``: refused).
 
     Raises:
         FileNotFoundError: a teacher's weights are neither given nor found.
@@ -166,9 +197,11 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
     """
     name = str(spec)
     if name.startswith(SB3_PREFIX):
-        return _sb3_teacher(name, weights)
+        return _sb3_teacher(name, weights, out_of_bounds)
+    if name.startswith(CLEANRL_PREFIX):
+        return _cleanrl_teacher(name, weights, out_of_bounds)
     if name in TEACHER_LOADERS:
-        return TEACHER_LOADERS[name](_third_party_weights(name, weights))
+        return TEACHER_LOADERS[name](_third_party_weights(name, weights), out_of_bounds=out_of_bounds)
     if name in BUNDLED_TEACHERS:
         path = Path(weights) if weights is not None else bundled_teacher_path(name)
         if not path.exists():
@@ -181,10 +214,11 @@ def load_named_teacher(spec: str | Path, weights: str | Path | None = None) -> t
     else:
         raise ValueError(
             f"unknown teacher {name!r}, and no file of that name exists: use one of {_known_names()}, the path "
-            "of a teacher.pt written by `protopool train-teacher`, or sb3:ENV_ID:PATH for a Stable-Baselines3 .zip."
+            "of a teacher.pt written by `protopool train-teacher`, sb3:ENV_ID:PATH for a Stable-Baselines3 .zip, or "
+            "cleanrl:ENV_ID:PATH for a CleanRL .cleanrl_model."
         )
     cfg = PPOConfig(**load_checkpoint(path, ("teacher", "ppo_trainer"), required=("actor",), what="PPO teacher").config)
     env_factory = functools.partial(make_env, cfg.env_name, **cfg.env_kwargs())
     env = env_factory()
     actor = load_ppo_teacher(path, env)
-    return wrap_teacher(actor, ppo_teacher_encoder(actor, cfg), env=env), env_factory
+    return wrap_teacher(actor, ppo_teacher_encoder(actor, cfg), env=env, out_of_bounds=out_of_bounds), env_factory

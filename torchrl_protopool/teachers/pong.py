@@ -23,7 +23,7 @@ from torchrl.modules import QValueActor
 
 from torchrl_protopool import keys
 from torchrl_protopool.envs import with_counters
-from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
+from torchrl_protopool.modules.teacher import OutOfBounds, Teacher, wrap_teacher
 from torchrl_protopool.teachers.third_party import load_state_dict_checked
 
 __all__ = [
@@ -174,7 +174,9 @@ class _Features(nn.Module):
         return self.net.features(obs)
 
 
-def load_pong_dqn(path: str | Path, per_frame_bn: bool = True) -> tuple[Teacher, Callable[..., EnvBase]]:
+def load_pong_dqn(
+    path: str | Path, per_frame_bn: bool = True, out_of_bounds: OutOfBounds = "clip"
+) -> tuple[Teacher, Callable[..., EnvBase]]:
     """The Pong DuelCNN as a TorchRL ``QValueActor`` (greedy over 6 actions, one-hot), its
     encoder the flattened conv3 features (1536-d), and :func:`make_pong`.
 
@@ -184,10 +186,11 @@ def load_pong_dqn(path: str | Path, per_frame_bn: bool = True) -> tuple[Teacher,
             statistics, which score closer to the paper's teacher under its protocol; the
             running statistics reproduce the original README's greedy score (both measured
             on the benchmarks page).
+        out_of_bounds: as :func:`~torchrl_protopool.wrap_teacher`'s (a discrete teacher ignores it).
     """
     net = DuelCNN(per_frame_bn=per_frame_bn)
     load_state_dict_checked(net, path, "pong-dqn")
     env = make_pong()
     actor = QValueActor(net, in_keys=["observation"], spec=env.action_spec)
     encoder = TensorDictModule(_Features(net), ["observation"], [keys.LATENT])
-    return wrap_teacher(actor, encoder, env=env, latent_dim=1536), make_pong
+    return wrap_teacher(actor, encoder, env=env, latent_dim=1536, out_of_bounds=out_of_bounds), make_pong

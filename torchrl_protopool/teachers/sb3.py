@@ -21,7 +21,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import Actor, QValueActor
 
 from torchrl_protopool import keys
-from torchrl_protopool.modules.teacher import Teacher, TeacherSplitError, wrap_teacher
+from torchrl_protopool.modules.teacher import OutOfBounds, Teacher, TeacherSplitError, wrap_teacher
 
 __all__ = ["SB3_ALGORITHMS", "from_sb3"]
 
@@ -128,7 +128,9 @@ def _vec_normalize(path: str | Path) -> _Normalize:
 
 
 @torch.no_grad()
-def from_sb3(model_or_path: Any, env: EnvBase, *, vec_normalize: str | Path | None = None) -> Teacher:
+def from_sb3(
+    model_or_path: Any, env: EnvBase, *, vec_normalize: str | Path | None = None, out_of_bounds: OutOfBounds = "clip"
+) -> Teacher:
     """A Stable-Baselines3 agent as a :class:`~torchrl_protopool.Teacher` for ``env``.
 
     Args:
@@ -139,6 +141,9 @@ def from_sb3(model_or_path: Any, env: EnvBase, *, vec_normalize: str | Path | No
     Keyword Args:
         vec_normalize: the file ``VecNormalize.save()`` wrote, for an agent trained on
             normalised observations (the normalisation becomes the encoder's first step).
+        out_of_bounds: as :func:`~torchrl_protopool.wrap_teacher`'s: a PPO / A2C Gaussian mean
+            beyond the box is distilled clipped, as SB3's ``predict`` and the env execute it
+            (``"error"`` refuses it).
 
     Returns:
         The wrapped teacher: its ``actor`` acts as ``predict(obs, deterministic=True)``
@@ -181,4 +186,4 @@ def from_sb3(model_or_path: Any, env: EnvBase, *, vec_normalize: str | Path | No
         actor = QValueActor(net, in_keys=in_keys, spec=env.action_spec)
     else:
         actor = Actor(net, in_keys=in_keys, spec=env.action_spec)
-    return wrap_teacher(actor, encoder, env=env)
+    return wrap_teacher(actor, encoder, env=env, out_of_bounds=out_of_bounds)

@@ -23,7 +23,7 @@ from torchrl.modules.distributions import OneHotCategorical
 from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError
 from torchrl_protopool.envs import make_lunarlander
-from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
+from torchrl_protopool.modules.teacher import OutOfBounds, Teacher, wrap_teacher
 
 __all__ = ["load_lunarlander_ac", "load_lunarlander_td3", "load_state_dict_checked"]
 
@@ -61,9 +61,12 @@ def _named_linears(**shapes: tuple[int, int]) -> nn.ModuleDict:
     return nn.ModuleDict({name: nn.Linear(i, o) for name, (i, o) in shapes.items()})
 
 
-def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[..., EnvBase]]:
+def load_lunarlander_ac(
+    path: str | Path, out_of_bounds: OutOfBounds = "clip"
+) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Discrete LunarLander-v3 actor-critic: ``softmax(action_layer(relu(affine(obs))))``,
-    sampled from a categorical; the latent is ``relu(affine(obs))`` (128-d)."""
+    sampled from a categorical; the latent is ``relu(affine(obs))`` (128-d). (``out_of_bounds``:
+    as :func:`~torchrl_protopool.wrap_teacher`'s, which a discrete teacher ignores.)"""
     # nikhilbarhate99/Actor-Critic-PyTorch
     net = _named_linears(affine=(8, 128), action_layer=(128, 4), value_layer=(128, 1))
     load_state_dict_checked(net, path, "lunarlander-ac")
@@ -77,12 +80,15 @@ def load_lunarlander_ac(path: str | Path) -> tuple[Teacher, Callable[..., EnvBas
         distribution_class=OneHotCategorical,
         return_log_prob=True,
     )
-    return wrap_teacher(actor, encoder, env=env), make_lunarlander
+    return wrap_teacher(actor, encoder, env=env, out_of_bounds=out_of_bounds), make_lunarlander
 
 
-def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[..., EnvBase]]:
+def load_lunarlander_td3(
+    path: str | Path, out_of_bounds: OutOfBounds = "clip"
+) -> tuple[Teacher, Callable[..., EnvBase]]:
     """Continuous LunarLander-v3 TD3 actor: ``tanh(l3(relu(l2(relu(l1(obs))))))``; the
-    latent is ``relu(l2(relu(l1(obs))))`` (300-d)."""
+    latent is ``relu(l2(relu(l1(obs))))`` (300-d). (``out_of_bounds``: as
+    :func:`~torchrl_protopool.wrap_teacher`'s.)"""
     # nikhilbarhate99/TD3-PyTorch-BipedalWalker-v2 actor
     net = _named_linears(l1=(8, 400), l2=(400, 300), l3=(300, 2))
     load_state_dict_checked(net, path, "lunarlander-td3")
@@ -92,4 +98,4 @@ def load_lunarlander_td3(path: str | Path) -> tuple[Teacher, Callable[..., EnvBa
     env_factory = functools.partial(make_lunarlander, continuous=True)
     env = env_factory()
     actor = TensorDictSequential(encoder, head)
-    return wrap_teacher(actor, encoder, env=env), env_factory
+    return wrap_teacher(actor, encoder, env=env, out_of_bounds=out_of_bounds), env_factory
