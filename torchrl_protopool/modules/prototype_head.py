@@ -6,7 +6,8 @@ K slots per action.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F
@@ -161,6 +162,9 @@ class PrototypeHead(nn.Module):
     slot_similarity [B, N, K], assignment [B, N, M, K])``; the assignment is the same for
     every state (an expanded view): with a learned assignment, a Gumbel-softmax sample in
     training mode and the hard argmax over prototypes in eval mode.
+
+    Ablation: :attr:`prototype_mask` (``None``, the default, removes nothing) multiplies the
+    similarities before the slot sums; :meth:`ablated` sets it for a block.
     """
 
     def __init__(
@@ -221,6 +225,10 @@ class PrototypeHead(nn.Module):
         self.register_buffer("gumbel_tau", torch.tensor(1.0))
         # dataset index of the state each prototype was last pushed onto (-1: never)
         self.register_buffer("prototype_index", torch.full((num_prototypes,), -1, dtype=torch.long))
+        #: factors the similarities are multiplied by before the slot sums, [M] or one row per
+        #: state of the forward's batch [B, M]: 0 removes a prototype from every slot holding it
+        #: (see :meth:`ablated`). ``None``: nothing removed. Not a buffer: never saved or loaded.
+        self.prototype_mask: torch.Tensor | None = None
         self.reset_parameters()
 
     @torch.no_grad()
@@ -271,6 +279,48 @@ class PrototypeHead(nn.Module):
             return torch.where(self.fixed_assignment.sum(1) > 0, held, -1)
         return self.assignment_logits.argmax(1)
 
+    @contextmanager
+    def ablated(self, prototypes: Sequence[int] | torch.Tensor) -> Iterator[PrototypeHead]:
+        """Within the block, the head acts without ``prototypes``: their similarities are
+        multiplied by 0 before the slot sums, so a slot holding one passes nothing on (and the
+        returned similarity is 0 there). On exit the previous :attr:`prototype_mask` is back.
+
+        Args:
+            prototypes: indices ``[k]``, removed for every state, or ``[B, k]``, removed per
+                state of each forward's batch of B states (e.g. each decision's own top k).
+
+        Examples:
+            >>> head = student.head.eval()
+            >>> latent = torch.randn(5, head.latent_dim)
+            >>> with head.ablated([0, 3]):
+            ...     similarity = head(latent)[1]
+            >>> similarity[:, [0, 3]].abs().sum().item(), head.prototype_mask is None
+            (0.0, True)
+        """
+        index = torch.as_tensor(prototypes, dtype=torch.long).cpu()  # the mask moves to the states' device
+        m = self.num_prototypes
+        if index.ndim == 0 or (index.numel() and not (0 <= int(index.min()) and int(index.max()) < m)):
+            raise IndexError(f"prototypes to ablate must be a list of indices in [0, {m}), got {prototypes!r}.")
+        mask = torch.ones(*index.shape[:-1], m).scatter_(-1, index, 0.0)
+        previous = self.prototype_mask
+        self.prototype_mask = mask if previous is None else previous.to(mask) * mask
+        try:
+            yield self
+        finally:
+            self.prototype_mask = previous
+
+    def _masked(self, sim: torch.Tensor) -> torch.Tensor:
+        """``sim`` [B, M] times :attr:`prototype_mask` (on ``sim``'s device and dtype)."""
+        mask = self.prototype_mask.to(sim)
+        if mask.ndim > 1:
+            mask = mask.reshape(-1, self.num_prototypes)
+            if mask.shape[0] not in (1, sim.shape[0]):
+                raise ValueError(
+                    f"prototype_mask has {mask.shape[0]} rows for a batch of {sim.shape[0]} states: "
+                    "give one row per state, or a [M] mask for all."
+                )
+        return sim * mask
+
     def sq_distance(self, latent: torch.Tensor) -> torch.Tensor:
         """[B, M] squared L2 distances in φ space between states and prototypes."""
         if isinstance(self.projection, PerPrototypeProjection):
@@ -320,6 +370,8 @@ class PrototypeHead(nn.Module):
         flat = latent.reshape(-1, self.latent_dim)
         sq_dist = self.sq_distance(flat)
         sim = log_similarity(sq_dist)
+        if self.prototype_mask is not None:  # an ablation (see ablated); the default path is untouched
+            sim = self._masked(sim)
         assign = self.assignment()
         n, _, k = assign.shape
         # einsum("bm,nmk->bnk") as one matmul: einsum's own dispatch costs more than the product
