@@ -26,7 +26,13 @@ from typing import Any
 
 from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.errors import ProtopoolError
-from torchrl_protopool.teachers import BUNDLED_TEACHERS, CLEANRL_PREFIX, SB3_PREFIX, TEACHER_LOADERS, parse_checkpoint_spec
+from torchrl_protopool.teachers import (
+    BUNDLED_TEACHERS,
+    CLEANRL_PREFIX,
+    SB3_PREFIX,
+    TEACHER_LOADERS,
+    parse_checkpoint_spec,
+)
 
 #: teacher specs that carry a checkpoint path after an env id (``PREFIX:ENV_ID:PATH``)
 _SPEC_PREFIXES = (SB3_PREFIX, CLEANRL_PREFIX)
