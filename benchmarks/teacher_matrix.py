@@ -1,0 +1,273 @@
+"""The teacher matrix: the README recipe and ``--size auto`` on every teacher we can build.
+
+For each teacher (the project's six, and the Stable-Baselines3 agents of
+``matrix_teachers.py``: a DQN, an unbounded-Gaussian PPO, SAC, TD3, and a 17-d TD3 humanoid
+that saturates): one dataset of 30 deterministic teacher episodes (seed 0; 10 for HalfCheetah's
+1,000-step episodes); for each seed two students, each judged as the library judges it and then
+measured on episodes of their own:
+
+- ``recipe``: the README's "use it on your own actor" recipe (``SharedPWNet(teacher)``, its
+  default size, 40 epochs with the last 10 frozen);
+- ``auto``: ``protopool distill --size auto`` (the size search, the library's 100-epoch schedule).
+
+Both run through :func:`~torchrl_protopool.workflows.distill_run` with ``--gate-episodes``
+closed-loop episodes, which give both verdicts: the offline gate's (held-out error against an
+MLP head's) and the closed-loop gate's (the student's return short of the teacher's beyond
+the noise). The verdicts are then checked against ``--eval-episodes`` fresh episodes (seeded
+apart from the gate's): how often does each criterion pass a student below 0.9 of its teacher,
+or flag one above 0.95?
+
+    python benchmarks/matrix_teachers.py                       # the SB3 agents, once (minutes)
+    python benchmarks/teacher_matrix.py --seeds 5              # every teacher, seed by seed
+    python benchmarks/teacher_matrix.py --teachers sb3-td3-humanoid --seeds 5
+
+Each (teacher, seed) row is written to ``OUT/runs/<teacher>/seed<s>.json`` when done, so an
+interrupted sweep resumes; ``OUT/teacher_matrix.json`` / ``.md`` / ``.png`` are rewritten from
+every row present. Third-party teachers need ``PROTOPOOL_TEACHERS_DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+
+import matplotlib
+import torch
+from matrix_teachers import SB3_TEACHERS, train
+
+from torchrl_protopool import Teacher, TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.evaluation import evaluate, mean_se
+from torchrl_protopool.teachers import load_named_teacher
+from torchrl_protopool.training import DistillConfig, SizeSearchConfig
+from torchrl_protopool.workflows import distill_run
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+#: the order of a sweep; Pong and CarRacing (pixels) last
+TEACHERS = [
+    "demo", "sb3-dqn-cartpole", "sb3-td3-humanoid", "sb3-ppo-hopper", "lunarlander-td3", "lunarlander-ac",
+    "sb3-sac-walker2d", "sb3-td3-bipedal", "halfcheetah-ppo", "carracing-ppo", "pong-dqn",
+]  # fmt: skip
+#: teacher episodes per dataset: 30, or 10 for the 1,000-step MuJoCo episodes
+EPISODES = {"halfcheetah-ppo": 10}
+#: the README recipe's schedule
+RECIPE = {"epochs": 40, "freeze_last": 10}
+#: what counts as a student that falls short, and one that does not
+SHORT, FINE = 0.9, 0.95
+
+
+def load(name: str) -> tuple[Teacher, object]:
+    """The wrapped teacher and its env factory (an SB3 agent is trained first if missing)."""
+    if name in SB3_TEACHERS:
+        train(name)
+        return load_named_teacher(SB3_TEACHERS[name].spec(name))
+    return load_named_teacher(name)
+
+
+def dataset_for(name: str, data_dir: Path) -> TeacherDataset:
+    """The teacher's dataset (collected once, seed 0, deterministic)."""
+    path = data_dir / name
+    if (path / "meta.json").exists():
+        return TeacherDataset.load(path)
+    teacher, env_factory = load(name)
+    return collect_teacher_dataset(env_factory(), teacher, EPISODES.get(name, 30), path, seed=0, progress=False)
+
+
+def teacher_facts(dataset: TeacherDataset, env_factory) -> dict:
+    """The teacher's shape: observation and action sizes; continuous: how often it sits at a
+    bound (within 1% of the box) and how often its labels were clipped into the box."""
+    env = env_factory()
+    facts = {"states": len(dataset), "discrete": dataset.discrete, "actions": dataset.meta["num_actions"]}
+    facts["observation_shape"] = list(env.observation_spec["observation"].shape)
+    if not dataset.discrete:
+        space = env.action_spec.space
+        labels = dataset.labels()
+        width = (space.high - space.low).clamp_min(1e-8)
+        at_bound = ((labels - space.low) < 0.01 * width) | ((space.high - labels) < 0.01 * width)
+        facts["at_bound"] = float(at_bound.float().mean())
+        facts["clipped_labels"] = dataset.meta.get("clipped_labels", 0.0)
+    return facts
+
+
+def distilled(
+    kind: str, teacher: Teacher, dataset: TeacherDataset, env_factory, seed: int, out: Path, gate: int
+) -> dict:
+    """One student (``recipe`` or ``auto``) trained in ``out``, judged by both gates."""
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if kind == "recipe":
+            cfg, size = DistillConfig(seed=seed, **RECIPE), None
+        else:
+            cfg, size = DistillConfig(seed=seed), SizeSearchConfig()
+        run = distill_run(
+            out, teacher, dataset, cfg, size=size, env_factory=env_factory, eval_episodes=gate, logger=None,
+            progress=False, device="cpu",
+        )  # fmt: skip
+    offline, closed = run.metrics["fidelity_gate"], run.metrics["closed_loop_gate"]
+    head = run.student.head
+    facts = {"prototypes": head.num_prototypes, "slots": head.num_slots, "seconds": time.perf_counter() - t0}
+    facts["offline_gate"] = offline
+    facts["closed_loop_gate"] = {k: closed[k] for k in ("passed", "shortfall", "shortfall_se", "episodes")}
+    facts["warnings"] = sorted({type(w.message).__name__ + ": " + str(w.message)[:300] for w in caught})
+    return {"student": run.student, "facts": facts}
+
+
+def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
+    """Both students of one seed, then the teacher and both on ``--eval-episodes`` fresh episodes."""
+    dataset = dataset_for(name, Path(args.data_dir))
+    teacher, env_factory = load(name)
+    work = Path(args.work_dir) / name / f"seed{seed}"
+    students = {
+        kind: distilled(kind, teacher, dataset, env_factory, seed, work / kind, args.gate_episodes)
+        for kind in ("recipe", "auto")
+    }
+    policies = {"teacher": teacher.actor} | {kind: s["student"] for kind, s in students.items()}
+    # apart from the gate's episodes (seeded from the run's seed + 10,000)
+    res = evaluate(
+        env_factory, policies, args.eval_episodes, seed=50_000 + 1_000 * seed, teacher=teacher, progress=False
+    )
+    row = {"teacher": name, "seed": seed, "episodes": args.eval_episodes, "facts": teacher_facts(dataset, env_factory)}
+    row["cpu"] = {"capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads()}
+    row["teacher_return"] = t = res["teacher"]["return_mean"]
+    for kind, s in students.items():
+        row[kind] = s["facts"] | {k: res[kind][k] for k in ("return_mean", "return_se", "fidelity")}
+        # s / t for a positive teacher return; for any sign, 1 ± the gap in units of |t|
+        row[kind]["ratio"] = 1 + (res[kind]["return_mean"] - t) / abs(t)
+    return row
+
+
+def misjudged(rows: list[dict]) -> dict:
+    """Per criterion (``offline``, ``closed_loop``), over every student of ``rows``: how many
+    fell short (ratio < SHORT) and were passed, and how many were fine (ratio > FINE) and flagged."""
+    out = {}
+    for criterion, key in (("offline", "offline_gate"), ("closed_loop", "closed_loop_gate")):
+        verdicts = [(r[k]["ratio"], r[k][key]["passed"]) for r in rows for k in ("recipe", "auto")]
+        short = [p for ratio, p in verdicts if ratio < SHORT]
+        fine = [p for ratio, p in verdicts if ratio > FINE]
+        out[criterion] = {"students": len(verdicts), "short": len(short), "short_passed": sum(short),
+                          "fine": len(fine), "fine_flagged": len(fine) - sum(fine)}  # fmt: skip
+    return out
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Per teacher: return ratios (mean ± SE over seeds, the smallest), sizes, seconds, verdicts."""
+    table = []
+    for name in dict.fromkeys(r["teacher"] for r in rows):
+        mine = [r for r in rows if r["teacher"] == name]
+        entry = {"teacher": name, "seeds": len(mine), "facts": mine[0]["facts"]}
+        entry["teacher_return"] = mean_se([r["teacher_return"] for r in mine])
+        for kind in ("recipe", "auto"):
+            ratios = [r[kind]["ratio"] for r in mine]
+            entry[kind] = {
+                "ratio": mean_se(ratios),
+                "min_ratio": min(ratios),
+                "sizes": sorted({f"P{r[kind]['prototypes']}-S{r[kind]['slots']}" for r in mine}),
+                "seconds": mean_se([r[kind]["seconds"] for r in mine]),
+                "offline_flagged": sum(not r[kind]["offline_gate"]["passed"] for r in mine),
+                "closed_loop_flagged": sum(not r[kind]["closed_loop_gate"]["passed"] for r in mine),
+                "error_over_head": mean_se([_over_head(r[kind]["offline_gate"]) for r in mine]),
+            }
+        entry["misjudged"] = misjudged(mine)
+        table.append(entry)
+    return table
+
+
+def _over_head(gate: dict) -> float:
+    """The student's held-out error over the MLP head's (1 − accuracy, or MSE)."""
+    if gate["metric"] == "accuracy":
+        return (1 - gate["student"]) / max(1 - gate["reference"], 1e-12)
+    return gate["student"] / max(gate["reference"], 1e-12)
+
+
+def _pm(pair: tuple[float, float | None], digits: int = 3) -> str:
+    mean, se = pair
+    return f"{mean:.{digits}f}" + (f" ± {se:.{digits}f}" if se is not None else "")
+
+
+def _shape(facts: dict) -> str:
+    obs = "×".join(map(str, facts["observation_shape"]))
+    if facts["discrete"]:
+        return f"{obs} → {facts['actions']} actions"
+    return f"{obs} → {facts['actions']}-d ({facts['at_bound']:.0%} at a bound, {facts['clipped_labels']:.0%} clipped)"
+
+
+def markdown(table: list[dict], rows: list[dict]) -> str:
+    """The matrix's table and the criteria's misjudgements, as Markdown."""
+    lines = [
+        "| teacher | shape | seeds | teacher return | recipe size | recipe / teacher (min) | recipe flagged "
+        "offline / closed loop | auto sizes | auto / teacher (min) | auto flagged offline / closed loop | auto s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e in table:
+        r, a = e["recipe"], e["auto"]
+        lines.append(
+            f"| {e['teacher']} | {_shape(e['facts'])} | {e['seeds']} | {_pm(e['teacher_return'], 1)} "
+            f"| {', '.join(r['sizes'])} | {_pm(r['ratio'])} ({r['min_ratio']:.3f}) "
+            f"| {r['offline_flagged']} / {r['closed_loop_flagged']} | {', '.join(a['sizes'])} "
+            f"| {_pm(a['ratio'])} ({a['min_ratio']:.3f}) | {a['offline_flagged']} / {a['closed_loop_flagged']} "
+            f"| {_pm(a['seconds'], 0)} |"
+        )
+    lines += ["", f"| criterion | students | below {SHORT} | of them passed | above {FINE} | of them flagged |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for criterion, m in misjudged(rows).items():
+        lines.append(
+            f"| {criterion.replace('_', ' ')} | {m['students']} | {m['short']} | {m['short_passed']} "
+            f"| {m['fine']} | {m['fine_flagged']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(table: list[dict], rows: list[dict], out: Path) -> None:
+    """``teacher_matrix.json`` (table and rows), ``.md`` (the tables) and ``.png``."""
+    (out / "teacher_matrix.json").write_text(json.dumps({"table": table, "rows": rows}, indent=2))
+    (out / "teacher_matrix.md").write_text(markdown(table, rows))
+    fig, ax = plt.subplots(figsize=(8.0, 3.6))
+    for k, kind in enumerate(("recipe", "auto")):
+        x = [i + (k - 0.5) * 0.38 for i in range(len(table))]
+        ax.bar(x, [e[kind]["ratio"][0] for e in table], 0.38, yerr=[e[kind]["ratio"][1] or 0.0 for e in table],
+               capsize=3, label=kind)  # fmt: skip
+    ax.axhline(FINE, color="k", lw=0.8, ls="--", label=f"{FINE} × teacher")
+    ax.set_xticks(range(len(table)), [e["teacher"] for e in table], fontsize=7, rotation=30, ha="right")
+    ax.set_ylabel("student / teacher return")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "teacher_matrix.png", dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--teachers", nargs="+", default=TEACHERS, choices=TEACHERS)
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--eval-episodes", type=int, default=10, help="fresh episodes that measure each student")
+    parser.add_argument("--gate-episodes", type=int, default=10, help="the closed-loop gate's episodes")
+    parser.add_argument("--out", default="benchmarks/results/teacher_matrix")
+    parser.add_argument("--data-dir", default="/tmp/protopool-matrix/data", help="teacher datasets (not committed)")
+    parser.add_argument("--work-dir", default="/tmp/protopool-matrix/runs", help="student runs (not committed)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    for seed in range(args.seeds):  # seed by seed: an interrupted sweep has covered every teacher evenly
+        for name in args.teachers:
+            path = out / "runs" / name / f"seed{seed}.json"
+            if path.exists():
+                continue
+            row = run_seed(name, seed, args)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(row, indent=2))
+            print(
+                f"{name} seed {seed}: recipe {row['recipe']['ratio']:.3f}, auto {row['auto']['ratio']:.3f}", flush=True
+            )
+    rows = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/seed*.json"))]
+    rows.sort(key=lambda r: (TEACHERS.index(r["teacher"]), r["seed"]))
+    write_outputs(summarise(rows), rows, out)
+    print((out / "teacher_matrix.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
