@@ -10,6 +10,7 @@ import gpu_speed
 import pytest
 import sizing
 import step_floor
+import teacher_matrix
 
 from torchrl_protopool.training.compile import cpp_compiler
 
@@ -58,3 +59,30 @@ def test_the_sizing_table_is_mean_se_over_seeds_with_the_smallest(tmp_path):
     lines = (tmp_path / "sizing.md").read_text().splitlines()
     assert lines[2].startswith("| a | 2 | 100.0 ± 0.0 | P8-S2 | 0.800 ± 0.100 (0.700) | P4-S2, P8-S3 | 0.990 ± 0.010")
     assert (tmp_path / "sizing.png").is_file() and json.loads((tmp_path / "sizing.json").read_text())["rows"] == rows
+
+
+def _student(ratio: float, offline: bool, closed: bool) -> dict:
+    gate = {"metric": "accuracy", "student": 0.9, "reference": 0.95, "passed": offline}
+    return {"prototypes": 8, "slots": 2, "seconds": 2.0, "ratio": ratio, "offline_gate": gate,
+            "closed_loop_gate": {"passed": closed}}  # fmt: skip
+
+
+def test_the_teacher_matrix_counts_what_each_criterion_misjudges(tmp_path):
+    """A student below 0.9 that a gate passes, or above 0.95 that it flags, is a misjudgement."""
+    facts = {"discrete": False, "actions": 17, "observation_shape": [348], "at_bound": 0.9, "clipped_labels": 0.0}
+    rows = [
+        {"teacher": "demo", "seed": 0, "teacher_return": 100.0, "facts": facts,
+         "recipe": _student(0.5, True, False), "auto": _student(0.99, False, True)},
+        {"teacher": "demo", "seed": 1, "teacher_return": 120.0, "facts": facts,
+         "recipe": _student(0.92, False, False), "auto": _student(0.97, True, True)},
+    ]  # fmt: skip
+    m = teacher_matrix.misjudged(rows)
+    assert m["offline"] == {"students": 4, "short": 1, "short_passed": 1, "fine": 2, "fine_flagged": 1}
+    assert m["closed_loop"] == {"students": 4, "short": 1, "short_passed": 0, "fine": 2, "fine_flagged": 0}
+    (entry,) = teacher_matrix.summarise(rows)
+    assert entry["recipe"]["offline_flagged"] == 1 and entry["recipe"]["closed_loop_flagged"] == 2
+    assert entry["auto"]["error_over_head"][0] == pytest.approx(2.0)  # (1 − 0.9) / (1 − 0.95)
+    teacher_matrix.write_outputs([entry], rows, tmp_path)
+    text = (tmp_path / "teacher_matrix.md").read_text()
+    assert "| demo | 348 → 17-d (90% at a bound, 0% clipped) | 2 | 110.0 ± 10.0 |" in text
+    assert "| offline | 4 | 1 | 1 | 2 | 1 |" in text and "| closed loop | 4 | 1 | 0 | 2 | 0 |" in text
