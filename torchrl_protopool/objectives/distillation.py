@@ -219,11 +219,13 @@ class PrototypeDistillationLoss(LossModule):
                 return F.mse_loss(output, target.to(output.dtype))
             per_state = F.mse_loss(output, target.to(output.dtype), reduction="none").mean(-1)
         elif self.distill == "kl":
+            # KL(teacher || student) from ops that batch: F.kl_div has no vmap batching rule (the
+            # stacked seeds would fall back to a per-member loop); the same values, bit for bit
             teacher_logp = teacher_logits.log_softmax(-1)
-            student_logp = output.log_softmax(-1)
-            if mean:
-                return F.kl_div(student_logp, teacher_logp, log_target=True, reduction="batchmean")
-            per_state = F.kl_div(student_logp, teacher_logp, log_target=True, reduction="none").sum(-1)
+            terms = teacher_logp.exp() * (teacher_logp - output.log_softmax(-1))
+            if mean:  # F.kl_div's "batchmean"
+                return terms.sum() / output.shape[0]
+            per_state = terms.sum(-1)
         else:
             if mean:
                 return F.cross_entropy(output, action_index(target))
