@@ -65,6 +65,11 @@ def test_a_saturated_dimension_groups_every_state():
     bang_bang = torch.tensor([[0.4, -0.2], [-0.4, 0.3], [0.4, 0.1], [-0.4, 0.0]])
     groups = action_groups(bang_bang, discrete=False, num_actions=2)
     assert groups[0].tolist() == [0, 1, 2, 3] and groups[1].tolist() == [0, 1]
+    # a TD3 actor's tanh-scaled bound (0.39999998 in float32) 3,000 times: the float mean
+    # rounds above every value, so a comparison with it would keep no state
+    at_bound = torch.tensor([[0.39999998], [-0.39999998], [0.39999998]]).repeat(1000, 1)
+    assert bool(at_bound.abs().mean(0) > at_bound.abs().max())
+    assert len(action_groups(at_bound, discrete=False, num_actions=1)[0]) == 3000
 
 
 def test_projection_moves_prototypes_onto_nearest_rows(dataset, teacher):

@@ -52,10 +52,13 @@ def action_groups(labels: torch.Tensor, discrete: bool, num_actions: int) -> lis
         return [(labels == a).nonzero().reshape(-1) for a in range(num_actions)]
     magnitude = labels.abs()
     threshold = magnitude.mean(0)
+    everyone = torch.arange(len(labels))
     groups = []
     for n in range(num_actions):
-        above = magnitude[:, n] > threshold[n]
-        groups.append((above if above.any() else magnitude[:, n] >= threshold[n]).nonzero().reshape(-1))
+        above = (magnitude[:, n] > threshold[n]).nonzero().reshape(-1)
+        # none above the mean: every |action| is the mean, up to the mean's rounding (which can
+        # put it above them all: comparing with it would then keep no state)
+        groups.append(above if len(above) else everyone)
     return groups
 
 
