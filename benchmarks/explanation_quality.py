@@ -1,0 +1,173 @@
+"""Whether the explanations hold: every explanation test for Shared-PW-Net and the PW-Nets.
+
+For each teacher, its Table 1 models (Shared-PW-Net at the protocol's size, PW-Net, PW-Net*,
+PW-Net**; the paper's protocol, ``harness.py``) trained per seed on the Table 1 dataset, then
+measured with :mod:`torchrl_protopool.explain`'s tests:
+
+- faithfulness by deletion (:func:`~torchrl_protopool.explain.deletion_curve`) on held-out
+  teacher states (``--heldout-episodes`` episodes collected apart from the training ones):
+  the named prototypes' curve against random ones, and the area ratio;
+- the return lost without each prototype in the env (:func:`~torchrl_protopool.explain.ablation_returns`,
+  ``--ablation-episodes`` per prototype);
+- stability under observation noise and along episodes (:func:`~torchrl_protopool.explain.explanation_stability`);
+- compactness (:func:`~torchrl_protopool.explain.compactness`);
+- across seeds, prototype consistency (:func:`~torchrl_protopool.explain.prototype_consistency`)
+  of seed s with seed s + 1.
+
+    python benchmarks/explanation_quality.py --teachers lunarlander-ac lunarlander-td3 --seeds 5
+
+Each (teacher, model, seed) is written to ``OUT/runs/<teacher>/<model>/seed<s>.json`` with the
+student beside it (``student.pt``, in ``--work-dir``), so a sweep resumes;
+``OUT/explanation_quality.json`` / ``.md`` are rewritten from every row present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+from harness import PROTOCOLS, Protocol, collect_exploration, ensure_dataset, paper_models
+
+from torchrl_protopool import TeacherDataset, collect_teacher_dataset
+from torchrl_protopool.evaluation import mean_se
+from torchrl_protopool.explain import (
+    ablation_returns,
+    compactness,
+    deletion_curve,
+    explanation_stability,
+    prototype_consistency,
+)
+from torchrl_protopool.modules import StudentPolicy
+from torchrl_protopool.teachers import load_named_teacher
+from torchrl_protopool.training import Distiller
+
+#: the models measured: Table 1's, without the BC-MLP (it has no prototypes)
+MODELS = 4
+
+
+def datasets(name: str, args: argparse.Namespace) -> tuple[TeacherDataset, TeacherDataset]:
+    """The Table 1 training dataset and the held-out episodes (seeded apart), collected once."""
+    protocol = PROTOCOLS.get(name, Protocol())
+    exploration = collect_exploration(protocol.collect)
+    train = Path(args.data_dir) / name / "data"
+    ensure_dataset(name, None, train, args.train_episodes, protocol, exploration["exploration_type"])
+    held = Path(args.data_dir) / name / "heldout"
+    if not (held / "meta.json").exists():
+        teacher, env_factory = load_named_teacher(name)
+        collect_teacher_dataset(env_factory(), teacher, args.heldout_episodes, held, seed=90_000, progress=False)
+    return TeacherDataset.load(train), TeacherDataset.load(held)
+
+
+def trained(
+    name: str, model: int, seed: int, args: argparse.Namespace, dataset: TeacherDataset
+) -> tuple[str, StudentPolicy]:
+    """The model's name and its student of ``seed`` (trained now, or loaded from ``--work-dir``)."""
+    teacher, _ = load_named_teacher(name)
+    protocol = PROTOCOLS.get(name, Protocol())
+    spec = paper_models(*(protocol.shared or (2 * dataset.meta["num_actions"], 2)), teacher.discrete)[model]
+    path = Path(args.work_dir) / name / spec.name.replace("*", "star").replace(" ", "_") / f"seed{seed}.pt"
+    if path.exists():
+        return spec.name, StudentPolicy.load(path, teacher)
+    template, cfg = spec.build(teacher, dataset)
+    if args.epochs is not None:  # a short check of the script; the results use the protocol's
+        cfg = replace(cfg, epochs=args.epochs, freeze_last=min(cfg.freeze_last, args.epochs - 1))
+    distiller = Distiller(template, dataset, cfg, seeds=[seed], logger=None, progress=False)
+    distiller.fit(resume=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    distiller.student.save(path)
+    return spec.name, distiller.student
+
+
+def measure(name: str, model: int, seed: int, args: argparse.Namespace) -> dict:
+    """Every explanation test of one (model, seed)."""
+    dataset, heldout = datasets(name, args)
+    teacher, env_factory = load_named_teacher(name)
+    t0 = time.perf_counter()
+    model_name, student = trained(name, model, seed, args, dataset)
+    row = {"teacher": name, "model": model, "model_name": model_name, "seed": seed, "train_s": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    m = student.head.num_prototypes
+    ks = sorted({0, 1, 2, 4, m // 2, m} - {k for k in (m // 2, m) if k > m})
+    row["deletion"] = deletion_curve(student, heldout, ks=ks, seed=seed)
+    row["ablation"] = ablation_returns(student, env_factory, episodes=args.ablation_episodes, seed=20_000 + seed)
+    row["stability"] = explanation_stability(student, heldout, seed=seed)
+    row["compactness"] = compactness(student, dataset, teacher=teacher)
+    row["metrics_s"] = time.perf_counter() - t0
+    if seed > 0:  # the previous seed's prototypes against these
+        _, previous = trained(name, model, seed - 1, args, dataset)
+        row["consistency_with_previous_seed"] = prototype_consistency(previous, student, dataset)
+    return row
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Per (teacher, model): each test's headline number, mean ± SE over seeds."""
+    table = []
+    for key in dict.fromkeys((r["teacher"], r["model_name"]) for r in rows):
+        mine = [r for r in rows if (r["teacher"], r["model_name"]) == key]
+        consistent = [r["consistency_with_previous_seed"]["consistency"] for r in mine if r["seed"] > 0]
+        table.append({
+            "teacher": key[0], "model": key[1], "seeds": len(mine),
+            "deletion_ratio": mean_se([r["deletion"]["ratio"]["student"] for r in mine]),
+            "largest_drop": mean_se([max(a["drop_mean"] for a in r["ablation"]["ablations"]) for r in mine]),
+            "top1_unchanged_1pct": mean_se([r["stability"]["top_unchanged"][0] for r in mine]),
+            "needed_90": mean_se([r["compactness"]["prototypes_needed"]["0.9"] for r in mine]),
+            "consistency": mean_se(consistent) if consistent else None,
+        })  # fmt: skip
+    return table
+
+
+def markdown(table: list[dict]) -> str:
+    def pm(pair, digits=2):
+        if pair is None:
+            return "–"
+        return f"{pair[0]:.{digits}f}" + (f" ± {pair[1]:.{digits}f}" if pair[1] is not None else "")
+
+    lines = [
+        "| teacher | model | seeds | deletion area ratio (named / random) | largest return drop without one prototype "
+        "| top prototype unchanged at 1% noise | prototypes for 90% of decisions | prototypes matched across seeds |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for e in table:
+        lines.append(
+            f"| {e['teacher']} | {e['model']} | {e['seeds']} | {pm(e['deletion_ratio'])} | {pm(e['largest_drop'], 1)} "
+            f"| {pm(e['top1_unchanged_1pct'], 3)} | {pm(e['needed_90'], 1)} | {pm(e['consistency'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--teachers", nargs="+", default=["lunarlander-ac", "lunarlander-td3"])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--ablation-episodes", type=int, default=10)
+    parser.add_argument("--heldout-episodes", type=int, default=5)
+    parser.add_argument("--train-episodes", type=int, default=30, help="the training dataset's (Table 1's: 30)")
+    parser.add_argument("--epochs", type=int, default=None, help="override the protocol's (for a quick check)")
+    parser.add_argument("--out", default="benchmarks/results/explanation_quality")
+    parser.add_argument("--data-dir", default="/tmp/protopool-explanations/data", help="datasets (not committed)")
+    parser.add_argument("--work-dir", default="/tmp/protopool-explanations/students", help="students (not committed)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    for seed in range(args.seeds):
+        for name in args.teachers:
+            for model in range(MODELS):
+                path = out / "runs" / name / f"model{model}" / f"seed{seed}.json"
+                if not path.exists():
+                    row = measure(name, model, seed, args)
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_text(json.dumps(row, indent=2))
+                    print(f"{name} model {model} seed {seed}: deletion ratio {row['deletion']['ratio']}", flush=True)
+    rows = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/model*/seed*.json"))]
+    table = summarise(rows)
+    (out / "explanation_quality.json").write_text(json.dumps({"table": table, "rows": rows}, indent=2))
+    (out / "explanation_quality.md").write_text(markdown(table))
+    print(markdown(table))
+
+
+if __name__ == "__main__":
+    main()
