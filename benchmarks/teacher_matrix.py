@@ -113,6 +113,8 @@ def distilled(
     facts = {"prototypes": head.num_prototypes, "slots": head.num_slots, "seconds": time.perf_counter() - t0}
     facts["offline_gate"] = offline
     facts["closed_loop_gate"] = {k: closed[k] for k in ("passed", "shortfall", "shortfall_se", "episodes")}
+    # the teacher's labels on the student's own states of the gate's episodes (what DAgger bounds)
+    facts["closed_loop_fidelity"] = run.metrics["student"]["fidelity"]
     facts["warnings"] = sorted({type(w.message).__name__ + ": " + str(w.message)[:300] for w in caught})
     return {"student": run.student, "facts": facts}
 

@@ -23,6 +23,7 @@ from torchrl_protopool.modules.teacher import Teacher
 
 __all__ = [
     "EpsilonRandomAction",
+    "compare_edit",
     "dataset_fidelity",
     "evaluate",
     "format_table",
@@ -131,6 +132,59 @@ def evaluate(
             if name != "teacher":
                 res["return_ratio"] = res["return_mean"] / base if base else None
     return results
+
+
+def compare_edit(
+    original: StudentPolicy,
+    edited: StudentPolicy,
+    env_factory: Callable[[], EnvBase] | None,
+    dataset: TeacherDataset,
+    episodes: int = 10,
+    seed: int = 0,
+    *,
+    teacher: Teacher,
+    progress: bool = False,
+) -> dict:
+    """A student before and after an edit (:func:`~torchrl_protopool.training.edit_student`):
+    its return on the same episodes and its fidelity to the teacher.
+
+    Args:
+        original: the student as it was.
+        edited: the edited one.
+        env_factory: builds one env of the teacher (``None`` with ``episodes=0``).
+        dataset: the teacher dataset, for the fidelity on the teacher's states.
+        episodes: episodes each (0: fidelity only).
+        seed: the episodes' seed, shared by both: the episodes are paired.
+
+    Keyword Args:
+        teacher: the wrapped teacher.
+        progress: progress bars.
+
+    Returns:
+        A dict: ``episodes`` and ``seed``; ``return``, with ``original``, ``edited`` and their
+        paired ``difference`` (edited − original, episode by episode), each a ``mean`` and
+        ``se`` (``None`` without episodes); ``fidelity``, with ``original`` and ``edited`` as
+        :func:`evaluate` gives them (``dataset_accuracy`` / ``dataset_mse``, and with episodes
+        ``accuracy`` / ``mse`` on each student's own states).
+
+    Examples:
+        >>> same = compare_edit(student, student, None, dataset, episodes=0, teacher=teacher)
+        >>> same["return"], same["fidelity"]["original"] == same["fidelity"]["edited"]
+        (None, True)
+    """
+    policies = {"original": original, "edited": edited}
+    if episodes <= 0:
+        fidelity = {name: dataset_fidelity(policy, teacher, dataset) for name, policy in policies.items()}
+        return {"episodes": 0, "seed": seed, "return": None, "fidelity": fidelity}
+    if env_factory is None:
+        raise ValueError("the returns are measured in the env: pass env_factory, or episodes=0.")
+    results = evaluate(env_factory, policies, episodes, seed, teacher=teacher, dataset=dataset, progress=progress)
+    returns = {name: results[name]["returns"] for name in policies}
+    paired = [e - o for o, e in zip(returns["original"], returns["edited"], strict=True)]
+    summary = {name: dict(zip(("mean", "se"), mean_se(r), strict=True)) for name, r in returns.items()}
+    summary["difference"] = dict(zip(("mean", "se"), mean_se(paired), strict=True))
+    fidelity = {name: results[name]["fidelity"] for name in policies}
+    return {"episodes": episodes, "seed": seed, "return": summary, "fidelity": fidelity}
 
 
 def format_table(results: dict[str, dict]) -> str:

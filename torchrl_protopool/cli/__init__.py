@@ -66,6 +66,12 @@ COMMANDS = (
         "explain", commands.explain_command, "write the HTML explanation report of a run folder", flags.explain_flags
     ),
     Command(
+        "edit",
+        commands.edit_command,
+        "edit a run's student (drop, pin, fix prototypes), refit it, compare: a new run folder",
+        flags.edit_flags,
+    ),
+    Command(
         "demo", commands.demo_command, "bundled teacher → 30 episodes → Shared-PW-Net → evaluation", flags.demo_flags
     ),
     Command(
@@ -101,7 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _written_folder(args: argparse.Namespace) -> str | None:
     """The folder a command writes, locked for its duration (under torchrun only rank 0
     writes: the other ranks take no lock)."""
-    if os.environ.get("RANK", "0") != "0" or args.command in ("explain", "verify"):
+    # edit locks its --out itself, once it is sure that --out is not the run it reads
+    if os.environ.get("RANK", "0") != "0" or args.command in ("explain", "verify", "edit"):
         return None
     return getattr(args, "out", None)
 

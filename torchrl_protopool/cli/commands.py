@@ -7,25 +7,32 @@ import argparse
 import functools
 import json
 import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
+from torchrl_protopool.checkpoint import write_text_atomic
 from torchrl_protopool.cli.flags import EXPLORATION_TYPES
 from torchrl_protopool.data import DatasetError, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.data.collect import BATCHED_ENVS, FRAMED_ENVS
 from torchrl_protopool.demo import DemoConfig, run_demo
 from torchrl_protopool.distributed import init_from_env
-from torchrl_protopool.evaluation import evaluate, format_table, mean_se, run_episodes
+from torchrl_protopool.evaluation import compare_edit, evaluate, format_table, mean_se, run_episodes
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
+from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import Teacher, wrap_teacher
-from torchrl_protopool.runs import RUN_FILE, find_data, read_run, require, teacher_of, write_run
+from torchrl_protopool.runs import RUN_FILE, RunError, find_data, read_run, require, teacher_of, write_run
 from torchrl_protopool.seeding import derive
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.teachers.ppo import ENV_PRESETS, PPOConfig, ppo_teacher_encoder, train_ppo_teacher
 from torchrl_protopool.training import DistillConfig, OnlineConfig, PushSchedule, SizeSearchConfig
 from torchrl_protopool.training.config import dataset_fingerprint
+from torchrl_protopool.training.editing import EditResult, edit_student
 from torchrl_protopool.training.sizing import SEARCH_FILE
 from torchrl_protopool.workflows import distill_run
 
@@ -33,6 +40,7 @@ __all__ = [
     "collect_command",
     "demo_command",
     "distill_command",
+    "edit_command",
     "evaluate_command",
     "explain_command",
     "exploration_kwargs",
@@ -305,10 +313,12 @@ def explain_command(args: argparse.Namespace) -> None:
         student,
         dataset,
         env_factory,
+        teacher=teacher,
         run_metrics=run_metrics,
         size_search=size_search,
         action_names=ACTION_NAMES.get(teacher_spec),
         steps=args.steps,
+        ablation_episodes=args.ablation_episodes,
     )
     print(f"report: {page.resolve()}")
 
@@ -325,3 +335,81 @@ def verify_command(args: argparse.Namespace) -> None:
     if not check.ok:
         raise DatasetError(f"{len(check.problems)} problem(s) in the teacher dataset {data}")
     print(f"ok: {check.rows} rows, {check.files} files verified")
+
+
+#: what ``protopool edit`` writes in its ``--out`` besides run.json and student.pt
+EDIT_FILE = "edit.json"
+
+
+def _edit_out(run_dir: Path, out: Path, force: bool) -> None:
+    """``--out`` is a new folder: never the run being edited, nor (without ``--force``) a
+    folder that already holds something."""
+    if out.resolve() == run_dir.resolve():
+        raise RunError(
+            f"--out {out} is the run being edited: give a new folder (protopool edit never writes into RUN)."
+        )
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise RunError(f"--out {out} exists and is not empty: give a new folder, or --force to write into it.")
+
+
+def _observation(path: str) -> torch.Tensor:
+    """One observation saved with ``numpy.save`` (``--pin-nearest P=OBS.npy``)."""
+    return torch.as_tensor(np.load(path, allow_pickle=False))
+
+
+def _print_edit(result: EditResult, comparison: dict, out: Path) -> None:
+    held = result.held_out
+    if held["original"]:
+        metric = next(k for k in held["original"] if k != "val_fidelity")
+        steps = " → ".join(f"{held[k][metric]:.4f}" for k in ("original", "edited", "refitted"))
+        print(f"held-out {metric.removeprefix('val_')} (original → edited → refitted): {steps}")
+    if comparison["return"] is not None:
+        ret = comparison["return"]
+        shown = {k: f"{v['mean']:.2f} ± {v['se'] or 0:.2f}" for k, v in ret.items()}
+        print(
+            f"return over {comparison['episodes']} episodes: {shown['original']} → {shown['edited']} "
+            f"(paired difference {shown['difference']})"
+        )
+    print(f"edited student: {out / 'student.pt'}; what changed: {out / EDIT_FILE}")
+
+
+def edit_command(args: argparse.Namespace) -> None:
+    """``protopool edit RUN``: the run's student edited and refitted into a new run folder."""
+    run_dir, out = Path(args.run), Path(args.out)
+    _edit_out(run_dir, out, args.force)
+    teacher_spec, weights, student_path, data = _run_inputs(args, run_dir, need_data=True)
+    teacher, env_factory = _loaded(teacher_spec, weights, args)
+    student = StudentPolicy.load(student_path, teacher, map_location=args.device)
+    dataset = TeacherDataset.load(data)
+    config = DistillConfig(lr=args.lr, batch_size=args.batch_size, val_fraction=args.val_fraction)
+    with run_lock(out):  # taken here, not by main: RUN's own lock file is never touched
+        result = edit_student(
+            student,
+            dataset,
+            drop=[p for group in args.drop for p in group],
+            pin=dict(args.pin),
+            pin_nearest={p: _observation(path) for p, path in args.pin_nearest},
+            fix=dict(args.fix),
+            refit=args.refit,
+            epochs=args.epochs,
+            config=config,
+            seed=args.seed,
+        )
+        start = time.perf_counter()
+        seed = derive(args.seed, "evaluation")  # distill's evaluation episodes
+        comparison = compare_edit(
+            student, result.student, env_factory, dataset, args.eval_episodes, seed, teacher=teacher
+        )
+        record = {"run": str(run_dir.resolve()), **result.to_dict(), **comparison}
+        record["seconds"] = {"edit": result.seconds, "compare": time.perf_counter() - start}
+        result.student.save(out / "student.pt")
+        write_text_atomic(out / EDIT_FILE, json.dumps(record, indent=2))
+        write_run(
+            out,
+            teacher=teacher_spec,
+            weights=weights,
+            data=data,
+            student=out / "student.pt",
+            edited_from=str(run_dir.resolve()),
+        )
+    _print_edit(result, comparison, out)

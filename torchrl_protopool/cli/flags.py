@@ -14,6 +14,7 @@ from torchrl_protopool.objectives import DEFAULT_CLUSTER_COEFFS
 from torchrl_protopool.runs import RUN_FILE
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV
 from torchrl_protopool.training import DistillConfig, OnlineConfig, SizeSearchConfig
+from torchrl_protopool.training.editing import DEFAULT_REFIT, DEFAULT_REFIT_EPOCHS, REFITS
 from torchrl_protopool.training.online import KEEP
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
     "collect_flags",
     "demo_flags",
     "distill_flags",
+    "edit_flags",
     "evaluate_flags",
     "explain_flags",
     "online_flags",
@@ -272,6 +274,12 @@ def explain_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", default=None, help=f"default: {RUN_FILE}'s")
     p.add_argument("--out", default=None, help="default: RUN_DIR/report")
     p.add_argument("--steps", type=POSITIVE_INT, default=400, help="steps of the explained evaluation episode")
+    p.add_argument(
+        "--ablation-episodes",
+        type=COUNT,
+        default=0,
+        help="paired episodes per prototype of the report's in-env ablation (M + 1 evaluations; 0: left out)",
+    )
 
 
 def demo_flags(p: argparse.ArgumentParser) -> None:
@@ -283,3 +291,98 @@ def demo_flags(p: argparse.ArgumentParser) -> None:
 
 def verify_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("data", help="a teacher dataset folder, or the run folder of collect")
+
+
+def _edit_value(kind: str) -> Callable[[str], tuple]:
+    """An argparse type for one edit: ``P`` / ``P,P`` (``drop``), ``P=ROW`` (``pin``),
+    ``P=PATH`` (``pin-nearest``), ``A:S=P`` (``fix``); a malformed value stops at the parser."""
+    forms = {"drop": "P or P,P,...", "pin": "P=ROW", "pin-nearest": "P=OBS.npy", "fix": "ACTION:SLOT=P"}
+
+    def parse(text: str) -> tuple:
+        try:
+            if kind == "drop":
+                return tuple(int(p) for p in text.split(","))
+            left, right = text.split("=", 1)
+            if kind == "fix":
+                action, slot = left.split(":")
+                return (int(action), int(slot)), int(right)
+            return int(left), right if kind == "pin-nearest" else int(right)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--{kind} takes {forms[kind]} (integers), got {text!r}") from None
+
+    parse.__name__ = kind
+    return parse
+
+
+def edit_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "run", help=f"the run folder of distill or demo whose student is edited (reads its {RUN_FILE}; never written)"
+    )
+    p.add_argument(
+        "--out", default="runs/edit", help=f"the new run folder: {RUN_FILE}, student.pt, edit.json (default: runs/edit)"
+    )
+    p.add_argument("--force", action="store_true", help="write into --out even if it is a folder that is not empty")
+    teacher_flags(p, None, f"{RUN_FILE}'s")
+    p.add_argument("--student", default=None, help=f"default: {RUN_FILE}'s")
+    p.add_argument("--data", default=None, help=f"the dataset the student was distilled from (default: {RUN_FILE}'s)")
+    p.add_argument(
+        "--drop",
+        type=_edit_value("drop"),
+        action="append",
+        default=[],
+        metavar="P[,P...]",
+        help="drop prototypes: they pass nothing to any slot, and slots re-pick among the rest",
+    )
+    p.add_argument(
+        "--pin",
+        type=_edit_value("pin"),
+        action="append",
+        default=[],
+        metavar="P=ROW",
+        help="hold prototype P at the latent of dataset row ROW",
+    )
+    p.add_argument(
+        "--pin-nearest",
+        type=_edit_value("pin-nearest"),
+        action="append",
+        default=[],
+        metavar="P=OBS.npy",
+        help="hold prototype P at the dataset state whose observation is nearest the one saved in OBS.npy (numpy.save)",
+    )
+    p.add_argument(
+        "--fix",
+        type=_edit_value("fix"),
+        action="append",
+        default=[],
+        metavar="A:S=P",
+        help="slot S of action A holds prototype P",
+    )
+    p.add_argument(
+        "--refit",
+        choices=REFITS,
+        default=DEFAULT_REFIT,
+        help="what trains after the edits: W, W and the slot assignment, or nothing",
+    )
+    p.add_argument("--epochs", type=POSITIVE_INT, default=DEFAULT_REFIT_EPOCHS, help="the refit's epochs")
+    cfg = DistillConfig()
+    p.add_argument("--lr", type=POSITIVE_FLOAT, default=cfg.lr)
+    p.add_argument("--batch-size", type=POSITIVE_INT, default=cfg.batch_size)
+    p.add_argument(
+        "--val-fraction",
+        type=FRACTION,
+        default=cfg.val_fraction,
+        help="episodes held out (with --seed, the run's own held-out episodes when both are distill's)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=cfg.seed,
+        help="the refit's seed and held-out split (the seed the run was distilled with), and the "
+        "evaluation's (as distill's)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=COUNT,
+        default=10,
+        help="episodes of the student before and after, the same ones (0: fidelity only)",
+    )

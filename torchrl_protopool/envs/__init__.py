@@ -14,9 +14,11 @@ from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
 from torchrl_protopool.envs.carracing import make_carracing
 from torchrl_protopool.envs.counters import has_counters, keep_num_threads, with_counters
+from torchrl_protopool.envs.rendering import RenderingError, opengl_failure, prepare_rendering
 
 __all__ = [
     "ENV_FACTORIES",
+    "RenderingError",
     "has_counters",
     "keep_num_threads",
     "make_carracing",
@@ -55,10 +57,24 @@ def make_env(name: str, **kwargs) -> EnvBase:
     """Build a registered env by name, or any gymnasium id wrapped the same way.
 
     Float64 observations (MuJoCo's) are cast to float32, the dtype of every torch policy.
+    With ``from_pixels=True`` the env keeps its state observation beside ``"pixels"``
+    (``pixels_only=False`` unless given: a policy acts on the state while frames are drawn),
+    and a MuJoCo env on a machine without a display renders with ``MUJOCO_GL=egl``
+    (:func:`~torchrl_protopool.envs.rendering.headless_mujoco_gl`).
+
+    Raises:
+        RenderingError: the env cannot render here; the message says which ``MUJOCO_GL`` to set.
     """
     if name in ENV_FACTORIES:
         return ENV_FACTORIES[name](**kwargs)
-    env = GymEnv(name, **kwargs)
+    kwargs = prepare_rendering(name, kwargs)
+    try:
+        env = GymEnv(name, **kwargs)
+    except Exception as err:
+        failure = opengl_failure(name, err)
+        if failure is None:
+            raise
+        raise failure from err
     if any(spec.dtype == torch.float64 for spec in env.observation_spec.values(True, True)):
         env = TransformedEnv(env, DoubleToFloat())
     return with_counters(env)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
+import torch
 from tensordict.utils import NestedKey
 from torch import nn
 
@@ -53,6 +55,8 @@ class SharedPWNet(StudentPolicy):
             ``identity`` (continuous teachers; default ``tanh`` on [-1, 1] dimensions,
             ``identity`` elsewhere). Discrete students output logits.
         logits_key: discrete students write their logits here. Defaults to ``"logits"``.
+        train_prototypes: ``False`` keeps the prototypes where they are set (no training, no
+            push): :meth:`from_latents` builds such a student on states a person chose.
 
     Examples:
         >>> from torchrl_protopool import SharedPWNet, make_env, wrap_teacher
@@ -75,6 +79,7 @@ class SharedPWNet(StudentPolicy):
         activations: str | Sequence[str] | None = None,
         logits_key: NestedKey = keys.LOGITS,
         default_projection: bool = True,
+        train_prototypes: bool = True,
     ) -> None:
         default_p, default_s = default_size(teacher.num_actions)
         num_prototypes = default_p if num_prototypes is None else num_prototypes
@@ -88,6 +93,7 @@ class SharedPWNet(StudentPolicy):
             num_slots,
             projection=projection,
             activations=activations if activations is not None else default_activations(teacher),
+            train_prototypes=train_prototypes,
         )
         config = {
             "num_prototypes": num_prototypes,
@@ -95,4 +101,46 @@ class SharedPWNet(StudentPolicy):
             "activations": head.activations,
             "default_projection": projection is None,
         }
+        if not train_prototypes:  # recorded only when set: the settings of earlier runs stay as they were
+            config["train_prototypes"] = False
         super().__init__(teacher, head, config, logits_key)
+
+    @classmethod
+    def from_latents(
+        cls,
+        teacher: Teacher,
+        latents: torch.Tensor,
+        indices: Sequence[int] | None = None,
+        num_slots: int | None = None,
+        **kwargs: Any,
+    ) -> SharedPWNet:
+        """A Shared-PW-Net whose prototypes are the given states' latents, pinned
+        (:meth:`~torchrl_protopool.modules.PrototypeHead.pin`; PW-Net's premise: a person
+        chooses the prototypes). A :class:`~torchrl_protopool.Distiller` then trains the rest,
+        φ, the assignment and W, and never moves the prototypes (no k-means, no push):
+        ``DistillConfig(freeze_last=epochs)`` trains the assignment and W alone.
+        :func:`~torchrl_protopool.training.from_states` takes dataset rows instead.
+
+        Args:
+            teacher: the wrapped teacher.
+            latents: [M, D], one latent per prototype (the teacher's encoder's, for states it visited).
+            indices: the dataset rows of those states (kept in ``head.prototype_index``), or ``None``.
+            num_slots: K, slots per action (default 2).
+            kwargs: as :class:`SharedPWNet`'s (``projection``, ``activations``, ...).
+
+        Examples:
+            >>> rows = [0, 40, 80, 120]
+            >>> chosen = SharedPWNet.from_latents(teacher, dataset.latents(rows), rows, num_slots=2)
+            >>> torch.equal(chosen.head.prototypes, dataset.latents(rows)), chosen.head.edits()["pinned"]
+            (True, {0: 0, 1: 40, 2: 80, 3: 120})
+        """
+        latents = torch.as_tensor(latents, dtype=torch.float32)
+        if latents.ndim != 2 or len(latents) < 1:
+            raise ValueError(f"latents must be [M, D] with at least one row, got shape {tuple(latents.shape)}.")
+        rows = [-1] * len(latents) if indices is None else [int(i) for i in indices]
+        if len(rows) != len(latents):
+            raise ValueError(f"{len(rows)} indices for {len(latents)} latents: give one dataset row per latent.")
+        student = cls(teacher, len(latents), num_slots, train_prototypes=False, **kwargs)
+        for m, (latent, row) in enumerate(zip(latents, rows, strict=True)):
+            student.head.pin(m, latent, row)
+        return student

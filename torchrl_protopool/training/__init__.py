@@ -3,6 +3,7 @@
 from torchrl_protopool.training.collapse import assignment_collapse, reseed_collapsed, worst_fit_states
 from torchrl_protopool.training.config import DistillConfig
 from torchrl_protopool.training.distiller import HOOKS, Distiller, NonFiniteLossError
+from torchrl_protopool.training.editing import EditError, EditResult, edit_student, from_states, nearest_observation
 from torchrl_protopool.training.gate import ClosedLoopGate, FidelityGate, LowFidelityWarning, reference_fidelity
 from torchrl_protopool.training.init import align_assignment, init_prototypes, kmeans_centroids
 from torchrl_protopool.training.online import MixturePolicy, OnlineConfig, OnlineDistiller
@@ -15,6 +16,8 @@ __all__ = [
     "ClosedLoopGate",
     "DistillConfig",
     "Distiller",
+    "EditError",
+    "EditResult",
     "FidelityGate",
     "GumbelSchedule",
     "LowFidelityWarning",
@@ -27,8 +30,11 @@ __all__ = [
     "SizeSearchConfig",
     "align_assignment",
     "assignment_collapse",
+    "edit_student",
+    "from_states",
     "init_prototypes",
     "kmeans_centroids",
+    "nearest_observation",
     "nearest_states",
     "push_prototypes",
     "reference_fidelity",

@@ -87,6 +87,9 @@ class Distiller:
         compile: run the one-student step through ``torch.compile`` (on a CPU it needs a C++
             compiler; one seed only): deterministic and resumable, but rounding differently
             from an eager run (the design notes say more).
+        warm_start: start from the student's weights as they are (a trained or edited student,
+            refitted) instead of initialising them from the seed; a resumed run still starts
+            from its checkpoint.
 
     Examples:
         >>> distiller = Distiller(student, dataset, DistillConfig(epochs=30), out_dir="runs/s0")
@@ -124,8 +127,10 @@ class Distiller:
         in_memory: bool | None = None,
         split: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None,
         compile: bool = False,
+        warm_start: bool = False,
     ) -> None:
         self.config = config or DistillConfig()
+        self.warm_start = warm_start
         self.seeds = [self.config.seed] if seeds is None else [int(s) for s in seeds]
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}.")
@@ -176,7 +181,8 @@ class Distiller:
 
     def restore(self, resume: bool = True) -> bool:
         """Take the run up from ``out_dir/checkpoint.pt`` (with ``resume``, when it exists),
-        else initialise every student from its seed; returns whether it resumed."""
+        else initialise every student from its seed (with ``warm_start``: keep its weights);
+        returns whether it resumed."""
         ckpt = self.checkpoint_path
         resumed = resume and ckpt is not None and ckpt.exists()
         with isolated_rng():  # each student seeds its initialisation: the caller's stream is left alone
@@ -184,8 +190,9 @@ class Distiller:
                 self._restore(ckpt)
             else:
                 self._reset_state()
-                heads = [s.head for s in self.students]
-                initialise_heads(heads, self.seeds, self.dataset, self.config, self.train_rows, self.movable_prototypes)
+                if not self.warm_start:
+                    heads, movable = [s.head for s in self.students], self.movable_prototypes
+                    initialise_heads(heads, self.seeds, self.dataset, self.config, self.train_rows, movable)
         to_stacked(self.loss_module, self.students)
         self._started = True
         return resumed
