@@ -40,12 +40,9 @@ class Sb3Teacher:
 
 
 SB3_TEACHERS: dict[str, Sb3Teacher] = {
-    "sb3-dqn-cartpole": Sb3Teacher(
-        "DQN",
-        "CartPole-v1",
-        40_000,
-        {"learning_starts": 1_000, "exploration_fraction": 0.2, "target_update_interval": 500},
-    ),
+    # a discrete PPO (its greedy action: the argmax of its logits); a DQN of SB3's defaults, or of
+    # the RL Zoo's settings, still fell within 50,000 steps here (returns 9 and 19)
+    "sb3-ppo-cartpole": Sb3Teacher("PPO", "CartPole-v1", 60_000),
     # SB3's PPO Gaussian mean is unbounded: the env clips it (the library distils the clipped action)
     "sb3-ppo-hopper": Sb3Teacher("PPO", "Hopper-v5", 40_000, {"n_steps": 1_024, "batch_size": 64}),
     "sb3-sac-walker2d": Sb3Teacher("SAC", "Walker2d-v5", 12_000, {"learning_starts": 1_000}),

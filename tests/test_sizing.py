@@ -99,7 +99,8 @@ def test_a_harder_teacher_gets_a_larger_pool(easy, hard, tmp_path):
     easy_search, hard_search = _search(easy, tmp_path / "easy"), _search(hard, tmp_path / "hard")
     easy_size, hard_size = easy_search.search(), hard_search.search()
     assert torch.equal(torch.random.get_rng_state(), rng)  # the caller's random stream is left alone
-    assert hard_size[0] > easy_size[0], (easy_search.candidates, hard_search.candidates)
+    queue = SIZING.candidates(3)  # smallest first: a later pool is a larger one (more prototypes, or slots)
+    assert queue.index(hard_size) > queue.index(easy_size), (easy_search.candidates, hard_search.candidates)
     for search, size in ((easy_search, easy_size), (hard_search, hard_size)):
         *smaller, chosen = search.candidates
         assert (chosen["prototypes"], chosen["slots"]) == size and chosen["within_tolerance"]
