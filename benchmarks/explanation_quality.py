@@ -31,6 +31,7 @@ from pathlib import Path
 
 import torch
 from harness import PROTOCOLS, Protocol, collect_exploration, ensure_dataset, paper_models
+from ratios import pm
 
 from torchrl_protopool import TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import mean_se
@@ -121,11 +122,6 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def markdown(table: list[dict]) -> str:
-    def pm(pair, digits=2):
-        if pair is None:
-            return "–"
-        return f"{pair[0]:.{digits}f}" + (f" ± {pair[1]:.{digits}f}" if pair[1] is not None else "")
-
     lines = [
         "| teacher | model | seeds | deletion area ratio (named / random) | largest return drop without one prototype "
         "| top prototype unchanged at 1% noise | prototypes for 90% of decisions | prototypes matched across seeds |",
@@ -133,8 +129,9 @@ def markdown(table: list[dict]) -> str:
     ]
     for e in table:
         lines.append(
-            f"| {e['teacher']} | {e['model']} | {e['seeds']} | {pm(e['deletion_ratio'])} | {pm(e['largest_drop'], 1)} "
-            f"| {pm(e['top1_unchanged_1pct'], 3)} | {pm(e['needed_90'], 1)} | {pm(e['consistency'])} |"
+            f"| {e['teacher']} | {e['model']} | {e['seeds']} | {pm(e['deletion_ratio'], 2)} "
+            f"| {pm(e['largest_drop'], 1)} | {pm(e['top1_unchanged_1pct'], 3)} | {pm(e['needed_90'], 1)} "
+            f"| {pm(e['consistency'], 2)} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -20,17 +20,14 @@ import json
 import time
 from pathlib import Path
 
-import matplotlib
 import torch
+from ratios import pm, ratio_bars
 from teacher_matrix import dataset_for, load
 
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.modules import default_size
 from torchrl_protopool.training import DistillConfig, OnlineConfig
 from torchrl_protopool.workflows import distill_run
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 
 #: variant → (prototypes × the default's, slots, online rounds)
 VARIANTS = {"default": (1, None, False), "3 slots": (1, 3, False), "2x pool": (2, None, False),
@@ -76,18 +73,11 @@ def write_outputs(rows: list[dict], out: Path, teacher: str) -> None:
     (out / "many_dims.json").write_text(json.dumps({"teacher": teacher, "table": table, "rows": rows}, indent=2))
     lines = ["| variant | size | seeds | student / teacher (min) | seconds |", "|---|---|---|---|---|"]
     for e in table:
-        ratio = f"{e['ratio'][0]:.3f}" + (f" ± {e['ratio'][1]:.3f}" if e["ratio"][1] is not None else "")
-        seconds = f"{e['seconds'][0]:.0f}"
+        ratio, seconds = pm(e["ratio"]), f"{e['seconds'][0]:.0f}"
         lines.append(f"| {e['variant']} | {e['size']} | {e['seeds']} | {ratio} ({e['min_ratio']:.3f}) | {seconds} |")
     (out / "many_dims.md").write_text("\n".join(lines) + "\n")
-    fig, ax = plt.subplots(figsize=(5.0, 3.0))
-    ax.bar(range(len(table)), [e["ratio"][0] for e in table], yerr=[e["ratio"][1] or 0.0 for e in table], capsize=3)
-    ax.set_xticks(range(len(table)), [f"{e['variant']}\n{e['size']}" for e in table], fontsize=8)
-    ax.axhline(0.95, color="k", lw=0.8, ls="--")
-    ax.set_ylabel(f"student / teacher return ({teacher})", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "many_dims.png", dpi=120)
-    plt.close(fig)
+    labels = [f"{e['variant']}\n{e['size']}" for e in table]
+    ratio_bars(labels, {teacher: [e["ratio"] for e in table]}, out / "many_dims.png", 0.95, figsize=(5.0, 3.0))
 
 
 def main() -> None:

@@ -24,17 +24,14 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import matplotlib
 import torch
+from ratios import pm, ratio_bars
 
 from torchrl_protopool import Teacher, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import DistillConfig, SizeSearchConfig
 from torchrl_protopool.workflows import distill_run
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 
 #: teacher episodes per dataset: 30 as the paper's, 10 for the 1,000-step MuJoCo episodes
 EPISODES = {"halfcheetah-ppo": 10}
@@ -128,11 +125,6 @@ def summarise(rows: list[dict]) -> list[dict]:
     return table
 
 
-def _pm(pair: tuple[float, float | None], digits: int = 3) -> str:
-    mean, se = pair
-    return f"{mean:.{digits}f}" + (f" ± {se:.{digits}f}" if se is not None else "")
-
-
 def write_outputs(table: list[dict], rows: list[dict], out: Path) -> None:
     """``sizing.json`` (table and rows), ``sizing.md`` (the table) and ``sizing.png``."""
     (out / "sizing.json").write_text(json.dumps({"table": table, "rows": rows}, indent=2))
@@ -144,23 +136,13 @@ def write_outputs(table: list[dict], rows: list[dict], out: Path) -> None:
     for e in table:
         d, a = e["default"], e["auto"]
         lines.append(
-            f"| {e['teacher']} | {e['seeds']} | {_pm(e['teacher_return'], 1)} | {', '.join(d['sizes'])} "
-            f"| {_pm(d['ratio'])} ({d['min_ratio']:.3f}) | {', '.join(a['sizes'])} "
-            f"| {_pm(a['ratio'])} ({a['min_ratio']:.3f}) | {_pm(a['seconds'], 0)} |"
+            f"| {e['teacher']} | {e['seeds']} | {pm(e['teacher_return'], 1)} | {', '.join(d['sizes'])} "
+            f"| {pm(d['ratio'])} ({d['min_ratio']:.3f}) | {', '.join(a['sizes'])} "
+            f"| {pm(a['ratio'])} ({a['min_ratio']:.3f}) | {pm(a['seconds'], 0)} |"
         )
     (out / "sizing.md").write_text("\n".join(lines) + "\n")
-    fig, ax = plt.subplots(figsize=(7.0, 3.4))
-    for k, kind in enumerate(("default", "auto")):
-        x = [i + (k - 0.5) * 0.38 for i in range(len(table))]
-        means = [e[kind]["ratio"][0] for e in table]
-        errors = [e[kind]["ratio"][1] or 0.0 for e in table]
-        ax.bar(x, means, 0.38, yerr=errors, capsize=3, label=kind)
-    ax.axhline(0.97, color="k", lw=0.8, ls="--", label="0.97 × teacher")
-    ax.set_xticks(range(len(table)), [e["teacher"] for e in table], fontsize=8)
-    ax.set_ylabel("student / teacher return")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "sizing.png", dpi=120)
+    series = {kind: [e[kind]["ratio"] for e in table] for kind in ("default", "auto")}
+    ratio_bars([e["teacher"] for e in table], series, out / "sizing.png", 0.97)
 
 
 def main() -> None:

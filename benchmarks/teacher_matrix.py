@@ -34,18 +34,15 @@ import time
 import warnings
 from pathlib import Path
 
-import matplotlib
 import torch
 from matrix_teachers import SB3_TEACHERS, train
+from ratios import pm, ratio_bars
 
 from torchrl_protopool import Teacher, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import DistillConfig, SizeSearchConfig
 from torchrl_protopool.workflows import distill_run
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 
 #: the order of a sweep; Pong and CarRacing (pixels) last
 TEACHERS = [
@@ -186,11 +183,6 @@ def _over_head(gate: dict) -> float:
     return gate["student"] / max(gate["reference"], 1e-12)
 
 
-def _pm(pair: tuple[float, float | None], digits: int = 3) -> str:
-    mean, se = pair
-    return f"{mean:.{digits}f}" + (f" ± {se:.{digits}f}" if se is not None else "")
-
-
 def _shape(facts: dict) -> str:
     obs = "×".join(map(str, facts["observation_shape"]))
     if facts["discrete"]:
@@ -208,11 +200,11 @@ def markdown(table: list[dict], rows: list[dict]) -> str:
     for e in table:
         r, a = e["recipe"], e["auto"]
         lines.append(
-            f"| {e['teacher']} | {_shape(e['facts'])} | {e['seeds']} | {_pm(e['teacher_return'], 1)} "
-            f"| {', '.join(r['sizes'])} | {_pm(r['ratio'])} ({r['min_ratio']:.3f}) "
+            f"| {e['teacher']} | {_shape(e['facts'])} | {e['seeds']} | {pm(e['teacher_return'], 1)} "
+            f"| {', '.join(r['sizes'])} | {pm(r['ratio'])} ({r['min_ratio']:.3f}) "
             f"| {r['offline_flagged']} / {r['closed_loop_flagged']} | {', '.join(a['sizes'])} "
-            f"| {_pm(a['ratio'])} ({a['min_ratio']:.3f}) | {a['offline_flagged']} / {a['closed_loop_flagged']} "
-            f"| {_pm(a['seconds'], 0)} |"
+            f"| {pm(a['ratio'])} ({a['min_ratio']:.3f}) | {a['offline_flagged']} / {a['closed_loop_flagged']} "
+            f"| {pm(a['seconds'], 0)} |"
         )
     lines += ["", f"| criterion | students | below {SHORT} | of them passed | above {FINE} | of them flagged |",
               "|---|---|---|---|---|---|"]  # fmt: skip
@@ -228,18 +220,9 @@ def write_outputs(table: list[dict], rows: list[dict], out: Path) -> None:
     """``teacher_matrix.json`` (table and rows), ``.md`` (the tables) and ``.png``."""
     (out / "teacher_matrix.json").write_text(json.dumps({"table": table, "rows": rows}, indent=2))
     (out / "teacher_matrix.md").write_text(markdown(table, rows))
-    fig, ax = plt.subplots(figsize=(8.0, 3.6))
-    for k, kind in enumerate(("recipe", "auto")):
-        x = [i + (k - 0.5) * 0.38 for i in range(len(table))]
-        ax.bar(x, [e[kind]["ratio"][0] for e in table], 0.38, yerr=[e[kind]["ratio"][1] or 0.0 for e in table],
-               capsize=3, label=kind)  # fmt: skip
-    ax.axhline(FINE, color="k", lw=0.8, ls="--", label=f"{FINE} × teacher")
-    ax.set_xticks(range(len(table)), [e["teacher"] for e in table], fontsize=7, rotation=30, ha="right")
-    ax.set_ylabel("student / teacher return")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "teacher_matrix.png", dpi=120)
-    plt.close(fig)
+    series = {kind: [e[kind]["ratio"] for e in table] for kind in ("recipe", "auto")}
+    ratio_bars([e["teacher"] for e in table], series, out / "teacher_matrix.png", FINE, figsize=(8.0, 3.6),
+               fontsize=7, rotation=30)  # fmt: skip
 
 
 def main() -> None:
