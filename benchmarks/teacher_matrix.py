@@ -141,16 +141,24 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
 
 
 def misjudged(rows: list[dict]) -> dict:
-    """Per criterion (``offline``, ``closed_loop``), over every student of ``rows``: how many
+    """Per criterion (``offline``, ``closed_loop``, ``warned``), over every student of ``rows``: how many
     fell short (ratio < SHORT) and were passed, and how many were fine (ratio > FINE) and flagged."""
     out = {}
-    for criterion, key in (("offline", "offline_gate"), ("closed_loop", "closed_loop_gate")):
-        verdicts = [(r[k]["ratio"], r[k][key]["passed"]) for r in rows for k in ("recipe", "auto")]
+    for criterion in ("offline", "closed_loop", "warned"):
+        verdicts = [(r[k]["ratio"], _passed(r[k], criterion)) for r in rows for k in ("recipe", "auto")]
         short = [p for ratio, p in verdicts if ratio < SHORT]
         fine = [p for ratio, p in verdicts if ratio > FINE]
         out[criterion] = {"students": len(verdicts), "short": len(short), "short_passed": sum(short),
                           "fine": len(fine), "fine_flagged": len(fine) - sum(fine)}  # fmt: skip
     return out
+
+
+def _passed(student: dict, criterion: str) -> bool:
+    """A criterion's verdict on a student: a gate's, or (``warned``) whether the run raised no
+    ``LowFidelityWarning`` at all (the size search warns on its own, offline)."""
+    if criterion == "warned":
+        return not any(w.startswith("LowFidelityWarning") for w in student["warnings"])
+    return student[f"{criterion}_gate"]["passed"]
 
 
 def summarise(rows: list[dict]) -> list[dict]:

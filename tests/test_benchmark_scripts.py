@@ -63,8 +63,9 @@ def test_the_sizing_table_is_mean_se_over_seeds_with_the_smallest(tmp_path):
 
 def _student(ratio: float, offline: bool, closed: bool) -> dict:
     gate = {"metric": "accuracy", "student": 0.9, "reference": 0.95, "passed": offline}
+    warned = [] if closed else ["LowFidelityWarning: in the env the student returned ..."]
     return {"prototypes": 8, "slots": 2, "seconds": 2.0, "ratio": ratio, "offline_gate": gate,
-            "closed_loop_gate": {"passed": closed}}  # fmt: skip
+            "closed_loop_gate": {"passed": closed}, "warnings": ["UserWarning: clipped", *warned]}  # fmt: skip
 
 
 def test_the_teacher_matrix_counts_what_each_criterion_misjudges(tmp_path):
@@ -79,6 +80,7 @@ def test_the_teacher_matrix_counts_what_each_criterion_misjudges(tmp_path):
     m = teacher_matrix.misjudged(rows)
     assert m["offline"] == {"students": 4, "short": 1, "short_passed": 1, "fine": 2, "fine_flagged": 1}
     assert m["closed_loop"] == {"students": 4, "short": 1, "short_passed": 0, "fine": 2, "fine_flagged": 0}
+    assert m["warned"] == m["closed_loop"]  # here only the closed-loop gate warned
     (entry,) = teacher_matrix.summarise(rows)
     assert entry["recipe"]["offline_flagged"] == 1 and entry["recipe"]["closed_loop_flagged"] == 2
     assert entry["auto"]["error_over_head"][0] == pytest.approx(2.0)  # (1 − 0.9) / (1 − 0.95)
