@@ -8,14 +8,17 @@ measured on episodes of their own:
 
 - ``recipe``: the README's "use it on your own actor" recipe (``SharedPWNet(teacher)``, its
   default size, 40 epochs with the last 10 frozen);
-- ``auto``: ``protopool distill --size auto`` (the size search, the library's 100-epoch schedule).
+- ``auto``: ``protopool distill --size auto`` (the size search, the library's 100-epoch schedule);
+- ``online``: only where ``auto`` raised a ``LowFidelityWarning``, what the warning says to try:
+  the size ``auto`` chose followed by online (DAgger) rounds (``--online``, its defaults).
 
 Both run through :func:`~torchrl_protopool.workflows.distill_run` with ``--gate-episodes``
 closed-loop episodes, which give both verdicts: the offline gate's (held-out error against an
 MLP head's) and the closed-loop gate's (the student's return short of the teacher's beyond
 the noise). The verdicts are then checked against ``--eval-episodes`` fresh episodes (seeded
 apart from the gate's): how often does each criterion pass a student below 0.9 of its teacher,
-or flag one above 0.95?
+or flag one above 0.95? And is each teacher's target met: the recipe at 0.9 of the teacher or
+warned, ``auto`` at 0.95 with no seed below 0.8, or warned and brought to 0.95 online?
 
     python benchmarks/matrix_teachers.py                       # the SB3 agents, once (minutes)
     python benchmarks/teacher_matrix.py --seeds 5              # every teacher, seed by seed
@@ -41,7 +44,7 @@ from ratios import pm, ratio_bars
 from torchrl_protopool import Teacher, TeacherDataset, collect_teacher_dataset
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.teachers import load_named_teacher
-from torchrl_protopool.training import DistillConfig, SizeSearchConfig
+from torchrl_protopool.training import DistillConfig, OnlineConfig, SizeSearchConfig
 from torchrl_protopool.workflows import distill_run
 
 #: the order of a sweep; Pong and CarRacing (pixels) last
@@ -55,6 +58,8 @@ EPISODES = {"halfcheetah-ppo": 10}
 RECIPE = {"epochs": 40, "freeze_last": 10}
 #: what counts as a student that falls short, and one that does not
 SHORT, FINE = 0.9, 0.95
+#: the students of a row (``online`` only where ``auto`` was warned)
+KINDS = ("recipe", "auto", "online")
 
 
 def load(name: str) -> tuple[Teacher, object]:
@@ -91,25 +96,29 @@ def teacher_facts(dataset: TeacherDataset, env_factory) -> dict:
 
 
 def distilled(
-    kind: str, teacher: Teacher, dataset: TeacherDataset, env_factory, seed: int, out: Path, gate: int
-) -> dict:
-    """One student (``recipe`` or ``auto``) trained in ``out``, judged by both gates."""
+    kind: str, teacher: Teacher, dataset: TeacherDataset, env_factory, seed: int, out: Path, gate: int,
+    size: tuple[int, int] | None = None,
+) -> dict:  # fmt: skip
+    """One student (``recipe``, ``auto``, or ``online`` at ``size``) trained in ``out``, judged by both gates."""
     t0 = time.perf_counter()
+    settings = {
+        "recipe": (DistillConfig(seed=seed, **RECIPE), None, None),
+        "auto": (DistillConfig(seed=seed), SizeSearchConfig(), None),
+        "online": (DistillConfig(seed=seed), size, OnlineConfig()),
+    }
+    cfg, size, online = settings[kind]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if kind == "recipe":
-            cfg, size = DistillConfig(seed=seed, **RECIPE), None
-        else:
-            cfg, size = DistillConfig(seed=seed), SizeSearchConfig()
         run = distill_run(
-            out, teacher, dataset, cfg, size=size, env_factory=env_factory, eval_episodes=gate, logger=None,
-            progress=False, device="cpu",
+            out, teacher, dataset, cfg, size=size, online=online, env_factory=env_factory, eval_episodes=gate,
+            logger=None, progress=False, device="cpu",
         )  # fmt: skip
     offline, closed = run.metrics["fidelity_gate"], run.metrics["closed_loop_gate"]
     head = run.student.head
     facts = {"prototypes": head.num_prototypes, "slots": head.num_slots, "seconds": time.perf_counter() - t0}
     facts["offline_gate"] = offline
-    facts["closed_loop_gate"] = {k: closed[k] for k in ("passed", "shortfall", "shortfall_se", "episodes")}
+    kept = ("passed", "shortfall", "shortfall_se", "episodes", "drift", "on_policy_error", "offline_error")
+    facts["closed_loop_gate"] = {k: closed[k] for k in kept if k in closed}
     # the teacher's labels on the student's own states of the gate's episodes (what DAgger bounds)
     facts["closed_loop_fidelity"] = run.metrics["student"]["fidelity"]
     facts["warnings"] = sorted({type(w.message).__name__ + ": " + str(w.message)[:300] for w in caught})
@@ -125,6 +134,11 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
         kind: distilled(kind, teacher, dataset, env_factory, seed, work / kind, args.gate_episodes)
         for kind in ("recipe", "auto")
     }
+    auto = students["auto"]["facts"]
+    if not _passed(auto, "warned"):  # what the warning says to try
+        size = (auto["prototypes"], auto["slots"])
+        students["online"] = distilled("online", teacher, dataset, env_factory, seed, work / "online",
+                                       args.gate_episodes, size)  # fmt: skip
     policies = {"teacher": teacher.actor} | {kind: s["student"] for kind, s in students.items()}
     # apart from the gate's episodes (seeded from the run's seed + 10,000)
     res = evaluate(
@@ -145,7 +159,7 @@ def misjudged(rows: list[dict]) -> dict:
     fell short (ratio < SHORT) and were passed, and how many were fine (ratio > FINE) and flagged."""
     out = {}
     for criterion in ("offline", "closed_loop", "warned"):
-        verdicts = [(r[k]["ratio"], _passed(r[k], criterion)) for r in rows for k in ("recipe", "auto")]
+        verdicts = [(r[k]["ratio"], _passed(r[k], criterion)) for r in rows for k in KINDS if k in r]
         short = [p for ratio, p in verdicts if ratio < SHORT]
         fine = [p for ratio, p in verdicts if ratio > FINE]
         out[criterion] = {"students": len(verdicts), "short": len(short), "short_passed": sum(short),
@@ -168,20 +182,43 @@ def summarise(rows: list[dict]) -> list[dict]:
         mine = [r for r in rows if r["teacher"] == name]
         entry = {"teacher": name, "seeds": len(mine), "facts": mine[0]["facts"]}
         entry["teacher_return"] = mean_se([r["teacher_return"] for r in mine])
-        for kind in ("recipe", "auto"):
-            ratios = [r[kind]["ratio"] for r in mine]
-            entry[kind] = {
-                "ratio": mean_se(ratios),
-                "min_ratio": min(ratios),
-                "sizes": sorted({f"P{r[kind]['prototypes']}-S{r[kind]['slots']}" for r in mine}),
-                "seconds": mean_se([r[kind]["seconds"] for r in mine]),
-                "offline_flagged": sum(not r[kind]["offline_gate"]["passed"] for r in mine),
-                "closed_loop_flagged": sum(not r[kind]["closed_loop_gate"]["passed"] for r in mine),
-                "error_over_head": mean_se([_over_head(r[kind]["offline_gate"]) for r in mine]),
-            }
+        for kind in KINDS:
+            students = [r[kind] for r in mine if kind in r]
+            if students:
+                entry[kind] = _students_summary(students)
         entry["misjudged"] = misjudged(mine)
+        entry["targets"] = targets(mine)
         table.append(entry)
     return table
+
+
+def _students_summary(students: list[dict]) -> dict:
+    """One kind's students over seeds: ratio (mean ± SE, smallest), sizes, seconds, flags."""
+    ratios = [s["ratio"] for s in students]
+    return {
+        "seeds": len(students),
+        "ratio": mean_se(ratios),
+        "min_ratio": min(ratios),
+        "sizes": sorted({f"P{s['prototypes']}-S{s['slots']}" for s in students}),
+        "seconds": mean_se([s["seconds"] for s in students]),
+        "offline_flagged": sum(not s["offline_gate"]["passed"] for s in students),
+        "closed_loop_flagged": sum(not s["closed_loop_gate"]["passed"] for s in students),
+        "error_over_head": mean_se([_over_head(s["offline_gate"]) for s in students]),
+    }
+
+
+def targets(rows: list[dict]) -> dict:
+    """One teacher's targets: the recipe at SHORT of the teacher or warned on every seed; ``auto``
+    at FINE on average with no seed below 0.8 (``"met"``), or warned and brought to FINE online
+    (``"met online"``), else ``"missed"``."""
+    recipe = all(r["recipe"]["ratio"] >= SHORT or not _passed(r["recipe"], "warned") for r in rows)
+    ratios = [r["auto"]["ratio"] for r in rows]
+    online = [r["online"]["ratio"] for r in rows if "online" in r]
+    if mean_se(ratios)[0] >= FINE and min(ratios) >= 0.8:
+        auto = "met"
+    else:
+        auto = "met online" if online and mean_se(online)[0] >= FINE else "missed"
+    return {"recipe": "met" if recipe else "missed", "auto": auto}
 
 
 def _over_head(gate: dict) -> float:
@@ -202,17 +239,19 @@ def markdown(table: list[dict], rows: list[dict]) -> str:
     """The matrix's table and the criteria's misjudgements, as Markdown."""
     lines = [
         "| teacher | shape | seeds | teacher return | recipe size | recipe / teacher (min) | recipe flagged "
-        "offline / closed loop | auto sizes | auto / teacher (min) | auto flagged offline / closed loop | auto s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "offline / closed loop | auto sizes | auto / teacher (min) | auto flagged offline / closed loop | auto s "
+        "| warned auto + online / teacher (seeds) | targets recipe / auto |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e in table:
-        r, a = e["recipe"], e["auto"]
+        r, a, o = e["recipe"], e["auto"], e.get("online")
+        online = f"{pm(o['ratio'])} ({o['seeds']})" if o else "—"
         lines.append(
             f"| {e['teacher']} | {_shape(e['facts'])} | {e['seeds']} | {pm(e['teacher_return'], 1)} "
             f"| {', '.join(r['sizes'])} | {pm(r['ratio'])} ({r['min_ratio']:.3f}) "
             f"| {r['offline_flagged']} / {r['closed_loop_flagged']} | {', '.join(a['sizes'])} "
             f"| {pm(a['ratio'])} ({a['min_ratio']:.3f}) | {a['offline_flagged']} / {a['closed_loop_flagged']} "
-            f"| {pm(a['seconds'], 0)} |"
+            f"| {pm(a['seconds'], 0)} | {online} | {e['targets']['recipe']} / {e['targets']['auto']} |"
         )
     lines += ["", f"| criterion | students | below {SHORT} | of them passed | above {FINE} | of them flagged |",
               "|---|---|---|---|---|---|"]  # fmt: skip
@@ -253,9 +292,8 @@ def main() -> None:
             row = run_seed(name, seed, args)
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(row, indent=2))
-            print(
-                f"{name} seed {seed}: recipe {row['recipe']['ratio']:.3f}, auto {row['auto']['ratio']:.3f}", flush=True
-            )
+            ratios = ", ".join(f"{k} {row[k]['ratio']:.3f}" for k in KINDS if k in row)
+            print(f"{name} seed {seed}: {ratios}", flush=True)
     rows = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/seed*.json"))]
     rows.sort(key=lambda r: (TEACHERS.index(r["teacher"]), r["seed"]))
     write_outputs(summarise(rows), rows, out)

@@ -88,3 +88,19 @@ def test_the_teacher_matrix_counts_what_each_criterion_misjudges(tmp_path):
     text = (tmp_path / "teacher_matrix.md").read_text()
     assert "| demo | 348 → 17-d (90% at a bound, 0% clipped) | 2 | 110.0 ± 10.0 |" in text
     assert "| offline | 4 | 1 | 1 | 2 | 1 |" in text and "| closed loop | 4 | 1 | 0 | 2 | 0 |" in text
+    assert entry["targets"] == {"recipe": "met", "auto": "met"} and "online" not in entry
+
+
+def test_the_teacher_matrix_counts_online_rounds_toward_a_warned_teachers_target():
+    """``auto`` short and warned: its target is met only if the online student reaches 0.95."""
+    facts = {"discrete": True, "actions": 4, "observation_shape": [8]}
+    row = {"teacher": "demo", "seed": 0, "teacher_return": 100.0, "facts": facts,
+           "recipe": _student(0.95, True, True), "auto": _student(0.75, True, False)}  # fmt: skip
+    assert teacher_matrix.targets([row]) == {"recipe": "met", "auto": "missed"}
+    online = row | {"online": _student(0.97, True, True)}
+    (entry,) = teacher_matrix.summarise([online])
+    assert entry["targets"]["auto"] == "met online" and entry["online"]["seeds"] == 1
+    assert teacher_matrix.misjudged([online])["closed_loop"]["students"] == 3
+    assert "| 0.970 (1) | met / met online |" in teacher_matrix.markdown([entry], [online])
+    short_recipe = row | {"recipe": _student(0.5, True, True)}  # below 0.9, never warned
+    assert teacher_matrix.targets([short_recipe])["recipe"] == "missed"

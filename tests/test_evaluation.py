@@ -143,6 +143,46 @@ def test_the_closed_loop_gate_judges_the_return_beyond_the_noise():
     assert gate.judge(teacher, {"return_mean": 260.0, "return_se": 5.0, "episodes": 10})["shortfall"] < 0  # better
 
 
+def test_the_closed_loop_gate_pairs_the_same_seeded_episodes():
+    """Episodes whose luck both policies share: unpaired, a 15% shortfall is within the noise;
+    paired, the per-episode differences are all 30 ± 2 and it is not."""
+    from torchrl_protopool.evaluation import mean_se
+    from torchrl_protopool.training import ClosedLoopGate
+
+    starts = [100.0, 300.0, 150.0, 250.0, 200.0, 200.0]
+    diffs = [28.0, 32.0, 30.0, 29.0, 31.0, 30.0]
+    teacher = dict(zip(("return_mean", "return_se"), mean_se(starts), strict=True), returns=starts, episodes=6)
+    ours = [t - d for t, d in zip(starts, diffs, strict=True)]
+    student = dict(zip(("return_mean", "return_se"), mean_se(ours), strict=True), returns=ours, episodes=6)
+    paired = ClosedLoopGate().judge(teacher, student)
+    unpaired = ClosedLoopGate().judge(teacher, {k: v for k, v in student.items() if k != "returns"})
+    assert paired["shortfall"] == pytest.approx(unpaired["shortfall"]) == pytest.approx(0.15)
+    assert paired["shortfall_se"] < 0.01 < 0.1 < unpaired["shortfall_se"]
+    assert unpaired["passed"] and not paired["passed"]
+    lenient = ClosedLoopGate(ratio=0.8)  # 15% short is within 20%
+    assert lenient.judge(teacher, student)["passed"]
+
+
+@pytest.mark.parametrize("discrete", [False, True])
+def test_the_closed_loop_gate_flags_a_student_that_drifts_off_the_teachers_states(discrete):
+    """As good a return on these episodes, but 40x the error on its own states: flagged, with
+    both errors in the message; the same fidelity on both kinds of states passes."""
+    from torchrl_protopool.training import ClosedLoopGate
+
+    gate = ClosedLoopGate()
+    teacher = {"return_mean": 200.0, "return_se": 5.0, "episodes": 10}
+    own, offline = ({"accuracy": 0.6, "dataset_accuracy": 0.99}, 0.01) if discrete else ({"mse": 0.14}, 0.0035)
+    drifting = gate.judge(teacher, teacher | {"fidelity": own}, offline_error=offline)
+    assert drifting["drift"] and not drifting["passed"] and "drifts off" in drifting["message"]
+    assert drifting["on_policy_error"] == pytest.approx(0.4 if discrete else 0.14)
+    if discrete:  # the dataset's accuracy stands in for an offline error not given
+        assert gate.judge(teacher, teacher | {"fidelity": own})["offline_error"] == pytest.approx(0.01)
+    steady = gate.judge(teacher, teacher | {"fidelity": {"mse": 0.004}}, offline_error=0.0035)
+    assert steady["passed"] and not steady["drift"]
+    assert ClosedLoopGate(drift=None).judge(teacher, teacher | {"fidelity": own}, offline)["passed"]
+    assert "drift" not in gate.judge(teacher, teacher | {"fidelity": {"mse": 0.14}})  # no offline error known
+
+
 def test_a_run_with_evaluation_warns_from_the_env_not_from_the_held_out_error(teacher, dataset, tmp_path):
     """Where the student is evaluated, the warning says what it does in the env; the held-out
     comparison is still reported."""

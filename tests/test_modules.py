@@ -10,7 +10,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_protopool import SharedPWNet, SpecMismatchError, make_env, wrap_teacher
 from torchrl_protopool.modules import PrototypeHead
-from torchrl_protopool.modules.prototype_head import log_similarity, pass_through_relu
+from torchrl_protopool.modules.similarity import log_similarity, pass_through_relu
 from torchrl_protopool.teachers import load_demo_teacher
 
 

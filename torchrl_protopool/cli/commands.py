@@ -214,6 +214,9 @@ def _print_run(metrics: dict, out: Path) -> None:
     if closed is not None:  # what the student does in the env decides the warning
         verdict = "ok" if closed["passed"] else "SHORT"
         print(f"in the env: {closed['shortfall']:.1%} short of the teacher (± {closed['shortfall_se']:.1%}): {verdict}")
+        if "drift" in closed:
+            drift = f"error {closed['on_policy_error']:.4g} (on the teacher's states {closed['offline_error']:.4g})"
+            print(f"on the student's own states: {drift}: {'DRIFTS' if closed['drift'] else 'ok'}")
     warned = closed if closed is not None else gate
     if warned is not None and not warned["passed"]:
         print(f"warning: {warned['message']}", file=sys.stderr)

@@ -11,15 +11,15 @@ from torchrl_protopool.modules.policy import (
     default_activations,
     module_device,
 )
-from torchrl_protopool.modules.prototype_head import (
+from torchrl_protopool.modules.prototype_head import PrototypeHead
+from torchrl_protopool.modules.shared_pwnet import SharedPWNet, default_size
+from torchrl_protopool.modules.similarity import (
     ACTIVATIONS,
     PerPrototypeProjection,
-    PrototypeHead,
     activation,
     default_projection,
     log_similarity,
 )
-from torchrl_protopool.modules.shared_pwnet import SharedPWNet, default_size
 from torchrl_protopool.modules.teacher import ActionClip, Teacher, TeacherSplitError, action_index, wrap_teacher
 
 __all__ = [

@@ -22,7 +22,8 @@ from torch import nn
 
 from torchrl_protopool import keys
 from torchrl_protopool.modules.policy import StudentPolicy, default_activations
-from torchrl_protopool.modules.prototype_head import PerPrototypeProjection, PrototypeHead, activation
+from torchrl_protopool.modules.prototype_head import PrototypeHead
+from torchrl_protopool.modules.similarity import PerPrototypeProjection, activation
 from torchrl_protopool.modules.teacher import Teacher
 
 __all__ = ["BCMLP", "MLPHead", "PWNet", "PWNetStar", "slots_from_weight"]

@@ -7,8 +7,9 @@ training episodes, scored on the same held-out episodes. A student far below it 
 
 The gate warns when the student's error is more than 5× the reference's *and* the gap is
 material: more than 0.05 of accuracy (discrete), or more than 0.01 of MSE per action
-dimension (continuous); the design notes say which failure set these thresholds. It is a
-warning, not a verdict: returns on the student's own states (``evaluate``) remain the test.
+dimension (continuous); the design notes say which failure set these thresholds. It is the
+fast first filter: where an env is at hand, :class:`ClosedLoopGate` judges what the student
+does there (its return, and its fidelity on the states it visits).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from torchrl_protopool.data.episodes import agreement
+from torchrl_protopool.data.episodes import agreement, mean_se
 from torchrl_protopool.modules.baselines import MLPHead
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import action_index
@@ -125,9 +126,18 @@ class FidelityGate:
 
 @dataclass(frozen=True)
 class ClosedLoopGate:
-    """When a student falls short of its teacher *in the env*: its return below ``ratio`` of
-    the teacher's beyond the noise, i.e. the shortfall ``(teacher − student) / |teacher|``
-    still above ``1 − ratio`` after ``z`` standard errors of the difference are taken off.
+    """When a student falls short of its teacher *in the env*, on either of two counts:
+
+    - **return**: its return below ``ratio`` of the teacher's beyond the noise, i.e. the
+      shortfall ``(teacher − student) / |teacher|`` still above ``1 − ratio`` after ``z``
+      standard errors are taken off. Where both played the same seeded episodes (the
+      ``returns`` lists of :func:`~torchrl_protopool.evaluate`), the error is the paired one, of
+      the per-episode differences: the start states' luck cancels.
+    - **drift**: on its own states (the teacher labelling them, what DAgger bounds) it is far
+      less faithful than on the teacher's, by ``drift``'s bound (a :class:`FidelityGate`:
+      more than 5× its offline error and a material gap). A student can return as much as its
+      teacher on a few lucky episodes while it wanders off the states it was trained on;
+      compounding errors then lose the return on the next ones.
 
     Held-out error does not predict the return well: this judges what the student does. The
     workflow applies it to the evaluation episodes (teacher and student on the same seeds).
@@ -140,31 +150,76 @@ class ClosedLoopGate:
         >>> gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10},
         ...            {"return_mean": 150.0, "return_se": 40.0, "episodes": 10})["passed"]  # too noisy to tell
         True
+        >>> drifting = {"return_mean": 200.0, "return_se": 5.0, "episodes": 10, "fidelity": {"mse": 0.14}}
+        >>> gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10}, drifting, offline_error=0.003)["drift"]
+        True
     """
 
     ratio: float = 0.9
     z: float = 2.0
+    drift: FidelityGate | None = FidelityGate()
 
-    def judge(self, teacher: dict, student: dict) -> dict:
+    def judge(self, teacher: dict, student: dict, offline_error: float | None = None) -> dict:
         """A report from two :func:`~torchrl_protopool.evaluate` results: both returns, the
-        shortfall and its standard error, ``passed``, and the message a failing student gets."""
+        shortfall and its standard error, the drift (with ``offline_error``, the student's error
+        on the teacher's states, or its ``fidelity["dataset_*"]``), ``passed``, and the message
+        a failing student gets."""
         t, s = teacher["return_mean"], student["return_mean"]
         scale = max(abs(t), 1e-8)
-        se = math.hypot(teacher["return_se"] or 0.0, student["return_se"] or 0.0) / scale
-        shortfall = (t - s) / scale
+        shortfall, se = (t - s) / scale, _shortfall_se(teacher, student, scale)
         report = {"teacher_return": t, "student_return": s, "shortfall": shortfall, "shortfall_se": se}
-        report.update(episodes=student["episodes"], passed=shortfall - self.z * se <= 1 - self.ratio)
-        if "fidelity" in student:  # agreement on the student's own states, what DAgger bounds
+        report["episodes"] = student["episodes"]
+        short = shortfall - self.z * se > 1 - self.ratio
+        reasons = [self._short_message(report)] if short else []
+        if "fidelity" in student:  # agreement on the student's own states
             report["on_policy_fidelity"] = student["fidelity"]
-        if not report["passed"]:
-            report["message"] = (
-                f"in the env the student returned {s:.4g} against the teacher's {t:.4g} over {student['episodes']} "
-                f"episodes: {shortfall:.0%} short (± {se:.0%}), beyond the {1 - self.ratio:.0%} allowed. Let the size "
-                "search pick its pool (--size auto, PoolSizeSearch), give it more prototypes or slots, or follow it "
-                "with online rounds (--online), which train on the states it visits."
+            drift = self._drift(student["fidelity"], offline_error)
+            if drift is not None:
+                report.update(drift)
+                reasons += [drift["drift_message"]] if drift["drift"] else []
+        report["passed"] = not reasons
+        if reasons:
+            report["message"] = " ".join(reasons) + (
+                " Let the size search pick its pool (--size auto, PoolSizeSearch), give it more prototypes or "
+                "slots, or follow it with online rounds (--online), which train on the states it visits."
             )
         return report
+
+    def _short_message(self, report: dict) -> str:
+        return (
+            f"in the env the student returned {report['student_return']:.4g} against the teacher's "
+            f"{report['teacher_return']:.4g} over {report['episodes']} episodes: {report['shortfall']:.0%} short "
+            f"(± {report['shortfall_se']:.0%}), beyond the {1 - self.ratio:.0%} allowed."
+        )
+
+    def _drift(self, fidelity: dict, offline_error: float | None) -> dict | None:
+        """The drift verdict from the student's fidelity on its own states; ``None`` when the
+        drift test is off or either error is unknown."""
+        discrete = "accuracy" in fidelity
+        if offline_error is None:
+            offline = fidelity.get("dataset_accuracy" if discrete else "dataset_mse")
+            offline_error = None if offline is None else (1 - offline if discrete else offline)
+        if self.drift is None or offline_error is None:
+            return None
+        own = 1 - fidelity["accuracy"] if discrete else fidelity["mse"]
+        drifted = own > self.drift.bound(discrete, offline_error)
+        what = "disagrees with it on" if discrete else "has an MSE to it of"
+        shown = (f"{own:.1%}", f"{offline_error:.1%}") if discrete else (f"{own:.3g}", f"{offline_error:.3g}")
+        message = (
+            f"on the states it visits the student {what} {shown[0]} of the teacher's labels, against "
+            f"{shown[1]} on the teacher's own states: it drifts off the states it was trained on."
+        )
+        return {"drift": drifted, "on_policy_error": own, "offline_error": offline_error, "drift_message": message}
 
     def warn(self, report: dict) -> None:
         if not report["passed"]:
             warnings.warn(LowFidelityWarning(report["message"]), stacklevel=3)
+
+
+def _shortfall_se(teacher: dict, student: dict, scale: float) -> float:
+    """The shortfall's standard error: paired over the same seeded episodes where both have
+    their ``returns`` in the same order, else from the two standard errors."""
+    ours, theirs = teacher.get("returns") or [], student.get("returns") or []
+    if len(ours) >= 2 and len(ours) == len(theirs):
+        return mean_se([(t - s) / scale for t, s in zip(ours, theirs, strict=True)])[1]
+    return math.hypot(teacher["return_se"] or 0.0, student["return_se"] or 0.0) / scale

@@ -375,19 +375,21 @@ class PoolSizeSearch:
             "within_tolerance": bool(kept) and self._within(max(kept)),
         }
         if record["within_tolerance"] and self.env_factory is not None and self.sizing.closed_loop_episodes:
-            record["closed_loop"] = self._closed_loop(distiller)  # offline was the fast filter
+            offline_error = 1 - fidelity if self.teacher.discrete else -fidelity
+            record["closed_loop"] = self._closed_loop(distiller, offline_error)  # offline was the fast filter
             record["within_tolerance"] = record["closed_loop"]["passed"]
         return record | {"seconds": time.perf_counter() - start, "epochs": distiller.epoch, "stopped": stopped}
 
-    def _closed_loop(self, distiller: Distiller) -> dict:
-        """The candidate (its kept head) and the teacher in the env, judged by ``sizing.closed_loop``."""
+    def _closed_loop(self, distiller: Distiller, offline_error: float) -> dict:
+        """The candidate (its kept head) and the teacher in the env, judged by ``sizing.closed_loop``
+        (its drift against ``offline_error``, its held-out error)."""
         if distiller.epoch < distiller.config.epochs:
             distiller.finish()  # its kept head into its student, at home
         seed, episodes = derive(self.config.seed, "evaluation"), self.sizing.closed_loop_episodes
         if self._teacher_episodes is None:  # the same for every candidate: played once
             self._teacher_episodes = run_episodes(self.env_factory, self.teacher.actor, episodes, seed=seed)
         student = run_episodes(self.env_factory, distiller.student, episodes, seed=seed, teacher=self.teacher)
-        return self.sizing.closed_loop.judge(self._teacher_episodes, student)
+        return self.sizing.closed_loop.judge(self._teacher_episodes, student, offline_error)
 
     def _measure_reference(self, distiller: Distiller) -> None:
         """The reference's held-out error, measured once for the whole search (and saved)."""
