@@ -163,24 +163,25 @@ def test_the_closed_loop_gate_pairs_the_same_seeded_episodes():
     assert lenient.judge(teacher, student)["passed"]
 
 
-@pytest.mark.parametrize("discrete", [False, True])
-def test_the_closed_loop_gate_flags_a_student_that_drifts_off_the_teachers_states(discrete):
-    """As good a return on these episodes, but 40x the error on its own states: flagged, with
-    both errors in the message; the same fidelity on both kinds of states passes."""
+def test_the_closed_loop_gate_flags_a_continuous_student_that_drifts_off_the_teachers_states():
+    """As good a return on these episodes, but 40x the MSE on its own states: flagged, with
+    both errors in the message; the same MSE on both kinds of states passes; a discrete
+    student's disagreement on its own states is reported, not judged."""
     from torchrl_protopool.training import ClosedLoopGate
 
     gate = ClosedLoopGate()
     teacher = {"return_mean": 200.0, "return_se": 5.0, "episodes": 10}
-    own, offline = ({"accuracy": 0.6, "dataset_accuracy": 0.99}, 0.01) if discrete else ({"mse": 0.14}, 0.0035)
-    drifting = gate.judge(teacher, teacher | {"fidelity": own}, offline_error=offline)
+    drifting = gate.judge(teacher, teacher | {"fidelity": {"mse": 0.14}}, offline_error=0.0035)
     assert drifting["drift"] and not drifting["passed"] and "drifts off" in drifting["message"]
-    assert drifting["on_policy_error"] == pytest.approx(0.4 if discrete else 0.14)
-    if discrete:  # the dataset's accuracy stands in for an offline error not given
-        assert gate.judge(teacher, teacher | {"fidelity": own})["offline_error"] == pytest.approx(0.01)
+    assert drifting["on_policy_error"] == pytest.approx(0.14) and "0.14" in drifting["message"]
+    by_dataset = gate.judge(teacher, teacher | {"fidelity": {"mse": 0.14, "dataset_mse": 0.0035}})
+    assert by_dataset["offline_error"] == pytest.approx(0.0035) and not by_dataset["passed"]
     steady = gate.judge(teacher, teacher | {"fidelity": {"mse": 0.004}}, offline_error=0.0035)
     assert steady["passed"] and not steady["drift"]
-    assert ClosedLoopGate(drift=None).judge(teacher, teacher | {"fidelity": own}, offline)["passed"]
+    assert ClosedLoopGate(drift=None).judge(teacher, teacher | {"fidelity": {"mse": 0.14}}, 0.0035)["passed"]
     assert "drift" not in gate.judge(teacher, teacher | {"fidelity": {"mse": 0.14}})  # no offline error known
+    discrete = gate.judge(teacher, teacher | {"fidelity": {"accuracy": 0.6, "dataset_accuracy": 0.99}})
+    assert discrete["passed"] and "drift" not in discrete and discrete["on_policy_fidelity"]["accuracy"] == 0.6
 
 
 def test_a_run_with_evaluation_warns_from_the_env_not_from_the_held_out_error(teacher, dataset, tmp_path):

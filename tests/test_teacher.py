@@ -110,9 +110,74 @@ def test_a_custom_q_network_is_split_inside_and_checked():
     torch.testing.assert_close(
         teacher.encoder(obs)["latent"], teacher.actor.module[0].module.q_net[:4](obs["observation"])
     )
-    # a forward that does more than its nn.Sequential (here it scales the input) cannot be split there
-    with pytest.raises(TeacherSplitError, match=r"does more than the nn\.Sequential"):
-        wrap_teacher(QValueActor(_QNet(scale=2.0), in_keys=["observation"], spec=spec))
+    # a forward that does more than its nn.Sequential (it scales the input): split by tracing
+    # it, the scaling in the encoder
+    scaled = wrap_teacher(QValueActor(_QNet(scale=2.0), in_keys=["observation"], spec=spec))
+    torch.testing.assert_close(
+        scaled.encoder(obs)["latent"], scaled.actor.module[0].module.q_net[:4](2.0 * obs["observation"])
+    )
+
+
+class _Branching(nn.Module):
+    """A forward that branches on the input's values (not traceable) or ends in no linear layer."""
+
+    def __init__(self, branch: bool) -> None:
+        super().__init__()
+        self.a, self.b, self.branch = nn.Linear(8, 3), nn.Linear(8, 3), branch
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.branch:
+            return self.a(obs) if obs.sum() > 0 else self.b(obs)
+        return torch.softmax(self.a(obs) + self.b(obs), -1)
+
+
+@pytest.mark.parametrize("branch", [True, False])
+def test_a_custom_module_that_no_split_computes_is_refused_with_the_fix(branch):
+    with pytest.raises(TeacherSplitError, match=r"cannot split QValueActor .*pass encoder="):
+        wrap_teacher(QValueActor(_Branching(branch), in_keys=["observation"], spec=OneHot(3)))
+
+
+def test_an_actor_of_several_observation_keys_is_split_collected_and_distilled(tmp_path):
+    """A dict observation (two keys, as TorchRL's GymWrapper gives a gymnasium ``Dict`` space)
+    read by a custom Q-net of two arguments: split by tracing, collected, distilled, rolled out."""
+    import gymnasium as gym
+    import numpy as np
+    from torchrl.envs import GymWrapper
+
+    from torchrl_protopool import DistillConfig, Distiller, SharedPWNet, collect_teacher_dataset
+
+    class DictCartPole(gym.ObservationWrapper):
+        def __init__(self, env: gym.Env) -> None:
+            super().__init__(env)
+            box = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+            self.observation_space = gym.spaces.Dict({"pos": box, "vel": box})
+
+        def observation(self, obs: np.ndarray) -> dict:
+            return {"pos": obs[:2].astype(np.float32), "vel": obs[2:].astype(np.float32)}
+
+    class TwoInputs(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.body, self.out = nn.Sequential(nn.Linear(4, 16), nn.Tanh()), nn.Linear(16, 2)
+
+        def forward(self, pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
+            return self.out(self.body(torch.cat([pos, vel], -1)))
+
+    def make() -> GymWrapper:
+        return GymWrapper(DictCartPole(gym.make("CartPole-v1")))
+
+    env = make()
+    torch.manual_seed(0)
+    actor = QValueActor(TwoInputs(), in_keys=["pos", "vel"], spec=env.action_spec)
+    teacher = wrap_teacher(actor, env=env)
+    td = env.reset()
+    net = actor.module[0].module
+    torch.testing.assert_close(teacher.encoder(td)["latent"], net.body(torch.cat([td["pos"], td["vel"]], -1)))
+    data = collect_teacher_dataset(make(), teacher, 3, tmp_path / "data", seed=0, progress=False)
+    student = SharedPWNet(teacher)
+    Distiller(student, data, DistillConfig(epochs=2, freeze_last=1), progress=False, logger=None).fit()
+    rollout = make().rollout(20, student)
+    assert {"pos", "vel", "action"} <= set(rollout.keys()) and rollout["action"].shape[-1] == 2
 
 
 def test_a_custom_q_network_splits_on_a_real_env():

@@ -221,32 +221,54 @@ def _inner_sequential(module: nn.Module) -> nn.Sequential | None:
 
 
 @torch.no_grad()
-def _check_split(net: nn.Module, encoder: nn.Module, head: nn.Module, probe: torch.Tensor | None) -> None:
-    """A split found inside a custom module is only right if its forward is just that
-    ``nn.Sequential``: ``head(encoder(x))`` must equal ``net(x)`` on a random input."""
+def _same_split(net: nn.Module, encoder: nn.Module, head: nn.Module, probe: tuple[torch.Tensor, ...] | None) -> bool:
+    """Whether ``head(encoder(*x))`` equals ``net(*x)`` on a random input (``TeacherSplitError``
+    when its shape is unknown)."""
     if probe is None:
         raise TeacherSplitError(
-            f"{type(net).__name__} holds an nn.Sequential, but its input shape is unknown to check that its forward "
-            f"is only that: pass env= to wrap_teacher, or {_OPTIONS}."
+            f"{type(net).__name__} was split, but its input shape is unknown to check that the split computes what its "
+            f"forward does: pass env= to wrap_teacher, or {_OPTIONS}."
         )
     was_training = net.training
     net.eval()
-    same = torch.allclose(head(encoder(probe)), net(probe), atol=1e-5, rtol=1e-4)
+    same = torch.allclose(head(encoder(*probe)), net(*probe), atol=1e-5, rtol=1e-4)
     net.train(was_training)
-    if not same:
-        raise TeacherSplitError(
-            f"{type(net).__name__}'s forward does more than the nn.Sequential it holds (the split would skip it): "
-            f"{_OPTIONS}."
-        )
+    return same
 
 
-def _probe_input(net: nn.Module, in_keys: list[NestedKey], env: EnvBase | None) -> torch.Tensor | None:
-    """A random input for ``net``: from the env's observation spec, else from its first
-    ``nn.Linear`` (``None`` when neither tells its shape)."""
-    if env is not None and len(in_keys) == 1 and in_keys[0] in env.observation_spec.keys(True, True):
-        return torch.randn(2, *env.observation_spec[in_keys[0]].shape)  # shaped as the env's (its bounds may be ±3e38)
-    features = _first_in_features(net)
-    return torch.randn(2, features) if features is not None else None
+def _probe_input(net: nn.Module, in_keys: list[NestedKey], env: EnvBase | None) -> tuple[torch.Tensor, ...] | None:
+    """A random input for ``net``, one tensor per in_key: from the env's observation spec,
+    else (one in_key) from its first ``nn.Linear``; ``None`` when neither tells the shapes."""
+    observed = env.observation_spec.keys(True, True) if env is not None else ()
+    if in_keys and all(k in observed for k in in_keys):  # shaped as the env's (its bounds may be ±3e38)
+        return tuple(torch.randn(2, *env.observation_spec[k].shape) for k in in_keys)
+    features = _first_in_features(net) if len(in_keys) == 1 else None
+    return (torch.randn(2, features),) if features is not None else None
+
+
+def _traced_split(net: nn.Module) -> tuple[nn.Module, nn.Module] | None:
+    """``(encoder, head)`` of a custom module whose forward ends in an ``nn.Linear``, found by
+    tracing it (``torch.fx``): the encoder is the traced forward up to that layer's input.
+    ``None`` when the forward cannot be traced (e.g. it branches on values) or ends otherwise."""
+    try:
+        traced = torch.fx.symbolic_trace(net)
+    except Exception:  # fx raises many kinds on untraceable code: then no split
+        return None
+    nodes = list(traced.graph.nodes)
+    last = nodes[-1].args[0]  # what the output node returns
+    if not (isinstance(last, torch.fx.Node) and last.op == "call_module" and len(last.args) == 1):
+        return None
+    head = traced.get_submodule(last.target)
+    if not isinstance(head, nn.Linear):
+        return None
+    graph, copied = torch.fx.Graph(), {}
+    for node in nodes[: nodes.index(last)]:
+        copied[node] = graph.node_copy(node, lambda n: copied[n])
+    graph.output(copied[last.args[0]])
+    encoder = torch.fx.GraphModule(traced, graph)
+    encoder.graph.eliminate_dead_code()
+    encoder.recompile()
+    return encoder, head
 
 
 def _auto_encoder(
@@ -262,16 +284,31 @@ def _auto_encoder(
             )
         return _rename_out(enc, head.in_keys[0], latent_key), head
     inner = getattr(net, "module", None)
-    seq = _inner_sequential(inner) if isinstance(net, TensorDictModule) and isinstance(inner, nn.Module) else None
-    if seq is not None:
-        enc_net, head = _split_sequential(seq)
-        if seq is not inner:  # found inside a custom module: its forward must be just the sequential
-            _check_split(inner, enc_net, head, _probe_input(inner, list(net.in_keys), env))
-        return TensorOutModule(enc_net, in_keys=list(net.in_keys), out_keys=[latent_key]), head
+    if isinstance(net, TensorDictModule) and isinstance(inner, nn.Module):
+        split = _module_split(inner, list(net.in_keys), env)
+        if split is not None:
+            return TensorOutModule(split[0], in_keys=list(net.in_keys), out_keys=[latent_key]), split[1]
     raise TeacherSplitError(
         f"cannot split {type(actor).__name__} (network {type(inner or net).__name__}) into encoder and head: "
         f"{_OPTIONS}."
     )
+
+
+def _module_split(net: nn.Module, in_keys: list[NestedKey], env: EnvBase | None) -> tuple[nn.Module, nn.Module] | None:
+    """``net`` as ``(encoder, head)``: an ``nn.Sequential`` split before its last layer with
+    parameters (``net`` itself, or one it holds through single-child containers), else its
+    traced forward split before its last ``nn.Linear``. A split of a custom module must compute
+    what its forward does (checked on a random input); ``None`` when no split does."""
+    seq = _inner_sequential(net)
+    if seq is net:
+        return _split_sequential(seq)
+    probe = None
+    for split in (_split_sequential(seq) if seq is not None else None, _traced_split(net)):
+        if split is not None:
+            probe = probe or _probe_input(net, in_keys, env)
+            if _same_split(net, *split, probe):
+                return split
+    return None
 
 
 def _rename_out(enc: TensorDictSequential, key: NestedKey, latent_key: NestedKey) -> TensorDictModuleBase:

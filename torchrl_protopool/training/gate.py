@@ -133,11 +133,14 @@ class ClosedLoopGate:
       standard errors are taken off. Where both played the same seeded episodes (the
       ``returns`` lists of :func:`~torchrl_protopool.evaluate`), the error is the paired one, of
       the per-episode differences: the start states' luck cancels.
-    - **drift**: on its own states (the teacher labelling them, what DAgger bounds) it is far
-      less faithful than on the teacher's, by ``drift``'s bound (a :class:`FidelityGate`:
-      more than 5× its offline error and a material gap). A student can return as much as its
-      teacher on a few lucky episodes while it wanders off the states it was trained on;
-      compounding errors then lose the return on the next ones.
+    - **drift** (continuous actions): on its own states (the teacher labelling them, what
+      DAgger bounds) its MSE is far above its MSE on the teacher's, by ``drift``'s bound (a
+      :class:`FidelityGate`: more than 5× and by more than 0.01 per dimension). A student can
+      return as much as its teacher on a few lucky episodes while it wanders off the states it
+      was trained on; compounding errors then lose the return on the next ones. Discrete
+      students are not judged so: their disagreements on their own states gather where the
+      teacher's choice hardly matters (a landed lander idling, where the teacher's argmax is a
+      near tie), and did not predict the return in the teacher matrix (docs/benchmarks.md).
 
     Held-out error does not predict the return well: this judges what the student does. The
     workflow applies it to the evaluation episodes (teacher and student on the same seeds).
@@ -193,22 +196,17 @@ class ClosedLoopGate:
         )
 
     def _drift(self, fidelity: dict, offline_error: float | None) -> dict | None:
-        """The drift verdict from the student's fidelity on its own states; ``None`` when the
-        drift test is off or either error is unknown."""
-        discrete = "accuracy" in fidelity
-        if offline_error is None:
-            offline = fidelity.get("dataset_accuracy" if discrete else "dataset_mse")
-            offline_error = None if offline is None else (1 - offline if discrete else offline)
-        if self.drift is None or offline_error is None:
+        """The drift verdict from a continuous student's MSE on its own states; ``None`` for a
+        discrete student, when the drift test is off, or when either error is unknown."""
+        offline_error = fidelity.get("dataset_mse") if offline_error is None else offline_error
+        if self.drift is None or "mse" not in fidelity or offline_error is None:
             return None
-        own = 1 - fidelity["accuracy"] if discrete else fidelity["mse"]
-        drifted = own > self.drift.bound(discrete, offline_error)
-        what = "disagrees with it on" if discrete else "has an MSE to it of"
-        shown = (f"{own:.1%}", f"{offline_error:.1%}") if discrete else (f"{own:.3g}", f"{offline_error:.3g}")
+        own = fidelity["mse"]
         message = (
-            f"on the states it visits the student {what} {shown[0]} of the teacher's labels, against "
-            f"{shown[1]} on the teacher's own states: it drifts off the states it was trained on."
+            f"on the states it visits the student's MSE to the teacher's labels is {own:.3g}, against "
+            f"{offline_error:.3g} on the teacher's own states: it drifts off the states it was trained on."
         )
+        drifted = own > self.drift.bound(False, offline_error)
         return {"drift": drifted, "on_policy_error": own, "offline_error": offline_error, "drift_message": message}
 
     def warn(self, report: dict) -> None:
