@@ -12,7 +12,10 @@ measured with :mod:`torchrl_protopool.explain`'s tests:
 - stability under observation noise and along episodes (:func:`~torchrl_protopool.explain.explanation_stability`);
 - compactness (:func:`~torchrl_protopool.explain.compactness`);
 - across seeds, prototype consistency (:func:`~torchrl_protopool.explain.prototype_consistency`)
-  of seed s with seed s + 1.
+  of seed s with seed s + 1;
+- an edit case study (:func:`~torchrl_protopool.training.edit_student`): the most-used
+  prototype dropped, the return without it, then with W refitted (``"weights"``), both against
+  the unedited student on the same ``--ablation-episodes`` episodes, and the refit's seconds.
 
     python benchmarks/explanation_quality.py --teachers lunarlander-ac lunarlander-td3 --seeds 5
 
@@ -34,7 +37,7 @@ from harness import PROTOCOLS, Protocol, collect_exploration, ensure_dataset, pa
 from ratios import pm
 
 from torchrl_protopool import TeacherDataset, collect_teacher_dataset
-from torchrl_protopool.evaluation import mean_se
+from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.explain import (
     ablation_returns,
     compactness,
@@ -44,7 +47,7 @@ from torchrl_protopool.explain import (
 )
 from torchrl_protopool.modules import StudentPolicy
 from torchrl_protopool.teachers import load_named_teacher
-from torchrl_protopool.training import Distiller
+from torchrl_protopool.training import Distiller, edit_student
 
 #: the models measured: Table 1's, without the BC-MLP (it has no prototypes)
 MODELS = 4
@@ -98,10 +101,34 @@ def measure(name: str, model: int, seed: int, args: argparse.Namespace) -> dict:
     row["stability"] = explanation_stability(student, heldout, seed=seed)
     row["compactness"] = compactness(student, dataset, teacher=teacher)
     row["metrics_s"] = time.perf_counter() - t0
+    row["edit"] = edit_case_study(student, dataset, env_factory, seed, args.ablation_episodes)
     if seed > 0:  # the previous seed's prototypes against these
         _, previous = trained(name, model, seed - 1, args, dataset)
         row["consistency_with_previous_seed"] = prototype_consistency(previous, student, dataset)
     return row
+
+
+def edit_case_study(student: StudentPolicy, dataset: TeacherDataset, env_factory, seed: int, episodes: int) -> dict:
+    """The most-used prototype dropped: returns of the unedited student, the dropped one and the
+    refitted one on the same episodes (each ratio and paired difference to the unedited), the
+    refit's seconds and held-out fidelities."""
+    usage = compactness(student, dataset)["usage"]
+    top = max(range(len(usage)), key=usage.__getitem__)
+    edits = {"dropped": edit_student(student, dataset, drop=[top], refit="none", seed=seed)}
+    if isinstance(student.head.weight, torch.nn.Parameter):  # PW-Net's W' is fixed: nothing to refit
+        edits["refitted"] = edit_student(student, dataset, drop=[top], seed=seed)
+    policies = {"original": student} | {name: edit.student for name, edit in edits.items()}
+    res = evaluate(env_factory, policies, episodes, seed=30_000 + seed, progress=False)
+    base = res["original"]["returns"]
+    out = {"prototype": top, "usage": usage[top], "original": res["original"]["return_mean"], "refitted": None}
+    if "refitted" in edits:
+        out |= {"refit_s": edits["refitted"].seconds, "held_out": edits["refitted"].held_out}
+    scale = max(abs(out["original"]), 1e-8)
+    for name in edits:
+        paired = [e - o for o, e in zip(base, res[name]["returns"], strict=True)]
+        mean = res[name]["return_mean"]
+        out[name] = {"return_mean": mean, "difference": mean_se(paired), "ratio": 1 + (mean - out["original"]) / scale}
+    return out
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -117,21 +144,38 @@ def summarise(rows: list[dict]) -> list[dict]:
             "top1_unchanged_1pct": mean_se([r["stability"]["top_unchanged"][0] for r in mine]),
             "needed_90": mean_se([r["compactness"]["prototypes_needed"]["0.9"] for r in mine]),
             "consistency": mean_se(consistent) if consistent else None,
+            "dropped_ratio": mean_se([r["edit"]["dropped"]["ratio"] for r in mine]),
+            "refitted_ratio": _edit_mean(mine, "refitted", "ratio"),
+            "refit_s": _edit_mean(mine, "refit_s"),
         })  # fmt: skip
     return table
+
+
+def _edit_mean(rows: list[dict], *path: str) -> tuple[float, float | None] | None:
+    """Mean ± SE of an edit figure over the rows that have it (``None``: a model with nothing to refit)."""
+    values = []
+    for r in rows:
+        value = r["edit"]
+        for key in path:
+            value = value.get(key) if isinstance(value, dict) else None
+        if value is not None:
+            values.append(value)
+    return mean_se(values) if values else None
 
 
 def markdown(table: list[dict]) -> str:
     lines = [
         "| teacher | model | seeds | deletion area ratio (named / random) | largest return drop without one prototype "
-        "| top prototype unchanged at 1% noise | prototypes for 90% of decisions | prototypes matched across seeds |",
-        "|---|---|---|---|---|---|---|---|",
+        "| top prototype unchanged at 1% noise | prototypes for 90% of decisions | prototypes matched across seeds "
+        "| most-used prototype dropped: return / unedited | after refitting W | refit s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e in table:
         lines.append(
             f"| {e['teacher']} | {e['model']} | {e['seeds']} | {pm(e['deletion_ratio'], 2)} "
             f"| {pm(e['largest_drop'], 1)} | {pm(e['top1_unchanged_1pct'], 3)} | {pm(e['needed_90'], 1)} "
-            f"| {pm(e['consistency'], 2)} |"
+            f"| {pm(e['consistency'], 2)} | {pm(e['dropped_ratio'])} | {pm(e['refitted_ratio'])} "
+            f"| {pm(e['refit_s'], 1)} |"
         )
     return "\n".join(lines) + "\n"
 
