@@ -39,10 +39,20 @@ class Sb3Teacher:
         return f"sb3:{self.env_id}:{FOLDER / f'{name}.zip'}"
 
 
+#: the RL Zoo's DQN hyperparameters for Acrobot-v1
+ZOO_DQN_ACROBOT = {
+    "learning_rate": 6.3e-4, "batch_size": 128, "buffer_size": 50_000, "learning_starts": 0,
+    "target_update_interval": 250, "train_freq": 4, "gradient_steps": -1, "exploration_fraction": 0.12,
+    "exploration_final_eps": 0.1,
+}  # fmt: skip
+
 SB3_TEACHERS: dict[str, Sb3Teacher] = {
     # a discrete PPO (its greedy action: the argmax of its logits); a DQN of SB3's defaults, or of
     # the RL Zoo's settings, still fell within 50,000 steps here (returns 9 and 19)
     "sb3-ppo-cartpole": Sb3Teacher("PPO", "CartPole-v1", 60_000),
+    # a Q-network (SB3's QNetwork; its greedy action: the argmax of its Q-values), the RL Zoo's
+    # Acrobot settings
+    "sb3-dqn-acrobot": Sb3Teacher("DQN", "Acrobot-v1", 100_000, ZOO_DQN_ACROBOT, net=(256, 256)),
     # SB3's PPO Gaussian mean is unbounded: the env clips it (the library distils the clipped action)
     "sb3-ppo-hopper": Sb3Teacher("PPO", "Hopper-v5", 40_000, {"n_steps": 1_024, "batch_size": 64}),
     "sb3-sac-walker2d": Sb3Teacher("SAC", "Walker2d-v5", 12_000, {"learning_starts": 1_000}),

@@ -1,7 +1,7 @@
 """The teacher matrix: the README recipe and ``--size auto`` on every teacher we can build.
 
 For each teacher (the project's six, and the Stable-Baselines3 agents of
-``matrix_teachers.py``: a discrete PPO, an unbounded-Gaussian PPO, SAC, TD3, and a 17-d TD3 humanoid
+``matrix_teachers.py``: a discrete PPO, a DQN, an unbounded-Gaussian PPO, SAC, TD3, and a 17-d TD3 humanoid
 that saturates): one dataset of 30 deterministic teacher episodes (seed 0; 10 for HalfCheetah's
 1,000-step episodes); for each seed two students, each judged as the library judges it and then
 measured on episodes of their own:
@@ -49,8 +49,8 @@ from torchrl_protopool.workflows import distill_run
 
 #: the order of a sweep; Pong and CarRacing (pixels) last
 TEACHERS = [
-    "demo", "sb3-ppo-cartpole", "sb3-td3-humanoid", "sb3-ppo-hopper", "lunarlander-td3", "lunarlander-ac",
-    "sb3-sac-walker2d", "sb3-td3-bipedal", "halfcheetah-ppo", "carracing-ppo", "pong-dqn",
+    "demo", "sb3-ppo-cartpole", "sb3-dqn-acrobot", "sb3-td3-humanoid", "sb3-ppo-hopper", "lunarlander-td3",
+    "lunarlander-ac", "sb3-sac-walker2d", "sb3-td3-bipedal", "halfcheetah-ppo", "carracing-ppo", "pong-dqn",
 ]  # fmt: skip
 #: teacher episodes per dataset: 30, or 10 for the 1,000-step MuJoCo episodes
 EPISODES = {"halfcheetah-ppo": 10}

@@ -182,6 +182,9 @@ def test_without_a_candidate_within_tolerance_the_most_faithful_is_chosen(hard, 
     assert not any(c["within_tolerance"] for c in search.candidates)
     best = max(search.candidates, key=lambda c: c["val_accuracy"])
     assert chosen == (best["prototypes"], best["slots"]) and search.record["chosen"]["prototypes"] == chosen[0]
+    resumed = _search(hard, tmp_path, SizeSearchConfig(prototypes=(2, 3), slots=(2,), epochs=6, patience=2))
+    with pytest.warns(LowFidelityWarning, match="no pool up to P3-S2"):  # taken up, it says so again
+        assert resumed.search() == chosen
     (tmp_path / SEARCH_FILE).write_text("{")
     with pytest.raises(CheckpointError, match="not valid JSON"):
         search.search()

@@ -301,6 +301,7 @@ class PoolSizeSearch:
                 bar.update(1)
                 bar.set_postfix(size=f"P{record['prototypes']}-S{record['slots']}", within=record["within_tolerance"])
             bar.close()
+        self._warn_if_none_within()
         return self.chosen
 
     def keep_more_faithful(self, distiller: Distiller) -> dict:
@@ -438,20 +439,27 @@ class PoolSizeSearch:
         return None
 
     def _choice(self) -> tuple[int, int]:
-        """The first candidate within tolerance, else the most faithful one (with a warning)."""
+        """The first candidate within tolerance, else the most faithful one."""
         within = [c for c in self.candidates if c["within_tolerance"]]
         if within:
             return within[0]["prototypes"], within[0]["slots"]
         best = max(self.candidates, key=lambda c: c["val_accuracy"] if "val_accuracy" in c else -c["val_mse"])
-        metric = self.reference["metric"]
+        return best["prototypes"], best["slots"]
+
+    def _warn_if_none_within(self) -> None:
+        """Warn when the search chose its most faithful candidate, none being within tolerance:
+        each time it is taken up too (a resumed search says what the first run said)."""
+        if self.chosen is None or any(c["within_tolerance"] for c in self.candidates):
+            return
+        (best,) = [c for c in self.candidates if (c["prototypes"], c["slots"]) == self.chosen]
+        metric, last = self.reference["metric"], self.candidates[-1]
+        held = " and held in the env" if any("closed_loop" in c for c in self.candidates) else ""
         warnings.warn(
             LowFidelityWarning(
-                f"no pool up to P{self.candidates[-1]['prototypes']}-S{self.candidates[-1]['slots']} came within "
-                f"tolerance of the MLP head's held-out {metric} ({self.reference['value']:.4g})"
-                f"{' and held in the env' if any('closed_loop' in c for c in self.candidates) else ''}: chose the most "
-                f"faithful, P{best['prototypes']}-S{best['slots']} ({best['val_' + metric]:.4g}). Allow larger pools "
+                f"no pool up to P{last['prototypes']}-S{last['slots']} came within tolerance of the MLP head's "
+                f"held-out {metric} ({self.reference['value']:.4g}){held}: chose the most faithful, "
+                f"P{best['prototypes']}-S{best['slots']} ({best['val_' + metric]:.4g}). Allow larger pools "
                 "(max_prototypes, --max-prototypes), train candidates longer, or follow with online rounds (--online)."
             ),
-            stacklevel=3,
+            stacklevel=4,
         )
-        return best["prototypes"], best["slots"]
