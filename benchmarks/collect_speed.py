@@ -1,16 +1,18 @@
 """Speed of ``collect_teacher_dataset`` with ``num_envs`` envs stepping together, as ratios
-to a plain single-env gymnasium loop running the same teacher network, measured in one process.
+to bare gymnasium loops running the same teacher network, measured in one process.
 
-1. No pixels: kept states per second of ``collect_teacher_dataset`` (TorchRL collector,
-   teacher labelling, memory-mapped buffer) on LunarLander-v3 for each ``--num-envs``, over
-   the steps per second of a bare loop: obs → the teacher's network → argmax → ``env.step``.
-2. With frames: the same with ``from_pixels=True`` and ``--frame-size``, over a bare loop
-   that also renders each step (``render_mode="rgb_array"``) and shrinks the frame with the
-   library's own shrink (``ratio``), and over one that shrinks it with
+1. No pixels: kept states per second of ``collect_teacher_dataset`` (teacher acting,
+   labelling, memory-mapped buffer) on LunarLander-v3 for each ``--num-envs``, over the steps
+   per second of two bare loops: one env, obs → the teacher's network → argmax → ``env.step``
+   (``ratio``); and gymnasium's ``SyncVectorEnv`` of as many envs, the network run on all
+   their observations at once (``ratio_vector``: the floor the batched collection is held to).
+2. With ``--frames``: the same with ``from_pixels=True`` and ``--frame-size``, over bare loops
+   that also render each step (``render_mode="rgb_array"``) and shrink the frames with the
+   library's own shrink, and over a single-env one that shrinks it with
    ``F.interpolate(mode="area")``, as a plain loop would (``ratio_interpolate``; the same
-   bytes, about 1 ms a frame slower here).
+   bytes, slower).
 
-Each ratio divides a collection by the bare loop run right after it for as many steps, so a
+Each ratio divides a collection by the bare loops run right after it for as many steps, so a
 busy machine slows both alike; the whole sweep is repeated ``--repeats`` times (mean ± SE).
 
     python benchmarks/collect_speed.py --out benchmarks/results/core
@@ -23,12 +25,14 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
 import matplotlib
+import numpy as np
 import torch
 
 from torchrl_protopool import Teacher, collect_teacher_dataset, make_env, wrap_teacher
@@ -40,14 +44,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 ENV = "LunarLander-v3"
+#: a ratio's floor: the bare loop it divides by (its steps/s field in each run's row)
+FLOORS = {"ratio": "plain_fps", "ratio_vector": "vector_fps", "ratio_interpolate": "plain_interpolate_fps"}
+
+Shrink = Callable[[torch.Tensor, tuple[int, int]], torch.Tensor]
 
 
 def plain_gym_fps(
-    net: torch.nn.Module,
-    steps: int,
-    seed: int,
-    frame_size: tuple[int, int] | None,
-    shrink: Callable[[torch.Tensor, tuple[int, int]], torch.Tensor] = shrink_frame,
+    net: torch.nn.Module, steps: int, seed: int, frame_size: tuple[int, int] | None, shrink: Shrink = shrink_frame
 ) -> float:
     """Steps/s of a bare gymnasium loop: obs → teacher logits → argmax → step; with
     ``frame_size``, each step's frame rendered and shrunk by ``shrink``."""
@@ -67,6 +71,25 @@ def plain_gym_fps(
     return steps / seconds
 
 
+def vector_gym_fps(net: torch.nn.Module, envs: int, steps: int, seed: int, frame_size: tuple[int, int] | None) -> float:
+    """Env steps/s of a bare ``SyncVectorEnv`` loop of ``envs`` envs (each ended one reset
+    within its step): all observations → teacher logits → argmax → step, ``steps`` env steps
+    in all; with ``frame_size``, every env's frame rendered and all shrunk together."""
+    makers = [functools.partial(gym.make, ENV, render_mode="rgb_array" if frame_size else None)] * envs
+    vector = gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    obs, _ = vector.reset(seed=seed)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for _ in range(math.ceil(steps / envs)):
+            if frame_size is not None:
+                shrink_frame(torch.from_numpy(np.stack(vector.render())), frame_size)
+            actions = net(torch.as_tensor(obs)).argmax(-1).numpy()
+            obs, *_ = vector.step(actions)
+    seconds = time.perf_counter() - t0
+    vector.close()
+    return math.ceil(steps / envs) * envs / seconds
+
+
 def collect_fps(
     teacher: Teacher, episodes: int, num_envs: int, seed: int, frame_size: tuple[int, int] | None
 ) -> tuple[float, int]:
@@ -80,83 +103,114 @@ def collect_fps(
     return len(data) / (time.perf_counter() - t0), len(data)
 
 
+def floors(net: torch.nn.Module, envs: int, states: int, seed: int, frame_size: tuple[int, int] | None) -> dict:
+    """The bare loops' steps/s over ``states`` steps: one env's, ``envs`` envs' vector loop,
+    and with ``frame_size`` one env's shrinking with ``F.interpolate(mode="area")``."""
+    rates = {"plain_fps": plain_gym_fps(net, states, seed, frame_size)}
+    rates["vector_fps"] = vector_gym_fps(net, envs, states, seed, frame_size)
+    if frame_size is not None:  # shrinking as a plain loop would write it
+        rates["plain_interpolate_fps"] = plain_gym_fps(net, states, seed, frame_size, area_interpolate)
+    return rates
+
+
+def ratios(rate: float, row: dict) -> dict:
+    """``rate`` over each bare loop's steps/s that ``row`` holds, by ratio name."""
+    return {ratio: rate / row[floor] for ratio, floor in FLOORS.items() if floor in row}
+
+
+def measure(
+    teacher: Teacher, episodes: int, n: int, seed: int, repeat: int, frame_size: tuple[int, int] | None
+) -> dict:
+    """One collection (seeded ``seed``) and the bare loops right after it for as many steps
+    (seeded ``seed + repeat``): their rates and ratios."""
+    net = teacher.actor.module[0].module  # the logits network the bare loops run
+    fps, states = collect_fps(teacher, episodes, n, seed, frame_size)
+    envs = min(n, episodes)  # the library makes no more envs than episodes
+    row = {"envs": envs, "collect_fps": fps, "states": states, **floors(net, envs, states, seed + repeat, frame_size)}
+    return row | ratios(fps, row)
+
+
+def summarise(rows: list[dict], rate: str) -> dict:
+    """Mean ± SE over repeats of every ratio in ``rows`` and of their ``rate`` field."""
+    mean, se = mean_se([r[rate] for r in rows])
+    summary = {"envs": rows[0]["envs"], rate: mean, f"{rate}_se": se}
+    for ratio in (r for r in FLOORS if r in rows[0]):
+        mean, se = mean_se([r[ratio] for r in rows])
+        summary.update({ratio: mean, f"{ratio}_se": se})
+    return summary
+
+
 def sweep(args: argparse.Namespace, teacher: Teacher) -> dict:
-    """Every (kind, num_envs) ratio, ``args.repeats`` times, and their mean ± SE."""
-    net = teacher.actor.module[0].module  # the logits network the bare loop runs
-    kinds = {"no_pixels": (args.episodes, None), "frames": (args.frame_episodes, args.frame_size)}
+    """Every (kind, num_envs) row, ``args.repeats`` times, and their mean ± SE."""
+    kinds = {"no_pixels": (args.episodes, None)}
+    if args.frames:
+        kinds["frames"] = (args.frame_episodes, args.frame_size)
     runs: dict[str, dict[int, list[dict]]] = {kind: {n: [] for n in args.num_envs} for kind in kinds}
     for repeat in range(args.repeats):
         for kind, (episodes, frame_size) in kinds.items():
             for n in args.num_envs:
-                fps, states = collect_fps(teacher, episodes, n, args.seed, frame_size)
-                plain = plain_gym_fps(net, states, args.seed + repeat, frame_size)
-                envs = min(n, episodes)  # the library makes no more envs than episodes
-                row = {"envs": envs, "collect_fps": fps, "plain_fps": plain, "ratio": fps / plain, "states": states}
-                if frame_size is not None:
-                    # shrinking as a plain loop would write it: F.interpolate(mode="area")
-                    slower = plain_gym_fps(net, states, args.seed + repeat, frame_size, area_interpolate)
-                    row.update(plain_interpolate_fps=slower, ratio_interpolate=fps / slower)
+                row = measure(teacher, episodes, n, args.seed, repeat, frame_size)
                 runs[kind][n].append(row)
-                print(f"repeat {repeat} {kind} num_envs={n}: {fps:.0f} vs {plain:.0f} states/s = {fps / plain:.3f}")
-    summary = {}
-    for kind, per_n in runs.items():
-        summary[kind] = {}
-        for n, rows in per_n.items():
-            mean, se = mean_se([r["ratio"] for r in rows])
-            fps_mean, fps_se = mean_se([r["collect_fps"] for r in rows])
-            summary[kind][str(n)] = {
-                "envs": rows[0]["envs"],
-                "ratio": mean,
-                "ratio_se": se,
-                "collect_fps": fps_mean,
-                "collect_fps_se": fps_se,
-            }
-            if "ratio_interpolate" in rows[0]:
-                mean, se = mean_se([r["ratio_interpolate"] for r in rows])
-                summary[kind][str(n)].update(ratio_interpolate=mean, ratio_interpolate_se=se)
+                print(
+                    f"repeat {repeat} {kind} num_envs={n}: {row['collect_fps']:.0f} states/s = "
+                    f"{row['ratio']:.3f} of one env's loop, {row['ratio_vector']:.3f} of the vector loop"
+                )
     return {
         "env": ENV,
         "episodes": args.episodes,
-        "frame_episodes": args.frame_episodes,
-        "frame_size": list(args.frame_size),
+        "frame_episodes": args.frame_episodes if args.frames else None,
+        "frame_size": list(args.frame_size) if args.frames else None,
         "num_envs": args.num_envs,
         "repeats": args.repeats,
         "torch_threads": torch.get_num_threads(),
-        "summary": summary,
-        "runs": {kind: {str(n): rows for n, rows in per_n.items()} for kind, per_n in runs.items()},
+        "summary": {
+            kind: {str(n): summarise(rows, "collect_fps") for n, rows in ns.items()} for kind, ns in runs.items()
+        },
+        "runs": {kind: {str(n): rows for n, rows in ns.items()} for kind, ns in runs.items()},
     }
 
 
-def plot(results: dict, path: Path) -> None:
-    """Ratio bars (mean ± SE) per ``num_envs``, one group per kind, against 1 (the bare loop)."""
-    fig, ax = plt.subplots(figsize=(7.0, 3.4))
+def plot_ratios(results: dict, path: Path, title: str, groups: dict[str, str]) -> None:
+    """Ratio bars (mean ± SE) per ``num_envs`` for each ``(kind, ratio)`` group (label →
+    ``"kind/ratio"``), against 1 (the bare loop)."""
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(groups), 3.4))
     ns, width = results["num_envs"], 0.8 / len(results["num_envs"])
     for k, n in enumerate(ns):
-        rows = [results["summary"][kind][str(n)] for kind in ("no_pixels", "frames")]
-        x = [i + (k - (len(ns) - 1) / 2) * width for i in range(2)]
-        values, errors = [r["ratio"] for r in rows], [r["ratio_se"] or 0.0 for r in rows]
+        rows = [(results["summary"][g.split("/")[0]][str(n)], g.split("/")[1]) for g in groups.values()]
+        x = [i + (k - (len(ns) - 1) / 2) * width for i in range(len(rows))]
+        values, errors = [r[ratio] for r, ratio in rows], [r[f"{ratio}_se"] or 0.0 for r, ratio in rows]
         ax.bar(x, values, width, yerr=errors, capsize=3, label=f"num_envs={n}")
         for xi, v in zip(x, values, strict=True):
             ax.text(xi, v, f"{v:.2f}", ha="center", va="bottom", fontsize=7)
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
-    ax.set_xticks([0, 1], ["no pixels", f"frames {results['frame_size'][0]}×{results['frame_size'][1]}"])
-    ax.set_ylabel("collect / plain gym loop\n(states/s, same process)")
-    ax.set_title(f"collect_teacher_dataset on {results['env']}, {results['repeats']} repeats")
+    ax.set_xticks(range(len(groups)), list(groups), fontsize=8)
+    ax.set_ylabel("library / bare gym loop\n(states/s, same process)")
+    ax.set_title(f"{title}, {results['repeats']} repeats", fontsize=9)
     ax.legend(fontsize=7, ncols=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
 
-def main() -> None:
+def plot(results: dict, path: Path) -> None:
+    """The collection's ratios: no pixels (and frames) over the single-env and the vector loop."""
+    groups = {"no pixels\nvs one env": "no_pixels/ratio", "no pixels\nvs vector env": "no_pixels/ratio_vector"}
+    if "frames" in results["summary"]:
+        size = "×".join(map(str, results["frame_size"]))
+        groups |= {f"frames {size}\nvs one env": "frames/ratio", f"frames {size}\nvs vector env": "frames/ratio_vector"}
+    plot_ratios(results, path, f"collect_teacher_dataset on {results['env']}", groups)
+
+
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="benchmarks/results/core")
-    parser.add_argument("--episodes", type=int, default=32, help="episodes per collection without pixels")
+    parser.add_argument("--episodes", type=int, default=256, help="episodes per collection without pixels")
+    parser.add_argument("--frames", action="store_true", help="also collect with frames (from_pixels=True)")
     parser.add_argument("--frame-episodes", type=int, default=5, help="episodes per collection with frames")
     parser.add_argument("--frame-size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(80, 120))
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[1, 4, 8, 16])
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[16, 64, 128])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)  # the nets are tiny: one thread, as the library's CLI runs them
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -166,6 +220,7 @@ def main() -> None:
     (out / "collect_speed.json").write_text(json.dumps(results, indent=2))
     plot(results, out / "collect_speed.png")
     print(json.dumps(results["summary"], indent=2))
+    return results
 
 
 if __name__ == "__main__":

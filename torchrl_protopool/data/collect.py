@@ -33,7 +33,7 @@ from torchrl_protopool.data.format import FORMAT, DatasetError
 from torchrl_protopool.data.frames import PIXELS, framed_factory
 from torchrl_protopool.data.scratch_rows import ScratchRows, compact
 from torchrl_protopool.data.teacher_dataset import TeacherDataset
-from torchrl_protopool.data.vector_envs import EpisodeBudget
+from torchrl_protopool.data.vector_envs import DirectCollector, EpisodeBudget
 from torchrl_protopool.envs import keep_num_threads, with_counters
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.seeding import isolated_rng
@@ -80,7 +80,10 @@ def collect_teacher_dataset(
     :class:`~torchrl.envs.GymWrapper`) when gymnasium can rebuild the factory's env from its
     spec, and then they begin exactly ``episodes`` episodes and all are kept; else in TorchRL's
     :class:`~torchrl.envs.SerialEnv`, which keeps the first ``episodes`` to end, as do the
-    ``workers``. The same arguments and seed give the same dataset; each ``num_envs`` or
+    ``workers``. A teacher acting deterministically without ``epsilon`` on such a vector env
+    of an env carrying only the counters (no frames) steps it directly
+    (:class:`~torchrl_protopool.data.vector_envs.DirectCollector`: the Collector's dataset,
+    faster). The same arguments and seed give the same dataset; each ``num_envs`` or
     ``workers`` keeps other episodes. Nothing drawn from torch's global generator is left
     changed: the collection runs on it seeded with ``seed`` and restores it afterwards.
 
@@ -193,7 +196,7 @@ def collect_teacher_dataset(
 
 
 def _gather(
-    collector: BaseCollector,
+    collector: BaseCollector | DirectCollector,
     stream: Iterator[TensorDictBase],
     episodes: int,
     rows: ScratchRows,

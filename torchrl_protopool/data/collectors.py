@@ -23,7 +23,7 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import EGreedyModule
 
 from torchrl_protopool.data.frames import framed
-from torchrl_protopool.data.vector_envs import EpisodeBudget, batched_env
+from torchrl_protopool.data.vector_envs import DirectCollector, EpisodeBudget, batched_env, direct_collector
 from torchrl_protopool.modules.teacher import Teacher
 
 __all__ = ["acting_policy", "local_collector", "whole_episodes", "worker_collector"]
@@ -68,9 +68,11 @@ def local_collector(
     frame_size: tuple[int, int] | None,
     common: dict,
     budget: EpisodeBudget,
-) -> Collector:
+) -> Collector | DirectCollector:
     """In this process: one env, whose collector yields whole trajectories, or ``num_envs``
-    stepping together within ``budget``, whose collector yields ``[num_envs, T]`` batches."""
+    stepping together within ``budget``, whose collector yields ``[num_envs, T]`` batches: a
+    :class:`~torchrl_protopool.data.vector_envs.DirectCollector` where it applies (no frames,
+    deterministic acting: the same batches, faster), else TorchRL's."""
     if num_envs == 1:
         single = framed(probe, frame_size)
         single.set_seed(seed)
@@ -85,9 +87,14 @@ def local_collector(
         )
     batched = framed(batched_env(env, probe, num_envs, budget), frame_size)
     batched.set_seed(seed)
-    batch = num_envs * max(math.ceil(frames_per_batch / num_envs), _MIN_ENV_STEPS)
+    steps = max(math.ceil(frames_per_batch / num_envs), _MIN_ENV_STEPS)
+    batch = num_envs * steps
     # a whole number of batches: the collector would otherwise warn that it rounds up
     total = math.ceil(common["total_frames"] / batch) * batch
+    if common["exploration_type"] is ExplorationType.DETERMINISTIC:
+        direct = direct_collector(batched, policy, steps, total // batch, common["policy_device"])
+        if direct is not None:
+            return direct
     return Collector(
         batched,
         policy,

@@ -16,16 +16,20 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.collectors import Collector
 from torchrl.data import TensorSpec
-from torchrl.envs import EnvBase, ExplorationType, SerialEnv, set_exploration_type
+from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_protopool import keys
+from torchrl_protopool.data.vector_envs import DirectCollector, direct_collector, serial_seeded_env
 from torchrl_protopool.envs import keep_num_threads, with_counters
 from torchrl_protopool.modules.policy import check_action_spec, module_device
 from torchrl_protopool.modules.teacher import Teacher, action_index
 from torchrl_protopool.seeding import isolated_rng
 
 __all__ = ["EpsilonRandomAction", "agreement", "fidelity_summary", "mean_se", "run_episodes", "run_seeded_episodes"]
+
+#: steps each env takes per batch of episodes
+_BATCH_STEPS = 250
 
 
 def mean_se(values: list[float]) -> tuple[float, float | None]:
@@ -116,15 +120,18 @@ def run_episodes(
     ``epsilon`` > 0 replaces that fraction of the actions by random ones
     (:class:`EpsilonRandomAction`); fidelity is then measured on the policy's own choices.
     The envs run on the CPU and the policy on ``device`` (default: where its parameters
-    are); the teacher labels on its own device.
+    are); the teacher labels on its own device. They step in gymnasium's ``SyncVectorEnv``
+    where it can rebuild the factory's env, seeded as TorchRL's ``SerialEnv`` seeds its envs
+    (:func:`~torchrl_protopool.data.vector_envs.serial_seeded_env`: the same episodes; each
+    env idles once it played its episodes), else in that ``SerialEnv``.
 
     Returns:
         ``{"returns": [...], "return_mean", "return_se", "episodes", "steps"}`` plus
         ``"fidelity"`` when ``teacher`` is given.
     """
     n = min(num_envs, episodes)
-    env = SerialEnv(n, functools.partial(counted_env, env_factory))
-    env.set_seed(seed)
+    quotas = [len(range(i, episodes, n)) for i in range(n)]  # env i plays episodes i, i + n, …
+    env = serial_seeded_env(functools.partial(counted_env, env_factory), seed, quotas)
     for spec in (teacher.action_spec if teacher is not None else None, getattr(policy, "action_spec", None)):
         if spec is not None:
             check_action_spec(spec, env.action_spec)
@@ -136,18 +143,9 @@ def run_episodes(
         acting = TensorDictSequential(policy, EpsilonRandomAction(spec, epsilon))
     tally = _EpisodeTally(n, episodes, teacher, keys.GREEDY_ACTION if epsilon > 0 else keys.ACTION)
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress)
+    device = device if device is not None else _policy_device(policy)
     with isolated_rng(seed):  # sampling policies and epsilon draw from it: the caller's stream stays
-        collector = Collector(
-            env,
-            acting,
-            frames_per_batch=n * 250,
-            total_frames=-1,
-            exploration_type=exploration_type,
-            auto_register_policy_transforms=False,
-            policy_device=device if device is not None else _policy_device(policy),
-            env_device="cpu",
-            storing_device="cpu",
-        )
+        collector = _episode_collector(env, acting, exploration_type, epsilon, device)
         for batch in collector:
             bar.n = tally.add(batch)
             bar.refresh()
@@ -158,6 +156,29 @@ def run_episodes(
     bar.close()
     policy.train(was_training)
     return tally.summary()
+
+
+def _episode_collector(
+    env: EnvBase, policy: TensorDictModuleBase, exploration_type: ExplorationType, epsilon: float, device: torch.device
+) -> Collector | DirectCollector:
+    """What plays the episodes, in ``[n, T]`` batches: a
+    :class:`~torchrl_protopool.data.vector_envs.DirectCollector` where it applies (deterministic
+    acting without random actions: the same batches, faster), else TorchRL's ``Collector``."""
+    if exploration_type is ExplorationType.DETERMINISTIC and epsilon == 0:
+        direct = direct_collector(env, policy, _BATCH_STEPS, None, device)
+        if direct is not None:
+            return direct
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=env.batch_size.numel() * _BATCH_STEPS,
+        total_frames=-1,
+        exploration_type=exploration_type,
+        auto_register_policy_transforms=False,
+        policy_device=device,
+        env_device="cpu",
+        storing_device="cpu",
+    )
 
 
 def _policy_device(policy: TensorDictModuleBase) -> torch.device:

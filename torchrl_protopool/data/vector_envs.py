@@ -1,21 +1,58 @@
-"""Envs stepping together for a collection, in this process, beginning only the episodes it keeps.
+"""Envs stepping together in this process: for a collection, beginning only the episodes it
+keeps, and for an evaluation, seeded as TorchRL's ``SerialEnv`` seeds its envs.
 
 :func:`batched_env` makes ``n`` of a factory's envs with batch size ``[n]``: gymnasium's
 ``SyncVectorEnv`` under TorchRL's ``GymWrapper`` where :func:`gym_vector_env` can rebuild the
 factory's env from its spec, each sub-env :class:`Budgeted` by one shared
 :class:`EpisodeBudget` (together they begin exactly the episodes kept, then idle), else
-TorchRL's ``SerialEnv``.
+TorchRL's ``SerialEnv``. :func:`serial_seeded_env` makes them for an evaluation, which plays
+SerialEnv's episodes, each env its own quota (:class:`EnvQuotas`). :class:`DirectCollector`
+steps such a vector env's gymnasium envs directly, for the rows TorchRL's ``Collector`` would
+give, without its per-step TensorDict work.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+import itertools
+from collections.abc import Callable, Iterator
 
 import gymnasium
-from torchrl.envs import EnvBase, GymEnv, GymWrapper, SerialEnv, TransformedEnv
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl._utils import seed_generator
+from torchrl.envs import (
+    Compose,
+    EnvBase,
+    ExplorationType,
+    GymEnv,
+    GymWrapper,
+    RewardSum,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+    set_exploration_type,
+)
 
-__all__ = ["Budgeted", "EpisodeBudget", "batched_env", "gym_vector_env"]
+from torchrl_protopool import keys
+
+__all__ = [
+    "Budgeted",
+    "DirectCollector",
+    "EnvQuotas",
+    "EpisodeBudget",
+    "batched_env",
+    "direct_collector",
+    "gym_vector_env",
+    "serial_seeded_env",
+    "serial_seeds",
+]
+
+#: the reward and end-of-episode keys of TorchRL's gym wrappers
+_REWARD, _DONE = "reward", "done"
+#: the counters a :class:`DirectCollector` advances
+_COUNTERS = (keys.STEP_COUNT, keys.EPISODE_REWARD)
 
 
 class EpisodeBudget:
@@ -29,6 +66,35 @@ class EpisodeBudget:
     def __init__(self, episodes: int) -> None:
         self.left = episodes
         self.idle: set[int] = set()
+
+    def begin(self, index: int) -> bool:
+        """Whether env ``index`` may begin an episode (counted if so); if not, it turns idle."""
+        if self.left == 0:
+            self.idle.add(index)
+            return False
+        self.left -= 1
+        return True
+
+
+class EnvQuotas(EpisodeBudget):
+    """An :class:`EpisodeBudget` of each env's own episodes: an evaluation's env ``i`` plays
+    ``quotas[i]`` of them, fixed in advance, then idles rather than play episodes not kept.
+
+    Args:
+        quotas: the episodes of each env.
+    """
+
+    def __init__(self, quotas: list[int]) -> None:
+        super().__init__(sum(quotas))
+        self.quotas = list(quotas)
+
+    def begin(self, index: int) -> bool:
+        if self.quotas[index] == 0:
+            self.idle.add(index)
+            return False
+        self.quotas[index] -= 1
+        self.left -= 1
+        return True
 
 
 class Budgeted(gymnasium.Wrapper):
@@ -53,10 +119,8 @@ class Budgeted(gymnasium.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple:
         if not self.running:
-            if self.budget.left == 0:
-                self.budget.idle.add(self.index)
+            if not self.budget.begin(self.index):
                 return self.obs, {}
-            self.budget.left -= 1
             self.running = True
         self.obs, info = self.env.reset(seed=seed, options=options)
         return self.obs, info
@@ -82,9 +146,9 @@ def batched_env(factory: Callable[[], EnvBase], probe: EnvBase, n: int, budget: 
 
 def gym_vector_env(probe: EnvBase, n: int, budget: EpisodeBudget) -> EnvBase | None:
     """``n`` copies of the probe's gymnasium env in one in-process ``SyncVectorEnv``, under a
-    TorchRL ``GymWrapper`` and a copy of the probe's transforms, each copy
-    :class:`Budgeted` by ``budget``. ``None`` where the copies might differ from the probe: the env is
-    not a plain ``GymEnv``/``GymWrapper`` of a gymnasium env, repeats actions in the
+    TorchRL ``GymWrapper`` and a copy of the probe's transforms, each copy :class:`Budgeted`
+    by ``budget``. ``None`` where the copies might differ from the probe: the env is not a
+    plain ``GymEnv``/``GymWrapper`` of a gymnasium env, repeats actions in the
     wrapper, holds a gym wrapper that ``gymnasium.make(spec)`` cannot rebuild or would drop,
     or the vector env's specs differ."""
     base = probe.base_env if isinstance(probe, TransformedEnv) else probe
@@ -124,3 +188,149 @@ def _wrapper_types(env: gymnasium.Env) -> list[type]:
         env = env.env
         types.append(type(env))
     return types
+
+
+def serial_seeds(seed: int, n: int) -> list[int]:
+    """The seeds TorchRL's ``SerialEnv.set_seed(seed)`` gives its ``n`` envs: ``seed``, then
+    each the next of TorchRL's seed chain after the one before."""
+    seeds = [seed]
+    while len(seeds) < n:
+        seeds.append(seed_generator(seeds[-1]))
+    return seeds
+
+
+def serial_seeded_env(factory: Callable[[], EnvBase], seed: int, quotas: list[int]) -> EnvBase:
+    """``len(quotas)`` of the factory's envs stepping together, seeded as
+    ``SerialEnv(n, factory).set_seed(seed)`` seeds them, so that they play that SerialEnv's
+    episodes: gymnasium's ``SyncVectorEnv`` where :func:`gym_vector_env` can build it, each
+    sub-env reset with its :func:`serial_seeds` seed (as each ``GymEnv.set_seed`` resets its
+    env) and idle once it played its quota of episodes (:class:`EnvQuotas`), else the
+    ``SerialEnv`` itself (whose envs play on)."""
+    n = len(quotas)
+    probe = factory()
+    vector = gym_vector_env(probe, n, EnvQuotas(quotas))
+    probe.close()  # only looked at
+    if vector is None:
+        serial = SerialEnv(n, factory)
+        serial.set_seed(seed)
+        return serial
+    vector.reset(seed=serial_seeds(seed, n))
+    return vector
+
+
+def direct_collector(
+    env: EnvBase, policy: TensorDictModuleBase, steps: int, batches: int | None, device: torch.device
+) -> DirectCollector | None:
+    """A :class:`DirectCollector` of ``policy`` on ``env``, or ``None`` where its rows might
+    differ from TorchRL's ``Collector``'s: ``env`` is not a :func:`gym_vector_env` whose only
+    transforms are the counters every env of the library carries, its wrapper reads infos or
+    renames the action or reward, or ``policy`` reads more than the observations."""
+    if not isinstance(env, TransformedEnv) or type(env.base_env) is not GymWrapper or not _counters_only(env):
+        return None
+    wrapper = env.base_env
+    if not isinstance(wrapper._env, gymnasium.vector.SyncVectorEnv) or wrapper.info_dict_reader:
+        return None
+    if wrapper.action_keys != [keys.ACTION] or wrapper.reward_keys != [_REWARD]:
+        return None
+    if not set(policy.in_keys) <= set(wrapper.observation_spec.keys(True, True)):
+        return None
+    return DirectCollector(env, policy, steps, batches, device)
+
+
+def _counters_only(env: TransformedEnv) -> bool:
+    """Whether ``env``'s transforms are exactly those :func:`~torchrl_protopool.envs.with_counters`
+    adds: a ``StepCounter`` without a step limit, then a ``RewardSum``, on the default keys."""
+    transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+    if [type(t) for t in transforms] != [StepCounter, RewardSum]:
+        return False
+    counter, rewards = transforms
+    return (
+        counter.max_steps is None
+        and counter.step_count_keys == [keys.STEP_COUNT]
+        and rewards.in_keys == [_REWARD]
+        and rewards.out_keys == [keys.EPISODE_REWARD]
+    )
+
+
+class DirectCollector:
+    """The ``[n, T]`` batches TorchRL's ``Collector`` gives of a deterministic ``policy`` on
+    ``env``, made by stepping the gymnasium ``SyncVectorEnv`` under it directly: the same rows
+    for what a collection or an evaluation reads, without the Collector's and the env's
+    per-step TensorDict work. Build it with :func:`direct_collector`, which checks that it
+    applies.
+
+    Each row holds the observations, the step count, the action, and the next reward, end of
+    episode and return (the policy's other outputs are not kept). The env's ``GymWrapper``
+    converts the actions, observations and rewards; the step count and the return advance as
+    the env's ``StepCounter`` and ``RewardSum`` advance them, and the envs whose episode ended
+    are reset as TorchRL resets them (``reset_mask``). The first batch starts from a reset of
+    ``env``, as the Collector's does.
+
+    Args:
+        env: a :func:`gym_vector_env`, seeded.
+        policy: runs under ``ExplorationType.DETERMINISTIC`` and draws no random numbers
+            (the Collector would run it once more, on its first reset, before the first step).
+        steps: steps per batch.
+        batches: batches to give (``None``: as many as the caller takes).
+        device: where the policy runs; the rows are kept on the CPU.
+    """
+
+    def __init__(
+        self, env: TransformedEnv, policy: TensorDictModuleBase, steps: int, batches: int | None, device: torch.device
+    ) -> None:
+        self.env, self.policy, self.steps, self.batches, self.device = env, policy, steps, batches, torch.device(device)
+        self.wrapper: GymWrapper = env.base_env
+        self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        state = self._reset()
+        for _ in range(self.batches) if self.batches is not None else itertools.count():
+            rows, state = self._steps(state)
+            yield _batch(rows)
+
+    @torch.no_grad()
+    def _reset(self) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:
+        """Reset every env: the observations, step counts and returns so far."""
+        start = self.env.reset()
+        return start.select(*self.wrapper.observation_spec.keys()), *(start.get(key) for key in _COUNTERS)
+
+    @torch.no_grad()
+    def _steps(self, state: tuple) -> tuple[list[tuple], tuple]:
+        """A batch's steps from ``state``: their rows, and the state after them (the grad mode
+        and exploration type are set here, never across a ``yield``)."""
+        rows: list[tuple] = []
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(self.steps):
+                state = self._step(*state, rows)
+        return rows, state
+
+    def _step(
+        self, observed: TensorDictBase, count: torch.Tensor, total: torch.Tensor, rows: list[tuple]
+    ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:
+        """One step of every env: its row appended to ``rows``; the next observations, step
+        counts and returns so far."""
+        acting = observed.copy() if self.device.type == "cpu" else observed.to(self.device)  # the policy writes on it
+        action = self.policy(acting).get(keys.ACTION).to("cpu")
+        obs, reward, terminated, truncated, _ = self.vector.step(self.wrapper.read_action(action))
+        reward = self.wrapper.read_reward(reward)
+        done = torch.from_numpy(terminated | truncated).unsqueeze(-1)
+        total = total + reward
+        rows.append((observed, count, action, reward, done, total))
+        count = count + 1
+        if done.any():
+            obs, _ = self.vector.reset(options={"reset_mask": done.squeeze(-1).numpy()})
+            count, total = count.masked_fill(done, 0), total.masked_fill(done, 0.0)
+        return TensorDict(self.wrapper.read_obs(obs), observed.batch_size), count, total
+
+    def shutdown(self) -> None:
+        """Close the env (as the Collector's ``shutdown`` does)."""
+        self.env.close()
+
+
+def _batch(rows: list[tuple]) -> TensorDictBase:
+    """``[n, T]`` rows from T steps' ``(observations, step count, action, reward, done, return)``."""
+    observed, count, action, reward, done, total = zip(*rows, strict=True)
+    batch = torch.stack(observed, dim=1)
+    batch.update({keys.STEP_COUNT: torch.stack(count, 1), keys.ACTION: torch.stack(action, 1)})
+    after = {_REWARD: torch.stack(reward, 1), _DONE: torch.stack(done, 1), keys.EPISODE_REWARD: torch.stack(total, 1)}
+    return batch.set("next", TensorDict(after, batch.batch_size))

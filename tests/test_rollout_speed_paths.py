@@ -1,0 +1,146 @@
+"""The fast rollout paths give what the TorchRL paths they replace give: a collection stepped
+by a ``DirectCollector`` stores the dataset TorchRL's ``Collector`` stores, and an evaluation on
+gymnasium's vector env plays the episodes of TorchRL's ``SerialEnv`` (real envs, small runs)."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs import ExplorationType, SerialEnv
+
+from torchrl_protopool import SharedPWNet, collect_teacher_dataset, make_env
+from torchrl_protopool.data import collectors, vector_envs
+from torchrl_protopool.data.episodes import counted_env, run_episodes
+from torchrl_protopool.data.frames import framed
+from torchrl_protopool.data.vector_envs import (
+    DirectCollector,
+    EpisodeBudget,
+    direct_collector,
+    gym_vector_env,
+    serial_seeded_env,
+)
+
+_LL = functools.partial(make_env, "LunarLander-v3")
+_CONTINUOUS = functools.partial(make_env, "LunarLanderContinuous-v3")
+
+
+def _stepped_directly(monkeypatch, direct: bool) -> list[bool]:
+    """Spy on (or, with ``direct`` False, turn off) the collection's ``DirectCollector``: the
+    list records, per collection, whether it was used."""
+    used = []
+
+    def spy(*args, **kwargs):
+        made = direct_collector(*args, **kwargs) if direct else None
+        used.append(made is not None)
+        return made
+
+    monkeypatch.setattr(collectors, "direct_collector", spy)
+    return used
+
+
+@pytest.mark.parametrize(("factory", "which"), [(_LL, "teacher"), (_CONTINUOUS, "continuous_teacher")])
+def test_direct_collection_stores_the_collectors_dataset(factory, which, request, monkeypatch, tmp_path):
+    """Every stored tensor, the labels (one labelling pass over the stored rows, either way)
+    and meta.json are the same, byte for byte, whichever steps the envs."""
+    teacher = request.getfixturevalue(which)
+    saved = {}
+    for direct in (True, False):
+        used = _stepped_directly(monkeypatch, direct)
+        path = tmp_path / str(direct)
+        saved[direct] = collect_teacher_dataset(factory, teacher, 5, path, seed=4, num_envs=3, progress=False)
+        assert used == [direct]
+    fast, slow = saved[True], saved[False]
+    assert fast.meta == slow.meta and len(fast) == len(slow) > 0
+    for key in slow.all_rows.keys(True, True):
+        assert torch.equal(fast.all_rows[key], slow.all_rows[key]), key
+    for file in sorted(p.relative_to(slow.path) for p in slow.path.rglob("*") if p.is_file()):
+        assert (fast.path / file).read_bytes() == (slow.path / file).read_bytes(), file
+
+
+def test_exploring_collections_keep_the_collector(teacher, monkeypatch):
+    """A teacher that samples, or executes epsilon-random actions, draws from torch's
+    generator as the Collector calls it: those collections stay on the Collector."""
+    used = _stepped_directly(monkeypatch, direct=True)
+    collect_teacher_dataset(
+        _LL, teacher, 2, seed=1, num_envs=2, exploration_type=ExplorationType.RANDOM, progress=False
+    )
+    collect_teacher_dataset(_LL, teacher, 2, seed=1, num_envs=2, epsilon=0.1, progress=False)
+    assert used == []  # direct_collector is only asked for deterministic acting
+
+
+def test_direct_collector_applies_only_where_its_rows_are_the_collectors(teacher):
+    """Only on a gymnasium vector env carrying just the counters, for a policy that reads
+    observations only."""
+    probe = _LL()
+    env = gym_vector_env(probe, 2, EpisodeBudget(2))
+    assert isinstance(direct_collector(env, teacher.actor, 4, 1, torch.device("cpu")), DirectCollector)
+    reads_more = TensorDictModule(torch.nn.Identity(), in_keys=["step_count"], out_keys=["action"])
+    assert direct_collector(env, reads_more, 4, 1, torch.device("cpu")) is None
+    framed_env = framed(gym_vector_env(_pixels_env(), 2, EpisodeBudget(2)), (20, 30))
+    assert direct_collector(framed_env, teacher.actor, 4, 1, torch.device("cpu")) is None
+    serial = SerialEnv(2, functools.partial(counted_env, _LL))
+    assert direct_collector(serial, teacher.actor, 4, 1, torch.device("cpu")) is None
+    for made in (env, framed_env, probe):
+        made.close()
+
+
+def _pixels_env():
+    return make_env("LunarLander-v3", from_pixels=True)
+
+
+_EVALUATIONS = [
+    {},  # deterministic: a DirectCollector plays them
+    {"labelled": True},
+    {"student": True, "labelled": True},
+    {"exploration_type": ExplorationType.RANDOM},  # the Collector, on the vector env
+    {"epsilon": 0.2, "labelled": True},
+]
+
+
+@pytest.mark.parametrize("kwargs", _EVALUATIONS)
+def test_evaluation_on_vector_envs_plays_the_serial_envs_episodes(kwargs, teacher, monkeypatch):
+    """run_episodes seeds gymnasium's vector env as SerialEnv.set_seed seeds its envs: the
+    same episodes, returns, steps and fidelity as on the SerialEnv it replaces (5 episodes on
+    3 envs: their quotas differ)."""
+    kwargs = dict(kwargs)
+    torch.manual_seed(0)
+    policy = SharedPWNet(teacher, 8, 2) if kwargs.pop("student", False) else teacher.actor
+    if kwargs.pop("labelled", False):
+        kwargs["teacher"] = teacher
+    vector = run_episodes(_LL, policy, 5, seed=10_000, num_envs=3, **kwargs)
+    monkeypatch.setattr(vector_envs, "gym_vector_env", lambda *args, **kw: None)  # SerialEnv, as before
+    serial = run_episodes(_LL, policy, 5, seed=10_000, num_envs=3, **kwargs)
+    assert vector == serial and vector["episodes"] == 5
+
+
+def test_serial_seeded_vector_envs_start_where_the_serial_env_starts():
+    factory = functools.partial(counted_env, _LL)
+    vector = serial_seeded_env(factory, 7, [1, 1, 1])
+    serial = SerialEnv(3, factory)
+    serial.set_seed(7)
+    assert not isinstance(vector, SerialEnv)
+    assert torch.equal(vector.reset()["observation"], serial.reset()["observation"])
+    vector.close()
+    serial.close()
+
+
+def test_the_speed_scripts_write_ratios_to_both_floors(tmp_path):
+    """``benchmarks/collect_speed.py`` and ``eval_speed.py`` at a tiny size: every row holds
+    its ratio to the single-env loop and to the vector loop of as many envs."""
+    import collect_speed
+    import eval_speed
+
+    tiny = ["--episodes", "2", "--num-envs", "2", "--repeats", "1", "--out", str(tmp_path)]
+    for script, name, kinds in (
+        (collect_speed, "collect_speed", ["no_pixels"]),
+        (eval_speed, "eval_speed", ["plain", "labelled"]),
+    ):
+        results = script.main(tiny)
+        assert (tmp_path / f"{name}.json").is_file() and (tmp_path / f"{name}.png").is_file()
+        assert list(results["summary"]) == kinds
+        for kind in kinds:
+            row = results["summary"][kind]["2"]
+            assert row["envs"] == 2 and row["ratio"] > 0 and row["ratio_vector"] > 0
