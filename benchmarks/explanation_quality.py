@@ -14,8 +14,9 @@ measured with :mod:`torchrl_protopool.explain`'s tests:
 - across seeds, prototype consistency (:func:`~torchrl_protopool.explain.prototype_consistency`)
   of seed s with seed s + 1;
 - an edit case study (:func:`~torchrl_protopool.training.edit_student`): the most-used
-  prototype dropped, the return without it, then with W refitted (``"weights"``), both against
-  the unedited student on the same ``--ablation-episodes`` episodes, and the refit's seconds.
+  prototype dropped, the return without it, then with W refitted (``"weights"``) and with W and
+  the slot assignment refitted (``"weights+assignment"``, where the assignment is learned), each
+  against the unedited student on the same ``--ablation-episodes`` episodes, and each refit's seconds.
 
     python benchmarks/explanation_quality.py --teachers lunarlander-ac lunarlander-td3 --seeds 5
 
@@ -117,12 +118,16 @@ def edit_case_study(student: StudentPolicy, dataset: TeacherDataset, env_factory
     edits = {"dropped": edit_student(student, dataset, drop=[top], refit="none", seed=seed)}
     if isinstance(student.head.weight, torch.nn.Parameter):  # PW-Net's W' is fixed: nothing to refit
         edits["refitted"] = edit_student(student, dataset, drop=[top], seed=seed)
+    if student.head.assignment_logits is not None:  # the slots may also move to other prototypes
+        edits["reassigned"] = edit_student(student, dataset, drop=[top], refit="weights+assignment", seed=seed)
     policies = {"original": student} | {name: edit.student for name, edit in edits.items()}
     res = evaluate(env_factory, policies, episodes, seed=30_000 + seed, progress=False)
     base = res["original"]["returns"]
-    out = {"prototype": top, "usage": usage[top], "original": res["original"]["return_mean"], "refitted": None}
-    if "refitted" in edits:
-        out |= {"refit_s": edits["refitted"].seconds, "held_out": edits["refitted"].held_out}
+    out = {"prototype": top, "usage": usage[top], "original": res["original"]["return_mean"]}
+    out |= {"refitted": None, "reassigned": None}
+    for name in ("refitted", "reassigned"):
+        if name in edits:
+            out |= {f"{name}_s": edits[name].seconds, f"{name}_held_out": edits[name].held_out}
     scale = max(abs(out["original"]), 1e-8)
     for name in edits:
         paired = [e - o for o, e in zip(base, res[name]["returns"], strict=True)]
@@ -146,7 +151,9 @@ def summarise(rows: list[dict]) -> list[dict]:
             "consistency": mean_se(consistent) if consistent else None,
             "dropped_ratio": mean_se([r["edit"]["dropped"]["ratio"] for r in mine]),
             "refitted_ratio": _edit_mean(mine, "refitted", "ratio"),
-            "refit_s": _edit_mean(mine, "refit_s"),
+            "refit_s": _edit_mean(mine, "refitted_s"),
+            "reassigned_ratio": _edit_mean(mine, "reassigned", "ratio"),
+            "reassigned_s": _edit_mean(mine, "reassigned_s"),
         })  # fmt: skip
     return table
 
@@ -167,15 +174,17 @@ def markdown(table: list[dict]) -> str:
     lines = [
         "| teacher | model | seeds | deletion area ratio (named / random) | largest return drop without one prototype "
         "| top prototype unchanged at 1% noise | prototypes for 90% of decisions | prototypes matched across seeds "
-        "| most-used prototype dropped: return / unedited | after refitting W | refit s |",
+        "| most-used prototype dropped: return / unedited | after refitting W (s) | after refitting W and the "
+        "assignment (s) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e in table:
         lines.append(
             f"| {e['teacher']} | {e['model']} | {e['seeds']} | {pm(e['deletion_ratio'], 2)} "
             f"| {pm(e['largest_drop'], 1)} | {pm(e['top1_unchanged_1pct'], 3)} | {pm(e['needed_90'], 1)} "
-            f"| {pm(e['consistency'], 2)} | {pm(e['dropped_ratio'])} | {pm(e['refitted_ratio'])} "
-            f"| {pm(e['refit_s'], 1)} |"
+            f"| {pm(e['consistency'], 2)} | {pm(e['dropped_ratio'])} "
+            f"| {pm(e['refitted_ratio'])} ({pm(e['refit_s'], 1)}) "
+            f"| {pm(e['reassigned_ratio'])} ({pm(e['reassigned_s'], 1)}) |"
         )
     return "\n".join(lines) + "\n"
 
