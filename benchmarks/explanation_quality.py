@@ -1,8 +1,10 @@
 """Whether the explanations hold: every explanation test for Shared-PW-Net and the PW-Nets.
 
 For each teacher, its Table 1 models (Shared-PW-Net at the protocol's size, PW-Net, PW-Net*,
-PW-Net**; the paper's protocol, ``harness.py``) trained per seed on the Table 1 dataset, then
-measured with :mod:`torchrl_protopool.explain`'s tests:
+PW-Net**; the paper's protocol, ``harness.py``) and a Shared-PW-Net of the same size whose
+prototypes a person chose (pinned on states evenly spaced through the dataset: the choice of
+someone with no model at hand; only φ, the assignment and W train), each trained per seed on
+the Table 1 dataset, then measured with :mod:`torchrl_protopool.explain`'s tests:
 
 - faithfulness by deletion (:func:`~torchrl_protopool.explain.deletion_curve`) on held-out
   teacher states (``--heldout-episodes`` episodes collected apart from the training ones):
@@ -34,7 +36,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from harness import PROTOCOLS, Protocol, collect_exploration, ensure_dataset, paper_models
+from harness import PROTOCOLS, ModelSpec, Protocol, collect_exploration, ensure_dataset, paper_models
 from ratios import pm
 
 from torchrl_protopool import TeacherDataset, collect_teacher_dataset
@@ -50,8 +52,8 @@ from torchrl_protopool.modules import StudentPolicy
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.training import Distiller, edit_student
 
-#: the models measured: Table 1's, without the BC-MLP (it has no prototypes)
-MODELS = 4
+#: the models measured: Table 1's, without the BC-MLP (it has no prototypes), then the chosen prototypes
+MODELS = 5
 
 
 def datasets(name: str, args: argparse.Namespace) -> tuple[TeacherDataset, TeacherDataset]:
@@ -73,7 +75,9 @@ def trained(
     """The model's name and its student of ``seed`` (trained now, or loaded from ``--work-dir``)."""
     teacher, _ = load_named_teacher(name)
     protocol = PROTOCOLS.get(name, Protocol())
-    spec = paper_models(*(protocol.shared or (2 * dataset.meta["num_actions"], 2)), teacher.discrete)[model]
+    size = protocol.shared or (2 * dataset.meta["num_actions"], 2)
+    table1 = paper_models(*size, teacher.discrete)[:-1]  # the BC-MLP has no prototypes to explain
+    spec = [*table1, ModelSpec(f"Shared-PW-Net P{size[0]}-S{size[1]} chosen prototypes", "chosen", *size)][model]
     path = Path(args.work_dir) / name / spec.name.replace("*", "star").replace(" ", "_") / f"seed{seed}.pt"
     if path.exists():
         return spec.name, StudentPolicy.load(path, teacher)

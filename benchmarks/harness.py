@@ -28,7 +28,7 @@ from torchrl_protopool.data import TeacherDataset, collect_teacher_dataset, sele
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.modules import BCMLP, PWNet, PWNetStar, SharedPWNet, StudentPolicy, Teacher
 from torchrl_protopool.teachers import load_named_teacher
-from torchrl_protopool.training import DistillConfig, Distiller
+from torchrl_protopool.training import DistillConfig, Distiller, from_states
 
 __all__ = [
     "ACTING",
@@ -64,7 +64,10 @@ class ModelSpec:
 
     ``kind``: ``shared`` (Shared-PW-Net, ``prototypes`` × ``slots``, ``init``), ``pwnet``,
     ``pwnet_star`` (``slots`` per action; ``final_push``: PW-Net*, its prototypes pushed onto
-    real states once, at the end; otherwise PW-Net**, pushed on the distiller's schedule), ``bc_mlp``.
+    real states once, at the end; otherwise PW-Net**, pushed on the distiller's schedule), ``bc_mlp``,
+    ``chosen`` (a Shared-PW-Net whose ``prototypes`` are states a person chose and pinned,
+    :func:`~torchrl_protopool.training.from_states`: here, as a person with no model at hand
+    would, states evenly spaced through the dataset).
     """
 
     name: str
@@ -95,6 +98,9 @@ class ModelSpec:
             student = build(teacher, self.slots)
         elif self.kind == "bc_mlp":
             student = BCMLP(teacher)
+        elif self.kind == "chosen":
+            rows = torch.linspace(0, len(dataset) - 1, self.prototypes).round().long().tolist()
+            student = from_states(teacher, dataset, rows, self.slots)
         else:
             raise ValueError(f"unknown model kind {self.kind!r}.")
         # the paper's protocol (and the committed tables): no held-out episodes, the kept epoch by train loss
