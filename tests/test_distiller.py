@@ -152,6 +152,23 @@ def test_compile_without_a_cpp_compiler_is_refused_with_the_fix(dataset, teacher
         Distiller(SharedPWNet(teacher, 6, 2), dataset, _config(2), logger=None, device="cpu", compile=True)
 
 
+@pytest.mark.skipif(cpp_compiler() is None, reason="torch.compile on the CPU needs a C++ compiler")
+def test_compiled_kernels_are_cached_outside_the_temporary_folder(tmp_path, monkeypatch):
+    """Without $TORCHINDUCTOR_CACHE_DIR the kernels go to the user's cache folder (a later run
+    finds them there); a folder the user set is kept."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", "unset below; restored after the test")
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    step = compile_module.compiled_step(lambda x: torch.sin(x) * 2)
+    assert torch.allclose(step(torch.ones(3)), torch.sin(torch.ones(3)) * 2)
+    cache = tmp_path / "torchrl_protopool" / "inductor"
+    assert compile_module.inductor_cache_dir() == cache
+    assert any(p.is_file() for p in cache.rglob("*")), "nothing compiled was cached"
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
+    compile_module.compiled_step(lambda x: x)
+    assert compile_module.inductor_cache_dir() == tmp_path / "mine"
+
+
 def test_in_memory_and_streamed_batches_train_the_same_student(dataset, teacher):
     """Loading the entries into RAM once or reading each batch from the memory maps gives
     the same rows for the same indices, hence the same run."""
