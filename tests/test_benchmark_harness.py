@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 
 import pytest
+import torch
 from harness import (
     ACTING,
     Job,
@@ -23,6 +24,7 @@ from harness import (
 from torchrl.envs import ExplorationType
 
 from torchrl_protopool import TeacherDataset
+from torchrl_protopool.teachers import load_named_teacher
 
 
 def test_harness_tiny_run(tmp_path):
@@ -32,6 +34,7 @@ def test_harness_tiny_run(tmp_path):
         ModelSpec("PW-Net", "pwnet", config=quick),
         ModelSpec("PW-Net*", "pwnet_star", slots=1, final_push=True, config=quick),
         ModelSpec("BC-MLP", "bc_mlp", config=quick),
+        ModelSpec("Shared-PW-Net P8-S2 chosen prototypes", "chosen", 8, 2, config=quick),
     ]
     rows = run_protocol("demo", models, seeds=1, episodes=2, out_dir=tmp_path, dataset_episodes=2, workers=1)
     assert sorted(r["model"] for r in rows) == sorted(["teacher", *(m.name for m in models)])
@@ -63,6 +66,12 @@ def test_harness_tiny_run(tmp_path):
     assert parse_key_value("frame_skip=2") == ("frame_skip", 2)
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_key_value("paper")
+    # the chosen prototypes: pinned, untrained, on states evenly spaced through the dataset
+    dataset = TeacherDataset.load(tmp_path / "data")
+    chosen, _ = models[-1].build(load_named_teacher("demo")[0], dataset)
+    rows = chosen.head.prototype_index.tolist()
+    assert rows[0] == 0 and rows[-1] == len(dataset) - 1 and len(set(rows)) == 8 and not chosen.head.train_prototypes
+    assert torch.equal(chosen.head.prototypes, dataset.latents(rows))
 
 
 def test_harness_sampling_protocol(tmp_path):
