@@ -24,7 +24,8 @@ the Table 1 dataset, then measured with :mod:`torchrl_protopool.explain`'s tests
 
 Each (teacher, model, seed) is written to ``OUT/runs/<teacher>/<model>/seed<s>.json`` with the
 student beside it (``student.pt``, in ``--work-dir``), so a sweep resumes;
-``OUT/explanation_quality.json`` / ``.md`` are rewritten from every row present.
+``OUT/explanation_quality.json`` / ``.md`` / ``.png`` (the deletion curves, mean over seeds) are
+rewritten from every row present.
 """
 
 from __future__ import annotations
@@ -193,6 +194,33 @@ def markdown(table: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot(rows: list[dict], path: Path) -> None:
+    """Per teacher, each model's deletion curve (the student's agreement, or MSE, to its
+    unablated self as k prototypes are removed), the named ones solid and random ones dashed,
+    mean over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    teachers = list(dict.fromkeys(r["teacher"] for r in rows))
+    fig, axes = plt.subplots(1, len(teachers), figsize=(6 * len(teachers), 4), squeeze=False)
+    for ax, name in zip(axes[0], teachers, strict=True):
+        mine = [r for r in rows if r["teacher"] == name]
+        for i, model in enumerate(dict.fromkeys(r["model_name"] for r in mine)):
+            runs = [r["deletion"] for r in mine if r["model_name"] == model]
+            for kind, style in (("explanation", "-"), ("random", "--")):
+                curve = torch.tensor([d[kind]["student"] for d in runs]).mean(0)
+                label = model if kind == "explanation" else None
+                ax.plot(runs[0]["ks"], curve, style, color=f"C{i}", marker="o", markersize=3, label=label)
+        ax.set(title=f"{name}: named (solid) vs random (dashed)", xlabel="prototypes removed (k)")
+        ax.set_ylabel("agreement with the student" if runs[0]["metric"] == "accuracy" else "MSE to the student")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--teachers", nargs="+", default=["lunarlander-ac", "lunarlander-td3"])
@@ -220,6 +248,7 @@ def main() -> None:
     table = summarise(rows)
     (out / "explanation_quality.json").write_text(json.dumps({"table": table, "rows": rows}, indent=2))
     (out / "explanation_quality.md").write_text(markdown(table))
+    plot(rows, out / "explanation_quality.png")
     print(markdown(table))
 
 
