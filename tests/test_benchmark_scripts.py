@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import sys
 
+import compile_speed
+import explanation_quality
 import gpu_speed
 import pytest
 import sizing
@@ -104,3 +106,42 @@ def test_the_teacher_matrix_counts_online_rounds_toward_a_warned_teachers_target
     assert "| 0.970 (1) | met / met online |" in teacher_matrix.markdown([entry], [online])
     short_recipe = row | {"recipe": _student(0.5, True, True)}  # below 0.9, never warned
     assert teacher_matrix.targets([short_recipe])["recipe"] == "missed"
+
+
+def test_the_compile_table_is_mean_se_per_mode_and_compares_fidelity():
+    rows = [
+        {"workload": "demo", "mode": mode, "seed": seed, "fit_s": fit + seed,
+         "held_out": {"dataset_accuracy": 0.9 + 0.01 * seed}, "return_mean": 200.0 + seed}
+        for seed in (0, 1) for mode, fit in (("eager", 60.0), ("cold", 80.0), ("warm", 40.0))
+    ]  # fmt: skip
+    rows += [{"workload": "pong-sized", "mode": mode, "seed": 0, "fit_s": 10.0} for mode in compile_speed.MODES]
+    demo, pong = compile_speed.summarise(rows)
+    assert demo["seeds"] == 2 and demo["metric"] == "dataset_accuracy"
+    assert demo["warm_s"][0] == pytest.approx(40.5) and demo["cold_s"][1] == pytest.approx(0.5)
+    assert demo["eager_dataset_accuracy"][0] == pytest.approx(0.905) and "metric" not in pong
+    lines = compile_speed.markdown([demo, pong]).splitlines()
+    assert lines[2] == (
+        "| demo | 2 | 60.5 ± 0.5 | 80.5 ± 0.5 | 40.5 ± 0.5 | accuracy 0.9050 ± 0.0050 / 0.9050 ± 0.0050 "
+        "| 200.5 ± 0.5 / 200.5 ± 0.5 |"
+    )
+    assert lines[3].endswith("| — | — |")
+
+
+def _explained(seed: int, ratio: float, refitted: float | None) -> dict:
+    edit = {"dropped": {"ratio": 0.5}, "refitted": None if refitted is None else {"ratio": refitted}}
+    edit |= {"refitted_s": 4.0} if refitted is not None else {}
+    return {"teacher": "t", "model_name": "m", "seed": seed, "deletion": {"ratio": {"student": ratio}},
+            "ablation": {"ablations": [{"drop_mean": 3.0}, {"drop_mean": 10.0 * (seed + 1)}]},
+            "stability": {"top_unchanged": [0.96, 0.8]}, "compactness": {"prototypes_needed": {"0.9": 2 + seed}},
+            "consistency_with_previous_seed": {"consistency": 0.75}, "edit": edit}  # fmt: skip
+
+
+def test_the_explanation_table_is_mean_se_over_seeds_and_marks_what_was_not_refitted():
+    (row,) = explanation_quality.summarise([_explained(0, 0.2, 0.9), _explained(1, 0.4, 0.7)])
+    assert row["seeds"] == 2 and row["deletion_ratio"] == pytest.approx((0.3, 0.1))
+    assert row["largest_drop"] == pytest.approx((15.0, 5.0)) and row["consistency"] == (0.75, None)  # seed 1 only
+    assert row["refitted_ratio"] == pytest.approx((0.8, 0.1)) and row["reassigned_ratio"] is None
+    (fixed,) = explanation_quality.summarise([_explained(0, 0.2, None)])
+    assert fixed["refitted_ratio"] is None and fixed["refit_s"] is None
+    line = explanation_quality.markdown([fixed]).splitlines()[2]
+    assert line.endswith("| 0.500 | – (–) | – (–) |")
