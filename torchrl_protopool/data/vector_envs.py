@@ -36,6 +36,7 @@ from torchrl.envs import (
 )
 
 from torchrl_protopool import keys
+from torchrl_protopool.modules.greedy import greedy_actor
 
 __all__ = [
     "Budgeted",
@@ -281,6 +282,8 @@ class DirectCollector:
         self.env, self.policy, self.steps, self.batches, self.device = env, policy, steps, batches, torch.device(device)
         self.wrapper: GymWrapper = env.base_env
         self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
+        # the actor's action without its distribution, trusted once it gave the actor's own on a first batch
+        self.greedy, self.greedy_checked = greedy_actor(policy), False
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         state = self._reset()
@@ -309,8 +312,7 @@ class DirectCollector:
     ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:
         """One step of every env: its row appended to ``rows``; the next observations, step
         counts and returns so far."""
-        acting = observed.copy() if self.device.type == "cpu" else observed.to(self.device)  # the policy writes on it
-        action = self.policy(acting).get(keys.ACTION).to("cpu")
+        action = self._act(observed).to("cpu")
         obs, reward, terminated, truncated, _ = self.vector.step(self.wrapper.read_action(action))
         reward = self.wrapper.read_reward(reward)
         done = torch.from_numpy(terminated | truncated).unsqueeze(-1)
@@ -321,6 +323,19 @@ class DirectCollector:
             obs, _ = self.vector.reset(options={"reset_mask": done.squeeze(-1).numpy()})
             count, total = count.masked_fill(done, 0), total.masked_fill(done, 0.0)
         return TensorDict(self.wrapper.read_obs(obs), observed.batch_size), count, total
+
+    def _act(self, observed: TensorDictBase) -> torch.Tensor:
+        """The policy's action on ``observed`` (through its greedy form where it has one)."""
+        acting = observed.copy() if self.device.type == "cpu" else observed.to(self.device)  # the policy writes on it
+        if self.greedy is None:
+            return self.policy(acting).get(keys.ACTION)
+        action = self.greedy(acting).get(keys.ACTION)
+        if not self.greedy_checked:
+            expected = self.policy(acting.copy()).get(keys.ACTION)
+            same = action.dtype == expected.dtype and torch.equal(action, expected)
+            self.greedy, self.greedy_checked = (self.greedy if same else None), True
+            return expected
+        return action
 
     def shutdown(self) -> None:
         """Close the env (as the Collector's ``shutdown`` does)."""
