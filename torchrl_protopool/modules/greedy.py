@@ -25,7 +25,7 @@ from torchrl.modules import OneHotCategorical, QValueModule
 
 from torchrl_protopool import keys
 
-__all__ = ["GreedyActor", "greedy_actor"]
+__all__ = ["GreedyActor", "greedy_actor", "one_hot_mode"]
 
 
 class GreedyActor(TensorDictModuleBase):

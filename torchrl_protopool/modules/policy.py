@@ -23,6 +23,7 @@ from torchrl.modules.distributions import OneHotCategorical
 
 from torchrl_protopool import keys
 from torchrl_protopool.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_protopool.modules.greedy import one_hot_mode
 from torchrl_protopool.modules.prototype_head import PrototypeHead
 from torchrl_protopool.modules.teacher import SpecMismatchError, Teacher
 from torchrl_protopool.modules.tensor_out import TensorOutModule
@@ -67,9 +68,9 @@ class _CategoricalAction(ProbabilisticTensorDictModule):
 
     def mode(self, logits: torch.Tensor) -> torch.Tensor:
         """The distribution's mode on ``logits``: its arithmetic on the normalised logits."""
-        normalised = logits - logits.logsumexp(-1, keepdim=True)
         if self.one_hot:  # torchrl's OneHotCategorical: every maximum set, as an int64 one-hot
-            return (normalised == normalised.max(-1, keepdim=True)[0]).long()
+            return one_hot_mode(logits)
+        normalised = logits - logits.logsumexp(-1, keepdim=True)
         return normalised.softmax(-1).argmax(-1)  # torch's Categorical: argmax of its probs
 
 
