@@ -5,9 +5,8 @@ Workloads: ``demo`` (the bundled LunarLander teacher, 30 episodes), ``lunarlande
 30-episode Table 1 dataset), each a ``SharedPWNet(teacher)`` with the library's default
 ``DistillConfig`` (100 epochs); ``pong-sized`` (synthetic 1536-d latents, Pong's latent size, as
 ``scale.py`` writes them; ``--pong-epochs`` epochs: time only). Per workload and seed, three
-fresh processes on one thread each: ``eager``; ``cold``, compiled with an empty Inductor cache;
-``warm``, compiled again on the cache ``cold`` left. ``eager`` runs beside ``cold`` then
-``warm`` (two cores), so all three share the machine alike. Each reports the seconds of
+fresh processes on one thread each, one after the other: ``eager``; ``cold``, compiled with an
+empty Inductor cache; ``warm``, compiled again on the cache ``cold`` left. Each reports the seconds of
 ``Distiller.fit``; the real workloads also the held-out agreement or MSE on ``--heldout-episodes``
 teacher episodes seeded apart, and the return over ``--episodes`` episodes.
 
@@ -102,16 +101,14 @@ def forwarded(args: argparse.Namespace) -> list[str]:
 
 
 def measure_seed(workload: str, seed: int, args: argparse.Namespace) -> list[dict]:
-    """Eager beside cold-then-warm, each in its own process; the cache starts empty."""
+    """Eager, then cold, then warm, each in its own process and alone (two such processes side
+    by side each ran about half as fast on the 2-core machine here); the cache starts empty."""
     cache = Path(args.scratch) / "inductor" / f"{workload}-seed{seed}"
     shutil.rmtree(cache, ignore_errors=True)
-    dataset(workload, Path(args.scratch), "train")  # made before the two processes race for it
+    dataset(workload, Path(args.scratch), "train")
     if workload != "pong-sized":
         dataset(workload, Path(args.scratch), "heldout")
-    eager = spawn(workload, "eager", seed, cache.with_name(cache.name + "-eager"), args)
-    cold = result(spawn(workload, "cold", seed, cache, args))
-    warm = result(spawn(workload, "warm", seed, cache, args))
-    return [result(eager), cold, warm]
+    return [result(spawn(workload, mode, seed, cache, args)) for mode in MODES]
 
 
 def summarise(rows: list[dict]) -> list[dict]:
