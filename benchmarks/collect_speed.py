@@ -210,15 +210,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--num-envs", type=int, nargs="+", default=[16, 64, 128])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+    return run_sweep(parser.parse_args(argv), "collect_speed", sweep, plot)
+
+
+def run_sweep(args: argparse.Namespace, stem: str, sweep: Callable, plot: Callable) -> dict:
+    """``sweep(args, teacher)`` with the demo teacher on one thread, written to
+    ``OUT/STEM.json`` and plotted to ``OUT/STEM.png``; its summary printed."""
     torch.set_num_threads(1)  # the nets are tiny: one thread, as the library's CLI runs them
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = make_env(ENV)
-    teacher = wrap_teacher(load_demo_teacher(env), env=env)
-    results = sweep(args, teacher)
-    (out / "collect_speed.json").write_text(json.dumps(results, indent=2))
-    plot(results, out / "collect_speed.png")
+    results = sweep(args, wrap_teacher(load_demo_teacher(env), env=env))
+    (out / f"{stem}.json").write_text(json.dumps(results, indent=2))
+    plot(results, out / f"{stem}.png")
     print(json.dumps(results["summary"], indent=2))
     return results
 

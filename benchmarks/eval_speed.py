@@ -18,16 +18,14 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import time
 from pathlib import Path
 
 import torch
-from collect_speed import ENV, floors, plot_ratios, ratios, summarise
+from collect_speed import ENV, floors, plot_ratios, ratios, run_sweep, summarise
 
-from torchrl_protopool import Teacher, make_env, wrap_teacher
+from torchrl_protopool import Teacher, make_env
 from torchrl_protopool.evaluation import run_episodes
-from torchrl_protopool.teachers import load_demo_teacher
 
 #: what the episodes are played with: the policy alone, or labelled by the teacher too
 KINDS = ("plain", "labelled")
@@ -94,17 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--num-envs", type=int, nargs="+", default=[16, 64, 128])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=10_000)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)  # the nets are tiny: one thread, as the library's CLI runs them
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    env = make_env(ENV)
-    teacher = wrap_teacher(load_demo_teacher(env), env=env)
-    results = sweep(args, teacher)
-    (out / "eval_speed.json").write_text(json.dumps(results, indent=2))
-    plot(results, out / "eval_speed.png")
-    print(json.dumps(results["summary"], indent=2))
-    return results
+    return run_sweep(parser.parse_args(argv), "eval_speed", sweep, plot)
 
 
 if __name__ == "__main__":
