@@ -9,7 +9,7 @@ import pytest
 from torchrl_protopool import TeacherDataset
 from torchrl_protopool.cli import main
 from torchrl_protopool.demo import DemoConfig, run_demo
-from torchrl_protopool.training import DistillConfig
+from torchrl_protopool.training import ClosedLoopGate, DistillConfig
 
 
 @pytest.mark.parametrize("command", ["train-teacher", "collect", "distill", "evaluate", "demo", "explain"])
@@ -31,7 +31,7 @@ def test_collect_distill_evaluate(tmp_path):
     assert TeacherDataset.load(framed / "data").meta["num_envs"] == 2
     student = tmp_path / "d"
     args = ["distill", "--data", str(data / "data"), "--out", str(student), "--epochs", "3", "--freeze-last", "1"]
-    assert main([*args, "--push-start", "1", "--eval-episodes", "2"]) == 0
+    assert main([*args, "--push-start", "1", "--eval-episodes", "2", "--max-eval-episodes", "2"]) == 0
     metrics = json.loads((student / "metrics.json").read_text())
     for key in ("return_mean", "return_se"):
         assert key in metrics["teacher"] and key in metrics["student"]
@@ -42,7 +42,8 @@ def test_collect_distill_evaluate(tmp_path):
 
 
 def test_demo_pipeline_tiny(tmp_path):
-    cfg = DemoConfig(episodes=2, eval_episodes=2, distill=DistillConfig(epochs=3, freeze_last=1, batch_size=64))
+    cfg = DemoConfig(episodes=2, eval_episodes=2, distill=DistillConfig(epochs=3, freeze_last=1, batch_size=64),
+                     closed_loop=ClosedLoopGate(max_episodes=2))  # fmt: skip
     metrics = run_demo(tmp_path, cfg, progress=False)
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["student"]["episodes"] == 2 and saved["dataset"]["episodes"] == 2

@@ -22,7 +22,7 @@ def test_chain_without_path_flags(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the commands' defaults: runs/collect, runs/distill, runs/evaluate
     assert main(["collect", "--episodes", "1"]) == 0
     assert json.loads(Path("runs/collect/run.json").read_text()) == {"teacher": "demo", "weights": None, "data": "data"}
-    assert main(["distill", *TINY, "--eval-episodes", "1"]) == 0
+    assert main(["distill", *TINY, "--eval-episodes", "1", "--max-eval-episodes", "1"]) == 0
     distill = json.loads(Path("runs/distill/run.json").read_text())
     # both inside the project (the working directory): relative, so that the project can move
     assert distill == {"teacher": "demo", "weights": None, "data": "../collect/data", "student": "student.pt"}

@@ -135,7 +135,16 @@ def test_the_closed_loop_gate_judges_the_return_beyond_the_noise():
     teacher = {"return_mean": 200.0, "return_se": 5.0, "episodes": 10}
     assert not gate.judge(teacher, {"return_mean": 150.0, "return_se": 5.0, "episodes": 10})["passed"]
     assert gate.judge(teacher, {"return_mean": 195.0, "return_se": 5.0, "episodes": 10})["passed"]
-    assert gate.judge(teacher, {"return_mean": 150.0, "return_se": 40.0, "episodes": 10})["passed"]  # can't tell
+    # too noisy to tell: the point estimate decides (judge_in_env plays more episodes first)
+    noisy = gate.judge(teacher, {"return_mean": 150.0, "return_se": 40.0, "episodes": 10})
+    assert noisy["verdict"] == "inconclusive" and not noisy["passed"] and "too noisy to be sure" in noisy["message"]
+    close = gate.judge(teacher, {"return_mean": 190.0, "return_se": 40.0, "episodes": 10})
+    assert close["verdict"] == "inconclusive" and close["passed"]
+    within = gate.judge(teacher, {"return_mean": 195.0, "return_se": 2.0, "episodes": 10})
+    assert within["verdict"] == "within" and within["passed"]
+    one = gate.judge({"return_mean": 200.0, "return_se": None, "episodes": 1, "returns": [200.0]},
+                     {"return_mean": 195.0, "return_se": None, "episodes": 1, "returns": [195.0]})  # fmt: skip
+    assert one["shortfall_se"] is None and one["verdict"] == "inconclusive" and one["passed"]
     # negative returns: 30% worse is short whatever the sign
     below = gate.judge({"return_mean": -100.0, "return_se": 2.0, "episodes": 10},
                        {"return_mean": -130.0, "return_se": 2.0, "episodes": 10})  # fmt: skip
@@ -158,9 +167,51 @@ def test_the_closed_loop_gate_pairs_the_same_seeded_episodes():
     unpaired = ClosedLoopGate().judge(teacher, {k: v for k, v in student.items() if k != "returns"})
     assert paired["shortfall"] == pytest.approx(unpaired["shortfall"]) == pytest.approx(0.15)
     assert paired["shortfall_se"] < 0.01 < 0.1 < unpaired["shortfall_se"]
-    assert unpaired["passed"] and not paired["passed"]
+    assert unpaired["verdict"] == "inconclusive" and paired["verdict"] == "short" and not paired["passed"]
     lenient = ClosedLoopGate(ratio=0.8)  # 15% short is within 20%
     assert lenient.judge(teacher, student)["passed"]
+
+
+def _episodes(returns: list[float], states: int = 0, mse: float | None = None) -> dict:
+    mean, se = mean_se(returns)
+    out = {"returns": returns, "return_mean": mean, "return_se": se, "episodes": len(returns), "steps": 10}
+    return out | ({"fidelity": {"mse": mse, "states": states, "dataset_mse": 0.5}} if mse is not None else {})
+
+
+def test_the_closed_loop_gate_plays_more_episodes_until_it_can_tell():
+    """Inconclusive on 10 episodes: the episodes double until the verdict is resolved, or up to
+    ``max_episodes`` (the point estimate then decides); the results are merged in order."""
+    from torchrl_protopool.training import ClosedLoopGate
+
+    def player(offset: float, noise: float):
+        asked = []
+
+        def play(n: int, batch: int) -> tuple[dict, dict]:
+            asked.append((n, batch))
+            teacher = [100.0 + 10 * (i % 3) + batch for i in range(n)]
+            student = [t - offset + noise * (-1) ** i for i, t in enumerate(teacher)]
+            return _episodes(teacher), _episodes(student, states=n, mse=0.01 * (batch + 1))
+
+        return play, asked
+
+    gate = ClosedLoopGate(drift=None)
+    play, asked = player(offset=35.0, noise=40.0)  # 32% short ± 40 per episode: short, once 20 episodes tell
+    teacher, student, report = gate.judge_in_env(play, 10)
+    assert asked == [(10, 0), (10, 1)] and report["verdict"] == "short" and not report["passed"]
+    assert student["episodes"] == report["episodes"] == 20 == len(student["returns"]) and student["steps"] == 20
+    assert teacher["returns"][9:11] == [100.0, 101.0] and student["returns"][10] == 101.0 - 35.0 + 40.0  # in order
+    assert student["return_mean"] == pytest.approx(sum(student["returns"]) / 20)
+    assert student["fidelity"]["mse"] == pytest.approx(0.015) and student["fidelity"]["states"] == 20
+    assert student["fidelity"]["dataset_mse"] == 0.5  # the first batch's, on the teacher's dataset
+    play, asked = player(offset=5.0, noise=40.0)  # 5% short: within, but never resolved at this noise
+    *_, report = gate.judge_in_env(play, 10)
+    assert asked == [(10, 0), (10, 1), (20, 2)] and report["episodes"] == 40
+    assert report["verdict"] == "inconclusive" and report["passed"]
+    play, asked = player(offset=5.0, noise=1.0)  # resolved at once: nothing more played
+    assert gate.judge_in_env(play, 10)[2]["verdict"] == "within" and asked == [(10, 0)]
+    play, asked = player(offset=5.0, noise=40.0)
+    ClosedLoopGate(max_episodes=10).judge_in_env(play, 10)
+    assert asked == [(10, 0)]
 
 
 def test_the_closed_loop_gate_flags_a_continuous_student_that_drifts_off_the_teachers_states():
@@ -190,15 +241,20 @@ def test_a_run_with_evaluation_warns_from_the_env_not_from_the_held_out_error(te
     import warnings
 
     from torchrl_protopool import DistillConfig
-    from torchrl_protopool.training import LowFidelityWarning
+    from torchrl_protopool.training import ClosedLoopGate, LowFidelityWarning
     from torchrl_protopool.workflows import distill_run
 
     config = DistillConfig(epochs=1, freeze_last=0, val_fraction=0.34, init="random")  # barely trained
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         run = distill_run(tmp_path, teacher, dataset, config, env_factory=lambda: make_env("LunarLander-v3"),
-                          eval_episodes=2, logger=None, progress=False)  # fmt: skip
-    closed = run.metrics["closed_loop_gate"]
+                          eval_episodes=2, closed_loop=ClosedLoopGate(max_episodes=4), logger=None,
+                          progress=False)  # fmt: skip
+    closed, student = run.metrics["closed_loop_gate"], run.metrics["student"]
     lows = [str(w.message) for w in caught if issubclass(w.category, LowFidelityWarning)]
-    assert "fidelity_gate" in run.metrics and closed["episodes"] == 2
+    # 2 episodes, and 2 more where they could not tell: all of them in the student's figures
+    assert "fidelity_gate" in run.metrics and closed["episodes"] in (2, 4)
+    teacher_returns = run.metrics["teacher"]["returns"]
+    assert student["episodes"] == len(student["returns"]) == len(teacher_returns) == closed["episodes"]
+    assert student["return_ratio"] == pytest.approx(student["return_mean"] / run.metrics["teacher"]["return_mean"])
     assert lows == ([] if closed["passed"] else [closed["message"]])  # the env's verdict, and only it

@@ -129,7 +129,8 @@ def test_resume_in_the_middle_of_the_rounds(teacher, dataset, tmp_path):
 
 def test_cli_online(teacher, dataset, tmp_path):
     args = ["distill", "--data", str(dataset.path), "--out", str(tmp_path), "--epochs", "2", "--freeze-last", "1"]
-    assert cli([*args, "--online", "1", "--online-frames", "100", "--eval-episodes", "1"]) == 0
+    args += ["--eval-episodes", "1", "--max-eval-episodes", "1"]
+    assert cli([*args, "--online", "1", "--online-frames", "100"]) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["online"][0]["dataset_size"] == len(dataset) + 100
     # the default keeps, of the rounds' students and a fresh one trained on the aggregate, the most faithful

@@ -95,7 +95,8 @@ def test_the_cli_collects_and_distils_an_sb3_zip(tmp_path):
     spec = f"sb3:CartPole-v1:{path}"
     assert main(["collect", "--teacher", spec, "--episodes", "2", "--out", str(tmp_path / "c")]) == 0
     assert len(TeacherDataset.load(tmp_path / "c" / "data")) > 0
-    distill = ["--epochs", "2", "--freeze-last", "1", "--eval-episodes", "1", "--out", str(tmp_path / "d")]
+    distill = ["--epochs", "2", "--freeze-last", "1", "--eval-episodes", "1", "--max-eval-episodes", "1"]
+    distill += ["--out", str(tmp_path / "d")]
     assert main(["distill", "--data", str(tmp_path / "c"), *distill]) == 0
     assert main(["collect", "--teacher", "sb3:nothing", "--out", str(tmp_path / "bad")]) == 1
 

@@ -319,11 +319,13 @@ def test_with_an_env_a_candidate_must_also_hold_against_the_teacher_in_it(teache
         return PoolSizeSearch(teacher, dataset, config, sizing, out_dir=tmp_path / out, logger=None, progress=False,
                               env_factory=lambda: make_env("LunarLander-v3"))  # fmt: skip
 
-    judged = search(ClosedLoopGate(), "judged")
+    judged = search(ClosedLoopGate(max_episodes=4), "judged")
     judged.search()
     first = judged.candidates[0]
-    assert first["within_tolerance"] == first["closed_loop"]["passed"] and first["closed_loop"]["episodes"] == 2
-    impossible = search(ClosedLoopGate(ratio=5.0), "impossible")  # five times the teacher's return
+    assert first["within_tolerance"] == first["closed_loop"]["passed"]
+    closed = first["closed_loop"]  # 2 episodes, and 2 more where they could not tell
+    assert closed["episodes"] == 4 or (closed["episodes"] == 2 and closed["verdict"] != "inconclusive")
+    impossible = search(ClosedLoopGate(ratio=5.0, max_episodes=2), "impossible")  # five times the teacher's return
     with pytest.warns(LowFidelityWarning, match="held in the env"):
         impossible.search()
     assert [c["closed_loop"]["passed"] for c in impossible.candidates] == [False, False]

@@ -15,7 +15,7 @@ from torchrl_protopool.devices import resolve_device
 from torchrl_protopool.explain.report import ACTION_NAMES, write_report
 from torchrl_protopool.runs import write_metrics
 from torchrl_protopool.teachers import load_named_teacher
-from torchrl_protopool.training import DistillConfig
+from torchrl_protopool.training import ClosedLoopGate, DistillConfig
 from torchrl_protopool.workflows import distill_run
 
 __all__ = ["DemoConfig", "run_demo"]
@@ -37,6 +37,8 @@ class DemoConfig:
     num_envs: int = FRAMED_ENVS  # stepping together while the teacher plays its episodes
     report: bool = True
     distill: DistillConfig = field(default_factory=DistillConfig)
+    #: how the evaluation judges the student (and how many more episodes it may play to tell)
+    closed_loop: ClosedLoopGate = field(default_factory=ClosedLoopGate)
 
 
 def run_demo(
@@ -66,6 +68,7 @@ def run_demo(
         size=(cfg.num_prototypes, cfg.num_slots),
         env_factory=env_factory,
         eval_episodes=cfg.eval_episodes,
+        closed_loop=cfg.closed_loop,
         run_fields={"teacher": cfg.teacher, "weights": None, "data": data_dir},
         progress=progress,
         device=device,

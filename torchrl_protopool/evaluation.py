@@ -28,6 +28,7 @@ __all__ = [
     "evaluate",
     "format_table",
     "mean_se",
+    "return_ratio",
     "run_episodes",
     "run_seeded_episodes",
 ]
@@ -127,11 +128,16 @@ def evaluate(
             res["fidelity"].update(dataset_fidelity(policy, teacher, dataset))
         results[name] = res
     if "teacher" in results:
-        base = results["teacher"]["return_mean"]
         for name, res in results.items():
             if name != "teacher":
-                res["return_ratio"] = res["return_mean"] / base if base else None
+                res["return_ratio"] = return_ratio(res, results["teacher"])
     return results
+
+
+def return_ratio(student: dict, teacher: dict) -> float | None:
+    """The student's mean return over the teacher's (``None`` where the teacher's is 0)."""
+    base = teacher["return_mean"]
+    return student["return_mean"] / base if base else None
 
 
 def compare_edit(

@@ -36,6 +36,7 @@ STREAMS: dict[str, Callable[..., int]] = {
     "init": lambda seed: seed * 1_000_003 + 900_000,  # a member's initial weights
     # env seeds (a space of their own), apart from the collected episodes' seed, seed + i
     "evaluation": lambda seed: seed + 10_000,  # evaluation episodes
+    "evaluation_more": lambda seed, batch: seed + 20_000 + 1_000 * batch,  # the closed-loop gate's extra batches
     "round_env": lambda seed, r: seed * 1_000 + 100_000 + r,  # an online round's env
     "round_eval": lambda seed, r: seed + 30_000 + 1_000 * r,  # an online round's evaluation episodes
 }

@@ -20,13 +20,13 @@ from torchrl.record.loggers import Logger
 
 from torchrl_protopool.data import TeacherDataset
 from torchrl_protopool.distributed import world
-from torchrl_protopool.evaluation import evaluate
+from torchrl_protopool.evaluation import evaluate, return_ratio
 from torchrl_protopool.explain import plot_online_rounds, plot_size_search
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import Teacher
 from torchrl_protopool.runs import write_run
-from torchrl_protopool.seeding import derive, isolated_rng
+from torchrl_protopool.seeding import isolated_rng
 from torchrl_protopool.training import (
     ClosedLoopGate,
     DistillConfig,
@@ -145,12 +145,11 @@ def distill_run(
     metrics = _metrics(history, distiller, search, out_dir)
     metrics["stages"] = {"distill_s": time.perf_counter() - t0}
     if eval_episodes > 0:
-        results = {"teacher": teacher.actor, "student": student}
-        seed = derive(config.seed, "evaluation")
-        metrics.update(evaluate(env_factory, results, eval_episodes, seed=seed, teacher=teacher, dataset=dataset,
-                                progress=progress))  # fmt: skip
+        play = _paired_episodes(env_factory, teacher, student, dataset, config.seed, progress)
+        metrics["teacher"], metrics["student"], closed = closed_loop.judge_in_env(play, eval_episodes)
+        metrics["student"]["return_ratio"] = return_ratio(metrics["student"], metrics["teacher"])
         metrics["stages"]["evaluate_s"] = time.perf_counter() - t0 - metrics["stages"]["distill_s"]
-        metrics["closed_loop_gate"] = closed = closed_loop.judge(metrics["teacher"], metrics["student"])
+        metrics["closed_loop_gate"] = closed
         closed_loop.warn(closed)
     if run_fields is not None:
         size_fields = {}
@@ -158,6 +157,23 @@ def distill_run(
             size_fields["size"] = {k: metrics["size_search"][k] for k in ("prototypes", "slots", "search", "plot")}
         write_run(out_dir, **run_fields, student=out_dir / "student.pt", **size_fields)
     return DistillRun(student, distiller, search, metrics)
+
+
+def _paired_episodes(
+    env_factory: Callable[[], EnvBase], teacher: Teacher, student: SharedPWNet, dataset: TeacherDataset, seed: int,
+    progress: bool,
+) -> Callable[[int, int], tuple[dict, dict]]:  # fmt: skip
+    """``play(n, batch)`` for :meth:`ClosedLoopGate.judge_in_env`: teacher and student on ``n``
+    episodes seeded by :meth:`ClosedLoopGate.batch_seed` (batch 0 with the fidelity on the
+    teacher's dataset too)."""
+
+    def play(n: int, batch: int) -> tuple[dict, dict]:
+        policies = {"teacher": teacher.actor, "student": student}
+        res = evaluate(env_factory, policies, n, seed=ClosedLoopGate.batch_seed(seed, batch), teacher=teacher,
+                       dataset=None if batch else dataset, progress=progress)  # fmt: skip
+        return res["teacher"], res["student"]
+
+    return play
 
 
 def _search(

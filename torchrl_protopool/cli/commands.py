@@ -30,7 +30,7 @@ from torchrl_protopool.runs import RUN_FILE, RunError, find_data, read_run, requ
 from torchrl_protopool.seeding import derive
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.teachers.ppo import ENV_PRESETS, PPOConfig, ppo_teacher_encoder, train_ppo_teacher
-from torchrl_protopool.training import DistillConfig, OnlineConfig, PushSchedule, SizeSearchConfig
+from torchrl_protopool.training import ClosedLoopGate, DistillConfig, OnlineConfig, PushSchedule, SizeSearchConfig
 from torchrl_protopool.training.config import dataset_fingerprint
 from torchrl_protopool.training.editing import EditResult, edit_student
 from torchrl_protopool.training.sizing import SEARCH_FILE
@@ -183,6 +183,7 @@ def distill_command(args: argparse.Namespace) -> dict | None:
         online=_online(args),
         env_factory=env_factory,
         eval_episodes=args.eval_episodes,
+        closed_loop=ClosedLoopGate(max_episodes=args.max_eval_episodes),
         run_fields={"teacher": teacher_spec, "weights": weights, "data": data},
         logger=args.logger,
         device=args.device,
@@ -213,7 +214,10 @@ def _print_run(metrics: dict, out: Path) -> None:
         print(f"fidelity on held-out episodes: {held_out}: {'ok' if gate['passed'] else 'LOW'}")
     if closed is not None:  # what the student does in the env decides the warning
         verdict = "ok" if closed["passed"] else "SHORT"
-        print(f"in the env: {closed['shortfall']:.1%} short of the teacher (± {closed['shortfall_se']:.1%}): {verdict}")
+        verdict += " (too noisy to be sure)" if closed["verdict"] == "inconclusive" else ""
+        noise = "unknown" if closed["shortfall_se"] is None else f"{closed['shortfall_se']:.1%}"
+        shortfall = f"{closed['shortfall']:.1%} short of the teacher (± {noise}, {closed['episodes']} episodes)"
+        print(f"in the env: {shortfall}: {verdict}")
         if "drift" in closed:
             drift = f"error {closed['on_policy_error']:.4g} (on the teacher's states {closed['offline_error']:.4g})"
             print(f"on the student's own states: {drift}: {'DRIFTS' if closed['drift'] else 'ok'}")

@@ -13,7 +13,7 @@ from torchrl_protopool.data.collect import BATCHED_ENVS, FRAMED_ENVS
 from torchrl_protopool.objectives import DEFAULT_CLUSTER_COEFFS
 from torchrl_protopool.runs import RUN_FILE
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV
-from torchrl_protopool.training import DistillConfig, OnlineConfig, SizeSearchConfig
+from torchrl_protopool.training import ClosedLoopGate, DistillConfig, OnlineConfig, SizeSearchConfig
 from torchrl_protopool.training.editing import DEFAULT_REFIT, DEFAULT_REFIT_EPOCHS, REFITS
 from torchrl_protopool.training.online import KEEP
 
@@ -192,6 +192,13 @@ def distill_flags(p: argparse.ArgumentParser) -> None:
     teacher_flags(p, None, "the teacher in the run.json of --data or of its parent, else demo")
     p.add_argument("--data", default="runs/collect", help="a run folder of collect, or its data folder")
     p.add_argument("--eval-episodes", type=COUNT, default=30)
+    p.add_argument(
+        "--max-eval-episodes",
+        type=COUNT,
+        default=ClosedLoopGate.max_episodes,
+        help="while the evaluation cannot tell whether the student is within 10%% of the teacher's return, it "
+        "plays more episodes, doubling, up to this many",
+    )
     size_flags(p)
     cfg = DistillConfig()
     p.add_argument("--init", choices=("kmeans", "random"), default=cfg.init)

@@ -26,7 +26,15 @@ from torchrl_protopool.modules.policy import check_action_spec, module_device
 from torchrl_protopool.modules.teacher import Teacher, action_index
 from torchrl_protopool.seeding import isolated_rng
 
-__all__ = ["EpsilonRandomAction", "agreement", "fidelity_summary", "mean_se", "run_episodes", "run_seeded_episodes"]
+__all__ = [
+    "EpsilonRandomAction",
+    "agreement",
+    "fidelity_summary",
+    "mean_se",
+    "merge_episodes",
+    "run_episodes",
+    "run_seeded_episodes",
+]
 
 #: steps each env takes per batch of episodes
 _BATCH_STEPS = 250
@@ -40,6 +48,22 @@ def mean_se(values: list[float]) -> tuple[float, float | None]:
         return mean, None
     var = sum((v - mean) ** 2 for v in values) / (n - 1)
     return mean, math.sqrt(var / n)
+
+
+def merge_episodes(first: dict, more: dict) -> dict:
+    """One :func:`run_episodes` result of two of the same policy: the returns in order, their
+    mean and standard error, the episodes and steps summed, the fidelity on its own states
+    weighted by their states (``first``'s other fidelity, on the teacher's dataset, kept)."""
+    returns = first["returns"] + more["returns"]
+    mean, se = mean_se(returns)
+    out = first | {"returns": returns, "return_mean": mean, "return_se": se}
+    out |= {k: first[k] + more[k] for k in ("episodes", "steps")}
+    if "fidelity" in first:
+        a, b = first["fidelity"], more["fidelity"]
+        states = a["states"] + b["states"]
+        own = {k: (a[k] * a["states"] + b[k] * b["states"]) / max(states, 1) for k in ("accuracy", "mse") if k in a}
+        out["fidelity"] = a | own | {"states": states}
+    return out
 
 
 def agreement(discrete: bool, target: torch.Tensor, actions: torch.Tensor) -> tuple[float, int]:

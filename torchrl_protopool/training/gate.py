@@ -16,15 +16,17 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
-from torchrl_protopool.data.episodes import agreement, mean_se
+from torchrl_protopool.data.episodes import agreement, mean_se, merge_episodes
 from torchrl_protopool.modules.baselines import MLPHead
 from torchrl_protopool.modules.policy import StudentPolicy
 from torchrl_protopool.modules.teacher import action_index
+from torchrl_protopool.seeding import derive
 
 __all__ = ["ClosedLoopGate", "FidelityGate", "LowFidelityWarning", "reference_fidelity"]
 
@@ -128,11 +130,15 @@ class FidelityGate:
 class ClosedLoopGate:
     """When a student falls short of its teacher *in the env*, on either of two counts:
 
-    - **return**: its return below ``ratio`` of the teacher's beyond the noise, i.e. the
-      shortfall ``(teacher − student) / |teacher|`` still above ``1 − ratio`` after ``z``
-      standard errors are taken off. Where both played the same seeded episodes (the
-      ``returns`` lists of :func:`~torchrl_protopool.evaluate`), the error is the paired one, of
-      the per-episode differences: the start states' luck cancels.
+    - **return**: its shortfall ``(teacher − student) / |teacher|`` above the ``1 − ratio``
+      allowed. The ``verdict`` is ``"short"`` when it is above even after ``z`` standard errors
+      are taken off, ``"within"`` when it is below even after they are added, else
+      ``"inconclusive"``: the episodes cannot tell, and the point estimate decides.
+      :meth:`judge_in_env` then plays more episodes (doubling, up to ``max_episodes``) before
+      it decides: a student passed because ten episodes were too noisy to tell returned 0.43
+      of its teacher on the next ten (docs/benchmarks.md). Where both played the same seeded
+      episodes (the ``returns`` lists of :func:`~torchrl_protopool.evaluate`), the error is
+      the paired one, of the per-episode differences: the start states' luck cancels.
     - **drift** (continuous actions): on its own states (the teacher labelling them, what
       DAgger bounds) its MSE is far above its MSE on the teacher's, by ``drift``'s bound (a
       :class:`FidelityGate`: more than 5× and by more than 0.01 per dimension). A student can
@@ -150,9 +156,10 @@ class ClosedLoopGate:
         >>> gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10},
         ...            {"return_mean": 150.0, "return_se": 5.0, "episodes": 10})["passed"]
         False
-        >>> gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10},
-        ...            {"return_mean": 150.0, "return_se": 40.0, "episodes": 10})["passed"]  # too noisy to tell
-        True
+        >>> noisy = gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10},
+        ...                    {"return_mean": 190.0, "return_se": 40.0, "episodes": 10})  # 5% ± 20% short
+        >>> noisy["verdict"], noisy["passed"]  # judge_in_env would play more episodes first
+        ('inconclusive', True)
         >>> drifting = {"return_mean": 200.0, "return_se": 5.0, "episodes": 10, "fidelity": {"mse": 0.14}}
         >>> gate.judge({"return_mean": 200.0, "return_se": 5.0, "episodes": 10}, drifting, offline_error=0.003)["drift"]
         True
@@ -161,6 +168,39 @@ class ClosedLoopGate:
     ratio: float = 0.9
     z: float = 2.0
     drift: FidelityGate | None = FidelityGate()
+    #: the most episodes :meth:`judge_in_env` plays to resolve an inconclusive verdict
+    max_episodes: int = 40
+
+    @staticmethod
+    def batch_seed(seed: int, batch: int) -> int:
+        """The env seed of a run seeded ``seed`` for :meth:`judge_in_env`'s ``batch``: the run's
+        evaluation episodes first, then a stream of their own."""
+        return derive(seed, "evaluation_more", batch) if batch else derive(seed, "evaluation")
+
+    def judge_in_env(
+        self, play: Callable[[int, int], tuple[dict, dict]], episodes: int, offline_error: float | None = None
+    ) -> tuple[dict, dict, dict]:
+        """Judge a student on ``episodes`` episodes, and on more while they cannot tell: while
+        the ``verdict`` is ``"inconclusive"``, the episodes double, up to ``max_episodes``.
+
+        Args:
+            play: ``play(n, batch)`` plays ``n`` episodes of the teacher and of the student
+                on the same seeds, fresh for each ``batch`` (0, 1, …; :meth:`batch_seed`), and returns both
+                :func:`~torchrl_protopool.evaluation.run_episodes` results.
+            episodes: the episodes of batch 0.
+            offline_error: as :meth:`judge`'s.
+
+        Returns:
+            The teacher's and the student's results over every episode played, and the report.
+        """
+        teacher, student = play(episodes, 0)
+        report, batch = self.judge(teacher, student, offline_error), 0
+        while report["verdict"] == "inconclusive" and student["episodes"] < self.max_episodes:
+            batch += 1
+            more = play(min(student["episodes"], self.max_episodes - student["episodes"]), batch)
+            teacher, student = merge_episodes(teacher, more[0]), merge_episodes(student, more[1])
+            report = self.judge(teacher, student, offline_error)
+        return teacher, student, report
 
     def judge(self, teacher: dict, student: dict, offline_error: float | None = None) -> dict:
         """A report from two :func:`~torchrl_protopool.evaluate` results: both returns, the
@@ -172,8 +212,11 @@ class ClosedLoopGate:
         shortfall, se = (t - s) / scale, _shortfall_se(teacher, student, scale)
         report = {"teacher_return": t, "student_return": s, "shortfall": shortfall, "shortfall_se": se}
         report["episodes"] = student["episodes"]
-        short = shortfall - self.z * se > 1 - self.ratio
-        reasons = [self._short_message(report)] if short else []
+        allowed = 1 - self.ratio
+        noise = math.inf if se is None else self.z * se  # one episode: no error known
+        low, high = shortfall - noise, shortfall + noise
+        report["verdict"] = "short" if low > allowed else "within" if high <= allowed else "inconclusive"
+        reasons = [self._short_message(report)] if shortfall > allowed else []
         if "fidelity" in student:  # agreement on the student's own states
             report["on_policy_fidelity"] = student["fidelity"]
             drift = self._drift(student["fidelity"], offline_error)
@@ -192,7 +235,8 @@ class ClosedLoopGate:
         return (
             f"in the env the student returned {report['student_return']:.4g} against the teacher's "
             f"{report['teacher_return']:.4g} over {report['episodes']} episodes: {report['shortfall']:.0%} short "
-            f"(± {report['shortfall_se']:.0%}), beyond the {1 - self.ratio:.0%} allowed."
+            f"({_plus_minus(report['shortfall_se'])}), beyond the {1 - self.ratio:.0%} allowed"
+            + (", though too noisy to be sure." if report["verdict"] == "inconclusive" else ".")
         )
 
     def _drift(self, fidelity: dict, offline_error: float | None) -> dict | None:
@@ -214,10 +258,17 @@ class ClosedLoopGate:
             warnings.warn(LowFidelityWarning(report["message"]), stacklevel=3)
 
 
-def _shortfall_se(teacher: dict, student: dict, scale: float) -> float:
+def _shortfall_se(teacher: dict, student: dict, scale: float) -> float | None:
     """The shortfall's standard error: paired over the same seeded episodes where both have
-    their ``returns`` in the same order, else from the two standard errors."""
+    their ``returns`` in the same order, else from the two standard errors; ``None`` where
+    one episode leaves it unknown."""
     ours, theirs = teacher.get("returns") or [], student.get("returns") or []
     if len(ours) >= 2 and len(ours) == len(theirs):
         return mean_se([(t - s) / scale for t, s in zip(ours, theirs, strict=True)])[1]
-    return math.hypot(teacher["return_se"] or 0.0, student["return_se"] or 0.0) / scale
+    if teacher["return_se"] is None or student["return_se"] is None:
+        return None
+    return math.hypot(teacher["return_se"], student["return_se"]) / scale
+
+
+def _plus_minus(se: float | None) -> str:
+    return "standard error unknown: one episode" if se is None else f"± {se:.0%}"

@@ -43,7 +43,7 @@ from torchrl_protopool.distributed import world
 from torchrl_protopool.locking import run_lock
 from torchrl_protopool.modules.shared_pwnet import SharedPWNet
 from torchrl_protopool.modules.teacher import Teacher
-from torchrl_protopool.seeding import derive, isolated_rng
+from torchrl_protopool.seeding import isolated_rng
 from torchrl_protopool.training.config import DistillConfig, dataset_fingerprint
 from torchrl_protopool.training.distiller import Distiller
 from torchrl_protopool.training.gate import ClosedLoopGate, FidelityGate, LowFidelityWarning
@@ -193,7 +193,7 @@ class PoolSizeSearch:
         self.kept: dict | None = None
         self._heads: dict[tuple[int, int], tuple[float, dict] | None] = {}  # each candidate's kept head
         self.env_factory = env_factory
-        self._teacher_episodes: dict | None = None
+        self._teacher_episodes: dict[int, dict] = {}  # the closed-loop gate's batches of the teacher
 
     @property
     def path(self) -> Path | None:
@@ -386,11 +386,16 @@ class PoolSizeSearch:
         (its drift against ``offline_error``, its held-out error)."""
         if distiller.epoch < distiller.config.epochs:
             distiller.finish()  # its kept head into its student, at home
-        seed, episodes = derive(self.config.seed, "evaluation"), self.sizing.closed_loop_episodes
-        if self._teacher_episodes is None:  # the same for every candidate: played once
-            self._teacher_episodes = run_episodes(self.env_factory, self.teacher.actor, episodes, seed=seed)
-        student = run_episodes(self.env_factory, distiller.student, episodes, seed=seed, teacher=self.teacher)
-        return self.sizing.closed_loop.judge(self._teacher_episodes, student, offline_error)
+
+        def play(n: int, batch: int) -> tuple[dict, dict]:
+            seed = ClosedLoopGate.batch_seed(self.config.seed, batch)
+            if batch not in self._teacher_episodes:  # the same for every candidate: played once
+                self._teacher_episodes[batch] = run_episodes(self.env_factory, self.teacher.actor, n, seed=seed)
+            return self._teacher_episodes[batch], run_episodes(
+                self.env_factory, distiller.student, n, seed=seed, teacher=self.teacher
+            )
+
+        return self.sizing.closed_loop.judge_in_env(play, self.sizing.closed_loop_episodes, offline_error)[2]
 
     def _measure_reference(self, distiller: Distiller) -> None:
         """The reference's held-out error, measured once for the whole search (and saved)."""
