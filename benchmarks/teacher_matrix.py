@@ -117,7 +117,7 @@ def distilled(
     head = run.student.head
     facts = {"prototypes": head.num_prototypes, "slots": head.num_slots, "seconds": time.perf_counter() - t0}
     facts["offline_gate"] = offline
-    kept = ("passed", "shortfall", "shortfall_se", "episodes", "drift", "on_policy_error", "offline_error")
+    kept = ("passed", "verdict", "shortfall", "shortfall_se", "episodes", "drift", "on_policy_error", "offline_error")
     facts["closed_loop_gate"] = {k: closed[k] for k in kept if k in closed}
     # the teacher's labels on the student's own states of the gate's episodes (what DAgger bounds)
     facts["closed_loop_fidelity"] = run.metrics["student"]["fidelity"]

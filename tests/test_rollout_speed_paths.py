@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import functools
 
+import gymnasium
+import numpy as np
 import pytest
 import torch
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from tensordict.nn import TensorDictModule
 from torchrl.envs import ExplorationType, SerialEnv
 
@@ -144,3 +147,60 @@ def test_the_speed_scripts_write_ratios_to_both_floors(tmp_path):
         for kind in kinds:
             row = results["summary"][kind]["2"]
             assert row["envs"] == 2 and row["ratio"] > 0 and row["ratio_vector"] > 0
+
+
+class _DictCartPole(CartPoleEnv):
+    """CartPole observed as a gymnasium ``Dict`` of two boxes (an env, not a wrapper: one
+    ``gymnasium.make`` rebuilds from its spec)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        box = gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.observation_space = gymnasium.spaces.Dict({"pos": box, "vel": box})
+
+    def reset(self, **kwargs) -> tuple:
+        obs, info = super().reset(**kwargs)
+        return self._split(obs), info
+
+    def step(self, action) -> tuple:
+        obs, *rest = super().step(action)
+        return self._split(obs), *rest
+
+    @staticmethod
+    def _split(obs: np.ndarray) -> dict:
+        return {"pos": obs[:2].astype(np.float32), "vel": obs[2:].astype(np.float32)}
+
+
+class _TwoInputs(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.body, self.out = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh()), torch.nn.Linear(16, 2)
+
+    def forward(self, pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
+        return self.out(self.body(torch.cat([pos, vel], -1)))
+
+
+def test_direct_collection_of_a_dict_observation_stores_the_collectors_dataset(monkeypatch, tmp_path):
+    """A registered env with a ``Dict`` observation space steps directly too (its observations
+    read through the wrapper), into the Collector's dataset."""
+    from torchrl.envs import GymEnv
+    from torchrl.modules import QValueActor
+
+    from torchrl_protopool import wrap_teacher
+
+    if "DictCartPole-v0" not in gymnasium.registry:
+        gymnasium.register("DictCartPole-v0", entry_point=_DictCartPole, max_episode_steps=500)
+    torch.manual_seed(0)
+    env = GymEnv("DictCartPole-v0")
+    teacher = wrap_teacher(QValueActor(_TwoInputs(), in_keys=["pos", "vel"], spec=env.action_spec), env=env)
+    saved = {}
+    for direct in (True, False):
+        used = _stepped_directly(monkeypatch, direct)
+        factory = functools.partial(GymEnv, "DictCartPole-v0")
+        saved[direct] = collect_teacher_dataset(factory, teacher, 4, tmp_path / str(direct), seed=2, num_envs=3,
+                                                progress=False)  # fmt: skip
+        assert used == [direct]
+    fast, slow = saved[True], saved[False]
+    assert len(fast) == len(slow) > 0 and {"pos", "vel"} <= set(slow.all_rows.keys())
+    for key in slow.all_rows.keys(True, True):
+        assert torch.equal(fast.all_rows[key], slow.all_rows[key]), key

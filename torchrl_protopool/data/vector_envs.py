@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import functools
 import itertools
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 
 import gymnasium
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -261,11 +262,13 @@ class DirectCollector:
     applies.
 
     Each row holds the observations, the step count, the action, and the next reward, end of
-    episode and return (the policy's other outputs are not kept). The env's ``GymWrapper``
-    converts the actions, observations and rewards; the step count and the return advance as
-    the env's ``StepCounter`` and ``RewardSum`` advance them, and the envs whose episode ended
-    are reset as TorchRL resets them (``reset_mask``). The first batch starts from a reset of
-    ``env``, as the Collector's does.
+    episode and return (the policy's other outputs are not kept). The actions, observations
+    and rewards are converted as the env's ``GymWrapper`` converts them; the step count and the
+    return advance as the env's ``StepCounter`` and ``RewardSum`` advance them (in numpy, one
+    batch made into tensors at once), and the envs whose episode ended are reset as TorchRL
+    resets them (``reset_mask``). A greedy teacher of one observation acts on its tensor, with
+    no TensorDict per step. The first batch starts from a reset of ``env``, as the Collector's
+    does.
 
     Args:
         env: a :func:`gym_vector_env`, seeded.
@@ -282,6 +285,7 @@ class DirectCollector:
         self.env, self.policy, self.steps, self.batches, self.device = env, policy, steps, batches, torch.device(device)
         self.wrapper: GymWrapper = env.base_env
         self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
+        self.reads = _GymReads(self.wrapper)
         # the actor's action without its distribution, trusted once it gave the actor's own on a first batch
         self.greedy, self.greedy_checked = greedy_actor(policy), False
 
@@ -289,13 +293,14 @@ class DirectCollector:
         state = self._reset()
         for _ in range(self.batches) if self.batches is not None else itertools.count():
             rows, state = self._steps(state)
-            yield _batch(rows)
+            yield self._batch(rows)
 
     @torch.no_grad()
-    def _reset(self) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:
+    def _reset(self) -> tuple[dict, np.ndarray, np.ndarray]:
         """Reset every env: the observations, step counts and returns so far."""
         start = self.env.reset()
-        return start.select(*self.wrapper.observation_spec.keys()), *(start.get(key) for key in _COUNTERS)
+        observed = {key: start.get(key) for key in self.wrapper.observation_spec.keys()}
+        return observed, *(start.get(key).numpy() for key in _COUNTERS)
 
     @torch.no_grad()
     def _steps(self, state: tuple) -> tuple[list[tuple], tuple]:
@@ -308,44 +313,77 @@ class DirectCollector:
         return rows, state
 
     def _step(
-        self, observed: TensorDictBase, count: torch.Tensor, total: torch.Tensor, rows: list[tuple]
-    ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:
+        self, observed: dict, count: np.ndarray, total: np.ndarray, rows: list[tuple]
+    ) -> tuple[dict, np.ndarray, np.ndarray]:
         """One step of every env: its row appended to ``rows``; the next observations, step
-        counts and returns so far."""
+        counts and returns so far (the counters in numpy: a torch op per small tensor costs
+        more than the env's step)."""
         action = self._act(observed).to("cpu")
-        obs, reward, terminated, truncated, _ = self.vector.step(self.wrapper.read_action(action))
-        reward = self.wrapper.read_reward(reward)
-        done = torch.from_numpy(terminated | truncated).unsqueeze(-1)
-        total = total + reward
+        obs, reward, terminated, truncated, _ = self.vector.step(self.reads.action(action))
+        reward = self.reads.reward(reward)
+        done = (terminated | truncated)[:, None]
+        total = total + reward  # in the return's dtype, as RewardSum adds
         rows.append((observed, count, action, reward, done, total))
         count = count + 1
         if done.any():
-            obs, _ = self.vector.reset(options={"reset_mask": done.squeeze(-1).numpy()})
-            count, total = count.masked_fill(done, 0), total.masked_fill(done, 0.0)
-        return TensorDict(self.wrapper.read_obs(obs), observed.batch_size), count, total
+            obs, _ = self.vector.reset(options={"reset_mask": done[:, 0]})
+            count, total = np.where(done, 0, count), np.where(done, total.dtype.type(0), total)
+        return self.reads.obs(obs), count, total
 
-    def _act(self, observed: TensorDictBase) -> torch.Tensor:
-        """The policy's action on ``observed`` (through its greedy form where it has one)."""
-        acting = observed.copy() if self.device.type == "cpu" else observed.to(self.device)  # the policy writes on it
-        if self.greedy is None:
+    def _act(self, observed: dict) -> torch.Tensor:
+        """The policy's action on ``observed`` (through its greedy form where it has one; on
+        the tensor itself where that form is one plain module of one observation)."""
+        greedy = self.greedy
+        if greedy is not None and greedy.plain is not None and self.greedy_checked and greedy.in_keys[0] in observed:
+            return greedy.pick(greedy.plain(observed[greedy.in_keys[0]].to(self.device)))
+        acting = TensorDict(observed, [self.vector.num_envs], device=self.device)  # the policy writes on it
+        if greedy is None:
             return self.policy(acting).get(keys.ACTION)
-        action = self.greedy(acting).get(keys.ACTION)
+        action = greedy(acting.copy()).get(keys.ACTION)
         if not self.greedy_checked:
-            expected = self.policy(acting.copy()).get(keys.ACTION)
+            expected = self.policy(acting).get(keys.ACTION)
             same = action.dtype == expected.dtype and torch.equal(action, expected)
-            self.greedy, self.greedy_checked = (self.greedy if same else None), True
+            self.greedy, self.greedy_checked = (greedy if same else None), True
             return expected
         return action
+
+    def _batch(self, rows: list[tuple]) -> TensorDictBase:
+        """``[n, T]`` rows from T steps' ``(observations, step count, action, reward, done, return)``."""
+        observed, count, action, reward, done, total = zip(*rows, strict=True)
+        stacked = {key: torch.stack([o[key] for o in observed], 1) for key in observed[0]}
+        batch = TensorDict(stacked, (len(count[0]), len(rows)))
+        batch.update({keys.STEP_COUNT: _stacked(count), keys.ACTION: torch.stack(action, 1)})
+        after = {_REWARD: _stacked(reward), _DONE: _stacked(done), keys.EPISODE_REWARD: _stacked(total)}
+        return batch.set("next", TensorDict(after, batch.batch_size))
 
     def shutdown(self) -> None:
         """Close the env (as the Collector's ``shutdown`` does)."""
         self.env.close()
 
 
-def _batch(rows: list[tuple]) -> TensorDictBase:
-    """``[n, T]`` rows from T steps' ``(observations, step count, action, reward, done, return)``."""
-    observed, count, action, reward, done, total = zip(*rows, strict=True)
-    batch = torch.stack(observed, dim=1)
-    batch.update({keys.STEP_COUNT: torch.stack(count, 1), keys.ACTION: torch.stack(action, 1)})
-    after = {_REWARD: torch.stack(reward, 1), _DONE: torch.stack(done, 1), keys.EPISODE_REWARD: torch.stack(total, 1)}
-    return batch.set("next", TensorDict(after, batch.batch_size))
+class _GymReads:
+    """What the ``GymWrapper``'s ``read_action`` / ``read_reward`` / ``read_obs`` do to a vector
+    env's arrays, with the specs looked up once (their per-call lookups cost more than the
+    conversions); rewards stay numpy arrays, in the reward spec's dtype and shape. Observations
+    that are not one array (a dict space) go through the wrapper."""
+
+    def __init__(self, wrapper: GymWrapper) -> None:
+        self.wrapper, self.action_spec, self.reward_spec = wrapper, wrapper.action_spec, wrapper.reward_spec
+        self.reward_dtype = torch.empty((), dtype=self.reward_spec.dtype).numpy().dtype
+        self.obs_key, self.obs_spec = next(iter(wrapper.observation_spec.items(True, True)))
+
+    def action(self, action: torch.Tensor) -> np.ndarray:
+        return self.action_spec.to_numpy(action, safe=False)
+
+    def reward(self, reward: np.ndarray) -> np.ndarray:
+        return np.asarray(reward, dtype=self.reward_dtype).reshape(self.reward_spec.shape)
+
+    def obs(self, obs: np.ndarray | dict) -> dict:
+        if isinstance(obs, Mapping):
+            return dict(TensorDict(self.wrapper.read_obs(obs), self.wrapper.batch_size).items())
+        return {self.obs_key: self.obs_spec.encode(obs, ignore_device=True)}
+
+
+def _stacked(arrays: tuple[np.ndarray, ...]) -> torch.Tensor:
+    """``[n, ...]`` arrays of T steps as one ``[n, T, ...]`` tensor."""
+    return torch.from_numpy(np.stack(arrays, 1))
