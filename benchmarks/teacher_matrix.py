@@ -35,6 +35,7 @@ import argparse
 import json
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -154,17 +155,25 @@ def run_seed(name: str, seed: int, args: argparse.Namespace) -> dict:
     return row
 
 
-def misjudged(rows: list[dict]) -> dict:
-    """Per criterion (``offline``, ``closed_loop``, ``warned``), over every student of ``rows``: how many
-    fell short (ratio < SHORT) and were passed, and how many were fine (ratio > FINE) and flagged."""
+def misjudged(rows: list[dict], only: Callable[[dict], bool] = lambda student: True) -> dict:
+    """Per criterion (``offline``, ``closed_loop``, ``warned``), over every student of ``rows`` (that
+    ``only`` keeps): how many fell short (ratio < SHORT) and were passed, and how many were fine
+    (ratio > FINE) and flagged."""
     out = {}
+    students = [r[k] for r in rows for k in KINDS if k in r and only(r[k])]
     for criterion in ("offline", "closed_loop", "warned"):
-        verdicts = [(r[k]["ratio"], _passed(r[k], criterion)) for r in rows for k in KINDS if k in r]
+        verdicts = [(s["ratio"], _passed(s, criterion)) for s in students]
         short = [p for ratio, p in verdicts if ratio < SHORT]
         fine = [p for ratio, p in verdicts if ratio > FINE]
         out[criterion] = {"students": len(verdicts), "short": len(short), "short_passed": sum(short),
                           "fine": len(fine), "fine_flagged": len(fine) - sum(fine)}  # fmt: skip
     return out
+
+
+def sequential(student: dict) -> bool:
+    """Whether the student was judged by the closed-loop gate that plays more episodes while it
+    cannot tell (its report has a ``verdict``; the first gate passed what it could not tell)."""
+    return "verdict" in student["closed_loop_gate"]
 
 
 def _passed(student: dict, criterion: str) -> bool:
@@ -255,11 +264,15 @@ def markdown(table: list[dict], rows: list[dict]) -> str:
         )
     lines += ["", f"| criterion | students | below {SHORT} | of them passed | above {FINE} | of them flagged |",
               "|---|---|---|---|---|---|"]  # fmt: skip
-    for criterion, m in misjudged(rows).items():
-        lines.append(
-            f"| {criterion.replace('_', ' ')} | {m['students']} | {m['short']} | {m['short_passed']} "
-            f"| {m['fine']} | {m['fine_flagged']} |"
-        )
+    judged = [("", misjudged(rows))]
+    if any(sequential(r[k]) for r in rows for k in KINDS if k in r):
+        judged.append((", sequential gate", misjudged(rows, sequential)))
+    for label, counts in judged:
+        for criterion, m in counts.items():
+            lines.append(
+                f"| {criterion.replace('_', ' ')}{label} | {m['students']} | {m['short']} | {m['short_passed']} "
+                f"| {m['fine']} | {m['fine_flagged']} |"
+            )
     return "\n".join(lines) + "\n"
 
 

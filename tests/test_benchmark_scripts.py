@@ -90,6 +90,10 @@ def test_the_teacher_matrix_counts_what_each_criterion_misjudges(tmp_path):
     text = (tmp_path / "teacher_matrix.md").read_text()
     assert "| demo | 348 → 17-d (90% at a bound, 0% clipped) | 2 | 110.0 ± 10.0 |" in text
     assert "| offline | 4 | 1 | 1 | 2 | 1 |" in text and "| closed loop | 4 | 1 | 0 | 2 | 0 |" in text
+    assert "sequential gate" not in text  # no student judged by it
+    rows[1]["auto"]["closed_loop_gate"]["verdict"] = "within"
+    assert teacher_matrix.misjudged(rows, teacher_matrix.sequential)["closed_loop"]["students"] == 1
+    assert "| closed loop, sequential gate | 1 | 0 | 0 | 1 | 0 |" in teacher_matrix.markdown([entry], rows)
     assert entry["targets"] == {"recipe": "met", "auto": "met"} and "online" not in entry
 
 
