@@ -28,6 +28,7 @@ from torchrl_protopool.data.vector_envs import (
 
 _LL = functools.partial(make_env, "LunarLander-v3")
 _CONTINUOUS = functools.partial(make_env, "LunarLanderContinuous-v3")
+_PIXELS = functools.partial(make_env, "LunarLander-v3", from_pixels=True)
 
 
 def _stepped_directly(monkeypatch, direct: bool) -> list[bool]:
@@ -44,16 +45,20 @@ def _stepped_directly(monkeypatch, direct: bool) -> list[bool]:
     return used
 
 
-@pytest.mark.parametrize(("factory", "which"), [(_LL, "teacher"), (_CONTINUOUS, "continuous_teacher")])
-def test_direct_collection_stores_the_collectors_dataset(factory, which, request, monkeypatch, tmp_path):
-    """Every stored tensor, the labels (one labelling pass over the stored rows, either way)
-    and meta.json are the same, byte for byte, whichever steps the envs."""
+@pytest.mark.parametrize(
+    ("factory", "which", "frame_size"),
+    [(_LL, "teacher", None), (_CONTINUOUS, "continuous_teacher", None), (_PIXELS, "teacher", (20, 30))],
+)
+def test_direct_collection_stores_the_collectors_dataset(factory, which, frame_size, request, monkeypatch, tmp_path):
+    """Every stored tensor (the frames too), the labels (one labelling pass over the stored
+    rows, either way) and meta.json are the same, byte for byte, whichever steps the envs."""
     teacher = request.getfixturevalue(which)
     saved = {}
     for direct in (True, False):
         used = _stepped_directly(monkeypatch, direct)
         path = tmp_path / str(direct)
-        saved[direct] = collect_teacher_dataset(factory, teacher, 5, path, seed=4, num_envs=3, progress=False)
+        saved[direct] = collect_teacher_dataset(factory, teacher, 5 if frame_size is None else 3, path, seed=4,
+                                                num_envs=3, frame_size=frame_size, progress=False)  # fmt: skip
         assert used == [direct]
     fast, slow = saved[True], saved[False]
     assert fast.meta == slow.meta and len(fast) == len(slow) > 0
@@ -75,23 +80,21 @@ def test_exploring_collections_keep_the_collector(teacher, monkeypatch):
 
 
 def test_direct_collector_applies_only_where_its_rows_are_the_collectors(teacher):
-    """Only on a gymnasium vector env carrying just the counters, for a policy that reads
-    observations only."""
+    """Only on a gymnasium vector env carrying just the counters (and a collection's frames),
+    for a policy that reads observations only."""
     probe = _LL()
     env = gym_vector_env(probe, 2, EpisodeBudget(2))
     assert isinstance(direct_collector(env, teacher.actor, 4, 1, torch.device("cpu")), DirectCollector)
     reads_more = TensorDictModule(torch.nn.Identity(), in_keys=["step_count"], out_keys=["action"])
     assert direct_collector(env, reads_more, 4, 1, torch.device("cpu")) is None
-    framed_env = framed(gym_vector_env(_pixels_env(), 2, EpisodeBudget(2)), (20, 30))
-    assert direct_collector(framed_env, teacher.actor, 4, 1, torch.device("cpu")) is None
+    framed_env = framed(gym_vector_env(_PIXELS(), 2, EpisodeBudget(2)), (20, 30))  # a collection's frames
+    assert isinstance(direct_collector(framed_env, teacher.actor, 4, 1, torch.device("cpu")), DirectCollector)
+    twice = framed(framed_env, (10, 15))  # a frame transform of the user's own: the Collector's
+    assert direct_collector(twice, teacher.actor, 4, 1, torch.device("cpu")) is None
     serial = SerialEnv(2, functools.partial(counted_env, _LL))
     assert direct_collector(serial, teacher.actor, 4, 1, torch.device("cpu")) is None
     for made in (env, framed_env, probe):
         made.close()
-
-
-def _pixels_env():
-    return make_env("LunarLander-v3", from_pixels=True)
 
 
 _EVALUATIONS = [

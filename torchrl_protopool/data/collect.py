@@ -81,7 +81,7 @@ def collect_teacher_dataset(
     spec, and then they begin exactly ``episodes`` episodes and all are kept; else in TorchRL's
     :class:`~torchrl.envs.SerialEnv`, which keeps the first ``episodes`` to end, as do the
     ``workers``. A teacher acting deterministically without ``epsilon`` on such a vector env
-    of an env carrying only the counters (no frames) steps it directly
+    of an env carrying only the counters (and the frames it stores) steps it directly
     (:class:`~torchrl_protopool.data.vector_envs.DirectCollector`: the Collector's dataset,
     faster). The same arguments and seed give the same dataset; each ``num_envs`` or
     ``workers`` keeps other episodes. Nothing drawn from torch's global generator is left

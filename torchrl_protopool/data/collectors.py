@@ -71,8 +71,8 @@ def local_collector(
 ) -> Collector | DirectCollector:
     """In this process: one env, whose collector yields whole trajectories, or ``num_envs``
     stepping together within ``budget``, whose collector yields ``[num_envs, T]`` batches: a
-    :class:`~torchrl_protopool.data.vector_envs.DirectCollector` where it applies (no frames,
-    deterministic acting: the same batches, faster), else TorchRL's."""
+    :class:`~torchrl_protopool.data.vector_envs.DirectCollector` where it applies (only the
+    counters and frames, deterministic acting: the same batches, faster), else TorchRL's."""
     if num_envs == 1:
         single = framed(probe, frame_size)
         single.set_seed(seed)

@@ -37,6 +37,7 @@ from torchrl.envs import (
 )
 
 from torchrl_protopool import keys
+from torchrl_protopool.data.frames import PIXELS, ShrinkPixels, shrink_frame
 from torchrl_protopool.modules.greedy import greedy_actor
 
 __all__ = [
@@ -225,11 +226,15 @@ def direct_collector(
 ) -> DirectCollector | None:
     """A :class:`DirectCollector` of ``policy`` on ``env``, or ``None`` where its rows might
     differ from TorchRL's ``Collector``'s: ``env`` is not a :func:`gym_vector_env` whose only
-    transforms are the counters every env of the library carries, its wrapper reads infos or
-    renames the action or reward, or ``policy`` reads more than the observations."""
-    if not isinstance(env, TransformedEnv) or type(env.base_env) is not GymWrapper or not _counters_only(env):
+    transforms are the counters every env of the library carries (and, outermost, the
+    :class:`~torchrl_protopool.data.frames.ShrinkPixels` of a collection's frames), its wrapper
+    reads infos or renames the action or reward, or ``policy`` reads more than the observations."""
+    counted, _ = _layers(env)
+    if not isinstance(counted, TransformedEnv) or type(counted.base_env) is not GymWrapper:
         return None
-    wrapper = env.base_env
+    if not _counters_only(counted):
+        return None
+    wrapper = counted.base_env
     if not isinstance(wrapper._env, gymnasium.vector.SyncVectorEnv) or wrapper.info_dict_reader:
         return None
     if wrapper.action_keys != [keys.ACTION] or wrapper.reward_keys != [_REWARD]:
@@ -237,6 +242,14 @@ def direct_collector(
     if not set(policy.in_keys) <= set(wrapper.observation_spec.keys(True, True)):
         return None
     return DirectCollector(env, policy, steps, batches, device)
+
+
+def _layers(env: EnvBase) -> tuple[EnvBase, tuple[int, int] | None]:
+    """The env under a collection's outermost ``ShrinkPixels``, and its frame size (``None``:
+    no frames)."""
+    if isinstance(env, TransformedEnv) and type(env.transform) is ShrinkPixels:
+        return env.base_env, env.transform.size
+    return env, None
 
 
 def _counters_only(env: TransformedEnv) -> bool:
@@ -283,9 +296,10 @@ class DirectCollector:
         self, env: TransformedEnv, policy: TensorDictModuleBase, steps: int, batches: int | None, device: torch.device
     ) -> None:
         self.env, self.policy, self.steps, self.batches, self.device = env, policy, steps, batches, torch.device(device)
-        self.wrapper: GymWrapper = env.base_env
+        counted, frame_size = _layers(env)
+        self.wrapper: GymWrapper = counted.base_env
         self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
-        self.reads = _GymReads(self.wrapper)
+        self.reads = _GymReads(self.wrapper, frame_size)
         # the actor's action without its distribution, trusted once it gave the actor's own on a first batch
         self.greedy, self.greedy_checked = greedy_actor(policy), False
 
@@ -299,7 +313,7 @@ class DirectCollector:
     def _reset(self) -> tuple[dict, np.ndarray, np.ndarray]:
         """Reset every env: the observations, step counts and returns so far."""
         start = self.env.reset()
-        observed = {key: start.get(key) for key in self.wrapper.observation_spec.keys()}
+        observed = {key: start.get(key) for key in self.reads.keys}
         return observed, *(start.get(key).numpy() for key in _COUNTERS)
 
     @torch.no_grad()
@@ -365,12 +379,16 @@ class _GymReads:
     """What the ``GymWrapper``'s ``read_action`` / ``read_reward`` / ``read_obs`` do to a vector
     env's arrays, with the specs looked up once (their per-call lookups cost more than the
     conversions); rewards stay numpy arrays, in the reward spec's dtype and shape. Observations
-    that are not one array (a dict space) go through the wrapper."""
+    that are not one array (a dict space) go through the wrapper; with ``frame_size``, the
+    rendered pixels become the stored frame as ``ShrinkPixels`` makes it."""
 
-    def __init__(self, wrapper: GymWrapper) -> None:
+    def __init__(self, wrapper: GymWrapper, frame_size: tuple[int, int] | None) -> None:
         self.wrapper, self.action_spec, self.reward_spec = wrapper, wrapper.action_spec, wrapper.reward_spec
         self.reward_dtype = torch.empty((), dtype=self.reward_spec.dtype).numpy().dtype
         self.obs_key, self.obs_spec = next(iter(wrapper.observation_spec.items(True, True)))
+        self.frame_size = frame_size
+        #: the observations of a row
+        self.keys = [keys.FRAME if k == PIXELS and frame_size else k for k in wrapper.observation_spec.keys()]
 
     def action(self, action: torch.Tensor) -> np.ndarray:
         return self.action_spec.to_numpy(action, safe=False)
@@ -379,9 +397,12 @@ class _GymReads:
         return np.asarray(reward, dtype=self.reward_dtype).reshape(self.reward_spec.shape)
 
     def obs(self, obs: np.ndarray | dict) -> dict:
-        if isinstance(obs, Mapping):
-            return dict(TensorDict(self.wrapper.read_obs(obs), self.wrapper.batch_size).items())
-        return {self.obs_key: self.obs_spec.encode(obs, ignore_device=True)}
+        if not isinstance(obs, Mapping):
+            return {self.obs_key: self.obs_spec.encode(obs, ignore_device=True)}
+        observed = dict(TensorDict(self.wrapper.read_obs(obs), self.wrapper.batch_size).items())
+        if self.frame_size is not None:
+            observed[keys.FRAME] = shrink_frame(observed.pop(PIXELS), self.frame_size)
+        return observed
 
 
 def _stacked(arrays: tuple[np.ndarray, ...]) -> torch.Tensor:
