@@ -73,3 +73,31 @@ def test_a_greedy_form_that_disagrees_on_the_first_batch_is_dropped(teacher, mon
     assert built == [teacher.actor] and len(caught) == len(honest) > 0
     for key in honest.all_rows.keys(True, True):
         assert torch.equal(caught.all_rows[key], honest.all_rows[key]), key
+
+
+@pytest.mark.parametrize("which", ["teacher", "continuous_teacher"])
+def test_a_students_plain_action_is_its_action_and_evaluations_use_it(which, request):
+    """On plain tensors, the student's deterministic action is the one its forward writes; an
+    evaluation's envs then step with it after the first batch checked it (a student whose
+    encoder reads two observations has none)."""
+    from torchrl_protopool import SharedPWNet
+    from torchrl_protopool.data.vector_envs import EpisodeBudget, direct_collector, gym_vector_env
+
+    teacher = request.getfixturevalue(which)
+    name = "LunarLander-v3" if which == "teacher" else "LunarLanderContinuous-v3"
+    torch.manual_seed(0)
+    student = SharedPWNet(teacher, 8, 2).eval()
+    states = make_env(name).rollout(40, teacher.actor)
+    key, act = student.plain_action()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        expected = student(states.select(key).copy())["action"]
+    assert key == "observation" and torch.equal(act(states[key]), expected)
+    env = gym_vector_env(make_env(name), 2, EpisodeBudget(4))
+    collector = direct_collector(env, student, 5, 2, torch.device("cpu"))
+    assert collector.fast is not None and not collector.fast_checked
+    list(collector)
+    assert collector.fast is not None and collector.fast_checked  # checked, and kept
+    collector.shutdown()
+    two = TensorDictModule(lambda a, b: a + b, in_keys=["observation", "other"], out_keys=[teacher.latent_key])
+    student.module[0] = two
+    assert student.plain_action() is None

@@ -300,8 +300,8 @@ class DirectCollector:
         self.wrapper: GymWrapper = counted.base_env
         self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
         self.reads = _GymReads(self.wrapper, frame_size)
-        # the actor's action without its distribution, trusted once it gave the actor's own on a first batch
-        self.greedy, self.greedy_checked = greedy_actor(policy), False
+        # the policy's action with less work per call, trusted once it gave the policy's own on a first batch
+        self.fast, self.fast_checked = self._fast_action(), False
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         state = self._reset()
@@ -345,21 +345,37 @@ class DirectCollector:
         return self.reads.obs(obs), count, total
 
     def _act(self, observed: dict) -> torch.Tensor:
-        """The policy's action on ``observed`` (through its greedy form where it has one; on
-        the tensor itself where that form is one plain module of one observation)."""
-        greedy = self.greedy
-        if greedy is not None and greedy.plain is not None and self.greedy_checked and greedy.in_keys[0] in observed:
-            return greedy.pick(greedy.plain(observed[greedy.in_keys[0]].to(self.device)))
-        acting = TensorDict(observed, [self.vector.num_envs], device=self.device)  # the policy writes on it
-        if greedy is None:
-            return self.policy(acting).get(keys.ACTION)
-        action = greedy(acting.copy()).get(keys.ACTION)
-        if not self.greedy_checked:
-            expected = self.policy(acting).get(keys.ACTION)
-            same = action.dtype == expected.dtype and torch.equal(action, expected)
-            self.greedy, self.greedy_checked = (greedy if same else None), True
-            return expected
+        """The policy's action on ``observed`` (through its fast form where it has one)."""
+        if self.fast is not None and self.fast_checked:
+            return self.fast(observed)
+        action = self.policy(self._tensordict(observed)).get(keys.ACTION)
+        if self.fast is not None:
+            fast = self.fast(observed)
+            same = fast.dtype == action.dtype and torch.equal(fast, action)
+            self.fast, self.fast_checked = (self.fast if same else None), True
         return action
+
+    def _fast_action(self) -> Callable[[dict], torch.Tensor] | None:
+        """The policy's deterministic action from a row's observations with less work per call:
+        a discrete actor's greedy form (:func:`~torchrl_protopool.modules.greedy.greedy_actor`),
+        on the observation's tensor where it is one plain module of one observation, or a
+        student's :meth:`~torchrl_protopool.modules.policy.StudentPolicy.plain_action`; ``None``
+        for any other policy."""
+        greedy, device = greedy_actor(self.policy), self.device
+        if greedy is not None and greedy.plain is not None and greedy.in_keys[0] in self.reads.keys:
+            key = greedy.in_keys[0]
+            return lambda observed: greedy.pick(greedy.plain(observed[key].to(device)))
+        if greedy is not None:
+            return lambda observed: greedy(self._tensordict(observed)).get(keys.ACTION)
+        plain = getattr(self.policy, "plain_action", lambda: None)()  # a student's
+        if plain is not None and plain[0] in self.reads.keys:
+            key, act = plain
+            return lambda observed: act(observed[key].to(device))
+        return None
+
+    def _tensordict(self, observed: dict) -> TensorDictBase:
+        """A fresh TensorDict of a row's observations, on the policy's device (the policy writes on it)."""
+        return TensorDict(observed, [self.vector.num_envs], device=self.device)
 
     def _batch(self, rows: list[tuple]) -> TensorDictBase:
         """``[n, T]`` rows from T steps' ``(observations, step count, action, reward, done, return)``."""

@@ -3,6 +3,7 @@ frozen encoder → trainable head → action in the env's encoding."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -171,6 +172,24 @@ class StudentPolicy(TensorDictSequential):
         for module in self.module[1:]:
             tensordict = module(tensordict)
         return tensordict
+
+    def plain_action(self) -> tuple[NestedKey, Callable[[torch.Tensor], torch.Tensor]] | None:
+        """The deterministic action as a function of the one observation the encoder reads,
+        on plain tensors (no TensorDict per call: stepping envs one batch at a time, that work
+        costs as much as a small network), with that observation's key; ``None`` where the
+        encoder is not one module from one observation to the latent."""
+        encoder = self.encoder
+        one = type(encoder) in (TensorDictModule, TensorOutModule) and len(encoder.in_keys) == 1
+        if not one or list(encoder.out_keys) != [self.latent_key]:
+            return None
+        network, head, to_action = encoder.module, self.head, self.module[2]
+
+        def act(observation: torch.Tensor) -> torch.Tensor:
+            output = head(network(observation))
+            output = output[0] if isinstance(output, tuple) else output  # the head's first output
+            return to_action.mode(output) if self.discrete else to_action.module(output)
+
+        return encoder.in_keys[0], act
 
     def student_config(self) -> dict:
         """The constructor arguments (besides the teacher) that rebuild this student."""
