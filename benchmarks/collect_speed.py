@@ -149,7 +149,8 @@ def sweep(args: argparse.Namespace, teacher: Teacher) -> dict:
     for repeat in range(args.repeats):
         for kind, (episodes, frame_size) in kinds.items():
             for n in args.num_envs:
-                row = measure(teacher, episodes, n, args.seed, repeat, frame_size)
+                # at least one episode per env: fewer would step fewer envs than the row says
+                row = measure(teacher, max(episodes, n), n, args.seed, repeat, frame_size)
                 runs[kind][n].append(row)
                 print(
                     f"repeat {repeat} {kind} num_envs={n}: {row['collect_fps']:.0f} states/s = "
@@ -205,7 +206,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", default="benchmarks/results/core")
     parser.add_argument("--episodes", type=int, default=256, help="episodes per collection without pixels")
     parser.add_argument("--frames", action="store_true", help="also collect with frames (from_pixels=True)")
-    parser.add_argument("--frame-episodes", type=int, default=5, help="episodes per collection with frames")
+    parser.add_argument(
+        "--frame-episodes", type=int, default=5, help="episodes per collection with frames (at least one per env)"
+    )
     parser.add_argument("--frame-size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(80, 120))
     parser.add_argument("--num-envs", type=int, nargs="+", default=[16, 64, 128])
     parser.add_argument("--repeats", type=int, default=3)
