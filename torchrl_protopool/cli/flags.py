@@ -196,7 +196,7 @@ def distill_flags(p: argparse.ArgumentParser) -> None:
         "--max-eval-episodes",
         type=COUNT,
         default=ClosedLoopGate.max_episodes,
-        help="while the evaluation cannot tell whether the student is within 10%% of the teacher's return, it "
+        help="while the evaluation cannot tell whether the student is within a tenth of the teacher's return, it "
         "plays more episodes, doubling, up to this many",
     )
     size_flags(p)
