@@ -329,3 +329,28 @@ def test_with_an_env_a_candidate_must_also_hold_against_the_teacher_in_it(teache
     with pytest.warns(LowFidelityWarning, match="held in the env"):
         impossible.search()
     assert [c["closed_loop"]["passed"] for c in impossible.candidates] == [False, False]
+
+
+def test_a_run_judged_in_the_env_warns_from_the_env_not_from_the_search(teacher, dataset, tmp_path):
+    """No candidate within an impossible tolerance: without evaluation the search warns; with
+    it, the only warning is the closed-loop gate's, and the record still says so."""
+    import warnings
+
+    from torchrl_protopool import make_env
+    from torchrl_protopool.training import ClosedLoopGate
+    from torchrl_protopool.workflows import distill_run
+
+    impossible = FidelityGate(ratio=0.0, accuracy_gap=-1.0, mse_gap=-1.0)  # nothing short of perfect
+    sizing = SizeSearchConfig(prototypes=(4,), slots=(2,), epochs=2, tolerance=impossible)
+    config = DistillConfig(epochs=2, freeze_last=1, val_fraction=0.34)
+    common = {"size": sizing, "logger": None, "progress": False, "env_factory": lambda: make_env("LunarLander-v3")}
+    with pytest.warns(LowFidelityWarning, match="no pool up to P4-S2"):
+        distill_run(tmp_path / "offline", teacher, dataset, config, **common)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run = distill_run(tmp_path / "judged", teacher, dataset, config, eval_episodes=2,
+                          closed_loop=ClosedLoopGate(max_episodes=2), **common)  # fmt: skip
+    closed = run.metrics["closed_loop_gate"]
+    lows = [str(w.message) for w in caught if issubclass(w.category, LowFidelityWarning)]
+    assert lows == ([] if closed["passed"] else [closed["message"]])
+    assert not any(c["within_tolerance"] for c in run.metrics["size_search"]["candidates"])

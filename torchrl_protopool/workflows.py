@@ -125,7 +125,9 @@ def distill_run(
     common = {"out_dir": out_dir, "logger": logger, "progress": progress, "device": device, "compile": compile}
     search = None
     if isinstance(size, SizeSearchConfig):
-        search = _search(teacher, dataset, config, size, common | {"env_factory": env_factory}, resume)
+        # judged in the env, the student's warning is the closed-loop gate's, not the search's offline one
+        judged = {"env_factory": env_factory, "warn": eval_episodes == 0}
+        search = _search(teacher, dataset, config, size, common | judged, resume)
         size = search.chosen
     with isolated_rng():  # its initial weights draw from torch's generator (the Distiller re-draws them)
         student = SharedPWNet(teacher, *(size or (None, None)))

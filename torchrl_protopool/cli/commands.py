@@ -202,6 +202,8 @@ def _print_run(metrics: dict, out: Path) -> None:
     if search is not None:
         size = f"P{search['prototypes']}-S{search['slots']}"
         print(f"pool size: {size} after {len(search['candidates'])} candidate(s); curve: {out / SEARCH_FILE}")
+        if not any(c["within_tolerance"] for c in search["candidates"]):
+            print(f"no pool came within tolerance of the MLP head offline: {size} is the most faithful one tried")
         kept = search.get("kept") or {}
         if kept.get("from") == "candidate":
             print(

@@ -144,6 +144,9 @@ class PoolSizeSearch:
         env_factory: an env of the teacher: a candidate within tolerance offline is then also
             played against the teacher (``sizing.closed_loop``, ``closed_loop_episodes``), and
             counts as within tolerance only if it does not fall short there.
+        warn: a :class:`LowFidelityWarning` when no candidate came within tolerance (``False``:
+            the record says so, no warning; :func:`~torchrl_protopool.workflows.distill_run`
+            passes it where the student it trains is then judged in the env).
 
     Attributes:
         reference: the reference's held-out metric (``"accuracy"`` or ``"mse"``), ``value``
@@ -177,8 +180,9 @@ class PoolSizeSearch:
         in_memory: bool | None = None,
         compile: bool = False,
         env_factory: Callable[[], EnvBase] | None = None,
+        warn: bool = True,
     ) -> None:
-        self.teacher, self.dataset = teacher, dataset
+        self.teacher, self.dataset, self.warn = teacher, dataset, warn
         self.config = config or DistillConfig()
         self.sizing = sizing or SizeSearchConfig()
         if self.config.val_fraction <= 0:
@@ -454,7 +458,7 @@ class PoolSizeSearch:
     def _warn_if_none_within(self) -> None:
         """Warn when the search chose its most faithful candidate, none being within tolerance:
         each time it is taken up too (a resumed search says what the first run said)."""
-        if self.chosen is None or any(c["within_tolerance"] for c in self.candidates):
+        if not self.warn or self.chosen is None or any(c["within_tolerance"] for c in self.candidates):
             return
         (best,) = [c for c in self.candidates if (c["prototypes"], c["slots"]) == self.chosen]
         metric, last = self.reference["metric"], self.candidates[-1]
