@@ -230,9 +230,8 @@ def direct_collector(
     :class:`~torchrl_protopool.data.frames.ShrinkPixels` of a collection's frames), its wrapper
     reads infos or renames the action or reward, or ``policy`` reads more than the observations."""
     counted, _ = _layers(env)
-    if not isinstance(counted, TransformedEnv) or type(counted.base_env) is not GymWrapper:
-        return None
-    if not _counters_only(counted):
+    is_counted = isinstance(counted, TransformedEnv) and type(counted.base_env) is GymWrapper
+    if not is_counted or not _counters_only(counted):
         return None
     wrapper = counted.base_env
     if not isinstance(wrapper._env, gymnasium.vector.SyncVectorEnv) or wrapper.info_dict_reader:
@@ -279,9 +278,9 @@ class DirectCollector:
     and rewards are converted as the env's ``GymWrapper`` converts them; the step count and the
     return advance as the env's ``StepCounter`` and ``RewardSum`` advance them (in numpy, one
     batch made into tensors at once), and the envs whose episode ended are reset as TorchRL
-    resets them (``reset_mask``). A greedy teacher of one observation acts on its tensor, with
-    no TensorDict per step. The first batch starts from a reset of ``env``, as the Collector's
-    does.
+    resets them (``reset_mask``). A greedy teacher or a student that reads one observation acts
+    on its tensor, with no TensorDict per step (:meth:`_fast_action`). The first batch starts
+    from a reset of ``env``, as the Collector's does.
 
     Args:
         env: a :func:`gym_vector_env`, seeded.
