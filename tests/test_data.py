@@ -126,11 +126,18 @@ def test_frames_are_stored_small(tmp_path):
 
 @pytest.mark.parametrize(
     ("shape", "size"),
-    [((2, 400, 600, 3), (80, 120)), ((1, 96, 96, 3), (48, 48)), ((1, 300, 2, 1), (2, 1)), ((2, 210, 160, 3), (84, 84))],
+    [
+        ((2, 400, 600, 3), (80, 120)),
+        ((1, 96, 96, 3), (48, 48)),
+        ((1, 300, 2, 1), (2, 1)),
+        ((2, 210, 160, 3), (84, 84)),
+        ((11, 40, 60, 3), (8, 12)),
+    ],
 )
 def test_frames_shrink_to_the_area_means_interpolate_gives(shape, size):
     """Blocks summed where the size divides the frame (odd and even blocks, one taller than
-    int16 could sum), F.interpolate elsewhere: the same bytes as F.interpolate(mode="area")."""
+    int16 could sum, a batch shrunk in chunks), F.interpolate elsewhere: the same bytes as
+    F.interpolate(mode="area")."""
     pixels = torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
     area = torch.nn.functional.interpolate(pixels.permute(0, 3, 1, 2).float(), size=size, mode="area")
     assert torch.equal(shrink_frame(pixels, size), area.round().byte().permute(0, 2, 3, 1))

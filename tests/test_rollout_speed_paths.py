@@ -87,14 +87,32 @@ def test_direct_collector_applies_only_where_its_rows_are_the_collectors(teacher
     assert isinstance(direct_collector(env, teacher.actor, 4, 1, torch.device("cpu")), DirectCollector)
     reads_more = TensorDictModule(torch.nn.Identity(), in_keys=["step_count"], out_keys=["action"])
     assert direct_collector(env, reads_more, 4, 1, torch.device("cpu")) is None
-    framed_env = framed(gym_vector_env(_PIXELS(), 2, EpisodeBudget(2)), (20, 30))  # a collection's frames
+    framed_env = gym_vector_env(_PIXELS(), 2, EpisodeBudget(2), (20, 30))  # a collection's frames
     assert isinstance(direct_collector(framed_env, teacher.actor, 4, 1, torch.device("cpu")), DirectCollector)
-    twice = framed(framed_env, (10, 15))  # a frame transform of the user's own: the Collector's
-    assert direct_collector(twice, teacher.actor, 4, 1, torch.device("cpu")) is None
+    outside = framed(gym_vector_env(_PIXELS(), 2, EpisodeBudget(2)), (20, 30))  # a transform of the user's own
+    assert direct_collector(outside, teacher.actor, 4, 1, torch.device("cpu")) is None
     serial = SerialEnv(2, functools.partial(counted_env, _LL))
     assert direct_collector(serial, teacher.actor, 4, 1, torch.device("cpu")) is None
-    for made in (env, framed_env, probe):
+    for made in (env, framed_env, outside, probe):
         made.close()
+
+
+def test_vector_envs_shrink_the_frames_shrink_pixels_stores():
+    """Shrunk in each gymnasium env (GymShrinkPixels), the frames of a vector env are those
+    ShrinkPixels makes around it, step after step, and only the stored size is stacked."""
+    inside = gym_vector_env(_PIXELS(), 2, EpisodeBudget(2), (20, 30))
+    outside = framed(gym_vector_env(_PIXELS(), 2, EpisodeBudget(2)), (20, 30))
+    assert inside.observation_spec == outside.observation_spec
+    a, b = inside.reset(seed=3), outside.reset(seed=3)
+    torch.manual_seed(0)
+    for step in range(4):
+        assert torch.equal(a["frame"], b["frame"]) and torch.equal(a["observation"], b["observation"]), step
+        action = inside.action_spec.rand()
+        a = inside.step(a.set("action", action))["next"]
+        b = outside.step(b.set("action", action))["next"]
+    assert a["frame"].float().std() > 0
+    inside.close()
+    outside.close()
 
 
 _EVALUATIONS = [

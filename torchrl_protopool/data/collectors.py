@@ -85,7 +85,7 @@ def local_collector(
             traj_format="cat",  # unpadded: no mask to apply
             **common,
         )
-    batched = framed(batched_env(env, probe, num_envs, budget), frame_size)
+    batched = batched_env(env, probe, num_envs, budget, frame_size)
     batched.set_seed(seed)
     steps = max(math.ceil(frames_per_batch / num_envs), _MIN_ENV_STEPS)
     batch = num_envs * steps

@@ -3,8 +3,9 @@ shrinks it on every step.
 
 :func:`shrink_frame` averages each area of a frame (``F.interpolate(mode="area")``'s bytes,
 no torchvision needed); :class:`ShrinkPixels` replaces an env's rendered ``"pixels"`` by the
-stored ``"frame"`` as the env returns it; :func:`framed` and :func:`framed_factory` put it
-around an env, or around the envs of a workers' factory.
+stored ``"frame"`` as the env returns it (:class:`GymShrinkPixels` inside a gymnasium env);
+:func:`framed` and :func:`framed_factory` put it around an env, or around the envs of a
+workers' factory.
 
 Examples:
     >>> pixels = torch.arange(4 * 6 * 3, dtype=torch.uint8).reshape(1, 4, 6, 3)
@@ -17,6 +18,8 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 
+import gymnasium
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
@@ -25,10 +28,12 @@ from torchrl.envs import EnvBase, Transform, TransformedEnv
 
 from torchrl_protopool import keys
 
-__all__ = ["PIXELS", "ShrinkPixels", "area_interpolate", "framed", "framed_factory", "shrink_frame"]
+__all__ = ["PIXELS", "GymShrinkPixels", "ShrinkPixels", "area_interpolate", "framed", "framed_factory", "shrink_frame"]
 
 #: where a TorchRL env built with ``from_pixels=True`` puts its rendered frame
 PIXELS = "pixels"
+#: frames shrunk at once by :func:`shrink_frame`
+_CHUNK = 8
 
 
 def area_interpolate(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -41,7 +46,15 @@ def shrink_frame(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """[B, H, W, C] uint8 → [B, h, w, C] uint8, each pixel the rounded mean of its area
     (``F.interpolate(mode="area")``'s values; no torchvision needed). Where ``size`` divides
     the frame, the rows of each block are summed in int16 and its columns by one matmul, which
-    is faster than ``F.interpolate`` and gives the same bytes."""
+    is faster than ``F.interpolate`` and gives the same bytes. Frames are shrunk a few at a
+    time: the sums of a large batch do not stay in the CPU's cache (a batch of 128
+    LunarLander frames shrinks several times slower at once than in chunks)."""
+    if len(pixels) > _CHUNK:
+        return torch.cat([_shrink(chunk, size) for chunk in pixels.split(_CHUNK)])
+    return _shrink(pixels, size)
+
+
+def _shrink(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     batch, height, width, channels = pixels.shape
     (h, w), (fh, fw) = size, (height // size[0], width // size[1])
     if (h * fh, w * fw) != (height, width):
@@ -85,6 +98,32 @@ class ShrinkPixels(Transform):
         shape = (*pixels.shape[:-3], *self.size, pixels.shape[-1])
         observation_spec[keys.FRAME] = Bounded(0, 255, shape=shape, dtype=torch.uint8, device=pixels.device)
         return observation_spec
+
+
+class GymShrinkPixels(gymnasium.ObservationWrapper):
+    """:class:`ShrinkPixels` inside one gymnasium env (of a dict observation that holds
+    ``"pixels"``, as ``from_pixels=True`` builds it), for the envs of a vector env: each frame
+    is shrunk once, when rendered, and the vector env stacks and copies small frames, not full
+    ones (nor those an idle env repeats). The same bytes as :class:`ShrinkPixels` stores.
+
+    Args:
+        env: the gymnasium env.
+        size: (height, width) of the stored frame.
+    """
+
+    def __init__(self, env: gymnasium.Env, size: tuple[int, int]) -> None:
+        super().__init__(env)
+        self.size = (int(size[0]), int(size[1]))
+        spaces = dict(env.observation_space.spaces)
+        channels = spaces.pop(PIXELS).shape[-1]
+        spaces[keys.FRAME] = gymnasium.spaces.Box(0, 255, (*self.size, channels), np.uint8)
+        self.observation_space = gymnasium.spaces.Dict(spaces)
+
+    def observation(self, observation: dict) -> dict:
+        observation = dict(observation)
+        pixels = torch.from_numpy(observation.pop(PIXELS))[None]
+        observation[keys.FRAME] = shrink_frame(pixels, self.size)[0].numpy()
+        return observation
 
 
 def framed(env: EnvBase, frame_size: tuple[int, int] | None) -> EnvBase:

@@ -37,7 +37,7 @@ from torchrl.envs import (
 )
 
 from torchrl_protopool import keys
-from torchrl_protopool.data.frames import PIXELS, ShrinkPixels, shrink_frame
+from torchrl_protopool.data.frames import PIXELS, GymShrinkPixels, framed
 from torchrl_protopool.modules.greedy import greedy_actor
 
 __all__ = [
@@ -117,8 +117,16 @@ class Budgeted(gymnasium.Wrapper):
         self.obs = None
 
     @classmethod
-    def make(cls, spec: gymnasium.envs.registration.EnvSpec, budget: EpisodeBudget, index: int) -> Budgeted:
-        return cls(gymnasium.make(spec), budget, index)
+    def make(
+        cls,
+        spec: gymnasium.envs.registration.EnvSpec,
+        budget: EpisodeBudget,
+        index: int,
+        frame_size: tuple[int, int] | None = None,
+    ) -> Budgeted:
+        """The env of ``spec``, storing small frames with ``frame_size`` (:class:`GymShrinkPixels`)."""
+        env = gymnasium.make(spec)
+        return cls(env if frame_size is None else GymShrinkPixels(env, frame_size), budget, index)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple:
         if not self.running:
@@ -136,24 +144,35 @@ class Budgeted(gymnasium.Wrapper):
         return self.obs, reward, terminated, truncated, info
 
 
-def batched_env(factory: Callable[[], EnvBase], probe: EnvBase, n: int, budget: EpisodeBudget) -> EnvBase:
-    """``n`` of the factory's envs stepping together in this process (batch size ``[n]``):
-    gymnasium's ``SyncVectorEnv`` where :func:`gym_vector_env` can build it (its envs
-    begin no more episodes than ``budget`` allows), else TorchRL's ``SerialEnv`` (every env
-    kind; each sub-env keeps its TorchRL wrapper's per-step cost, so it gains less; it has
-    no budget: its envs play on until the collection stops)."""
-    vector = gym_vector_env(probe, n, budget)
+def batched_env(
+    factory: Callable[[], EnvBase],
+    probe: EnvBase,
+    n: int,
+    budget: EpisodeBudget,
+    frame_size: tuple[int, int] | None = None,
+) -> EnvBase:
+    """``n`` of the factory's envs stepping together in this process (batch size ``[n]``),
+    storing small frames with ``frame_size``: gymnasium's ``SyncVectorEnv`` where
+    :func:`gym_vector_env` can build it (its envs begin no more episodes than ``budget``
+    allows), else TorchRL's ``SerialEnv`` (every env kind; each sub-env keeps its TorchRL
+    wrapper's per-step cost, so it gains less; it has no budget: its envs play on until the
+    collection stops) with :class:`~torchrl_protopool.data.frames.ShrinkPixels` around it."""
+    vector = gym_vector_env(probe, n, budget, frame_size)
     probe.close()  # only looked at
-    return vector if vector is not None else SerialEnv(n, factory)
+    return vector if vector is not None else framed(SerialEnv(n, factory), frame_size)
 
 
-def gym_vector_env(probe: EnvBase, n: int, budget: EpisodeBudget) -> EnvBase | None:
+def gym_vector_env(
+    probe: EnvBase, n: int, budget: EpisodeBudget, frame_size: tuple[int, int] | None = None
+) -> EnvBase | None:
     """``n`` copies of the probe's gymnasium env in one in-process ``SyncVectorEnv``, under a
     TorchRL ``GymWrapper`` and a copy of the probe's transforms, each copy :class:`Budgeted`
-    by ``budget``. ``None`` where the copies might differ from the probe: the env is not a
-    plain ``GymEnv``/``GymWrapper`` of a gymnasium env, repeats actions in the
-    wrapper, holds a gym wrapper that ``gymnasium.make(spec)`` cannot rebuild or would drop,
-    or the vector env's specs differ."""
+    by ``budget``; with ``frame_size``, each shrinks its rendered pixels to the stored frame
+    (:class:`~torchrl_protopool.data.frames.GymShrinkPixels`: the specs of ``framed(probe)``).
+    ``None`` where the copies might differ from the probe: the env is not a plain
+    ``GymEnv``/``GymWrapper`` of a gymnasium env, repeats actions in the wrapper, holds a gym
+    wrapper that ``gymnasium.make(spec)`` cannot rebuild or would drop, renders its pixels
+    elsewhere than in a dict observation, or the vector env's specs differ."""
     base = probe.base_env if isinstance(probe, TransformedEnv) else probe
     if type(base) not in (GymEnv, GymWrapper) or base.wrapper_frame_skip != 1:
         return None
@@ -169,15 +188,17 @@ def gym_vector_env(probe: EnvBase, n: int, budget: EpisodeBudget) -> EnvBase | N
         return None
     same_wrappers = _wrapper_types(remade) == _wrapper_types(made)
     remade.close()
-    if not same_wrappers:
+    rendered = isinstance(made.observation_space, gymnasium.spaces.Dict) and PIXELS in made.observation_space.spaces
+    if not same_wrappers or (frame_size is not None and not rendered):
         return None
     # DISABLED: TorchRL resets the envs that ended, as it does its own batched envs (NEXT_STEP it refuses)
-    makers = [functools.partial(Budgeted.make, spec, budget, i) for i in range(n)]
+    makers = [functools.partial(Budgeted.make, spec, budget, i, frame_size) for i in range(n)]
     vector = gymnasium.vector.SyncVectorEnv(makers, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
     env = GymWrapper(vector, categorical_action_encoding=base._categorical_action_encoding, device=base.device)
     if isinstance(probe, TransformedEnv):
         env = TransformedEnv(env, probe.transform.clone())
-    per_env = (probe.output_spec.expand(n), probe.input_spec.expand(n))
+    expected = framed(probe, frame_size)
+    per_env = (expected.output_spec.expand(n), expected.input_spec.expand(n))
     if (env.output_spec, env.input_spec) != per_env:
         env.close()
         return None
@@ -226,14 +247,12 @@ def direct_collector(
 ) -> DirectCollector | None:
     """A :class:`DirectCollector` of ``policy`` on ``env``, or ``None`` where its rows might
     differ from TorchRL's ``Collector``'s: ``env`` is not a :func:`gym_vector_env` whose only
-    transforms are the counters every env of the library carries (and, outermost, the
-    :class:`~torchrl_protopool.data.frames.ShrinkPixels` of a collection's frames), its wrapper
-    reads infos or renames the action or reward, or ``policy`` reads more than the observations."""
-    counted, _ = _layers(env)
-    is_counted = isinstance(counted, TransformedEnv) and type(counted.base_env) is GymWrapper
-    if not is_counted or not _counters_only(counted):
+    transforms are the counters every env of the library carries, its wrapper reads infos or
+    renames the action or reward, or ``policy`` reads more than the observations."""
+    is_counted = isinstance(env, TransformedEnv) and type(env.base_env) is GymWrapper
+    if not is_counted or not _counters_only(env):
         return None
-    wrapper = counted.base_env
+    wrapper = env.base_env
     if not isinstance(wrapper._env, gymnasium.vector.SyncVectorEnv) or wrapper.info_dict_reader:
         return None
     if wrapper.action_keys != [keys.ACTION] or wrapper.reward_keys != [_REWARD]:
@@ -241,14 +260,6 @@ def direct_collector(
     if not set(policy.in_keys) <= set(wrapper.observation_spec.keys(True, True)):
         return None
     return DirectCollector(env, policy, steps, batches, device)
-
-
-def _layers(env: EnvBase) -> tuple[EnvBase, tuple[int, int] | None]:
-    """The env under a collection's outermost ``ShrinkPixels``, and its frame size (``None``:
-    no frames)."""
-    if isinstance(env, TransformedEnv) and type(env.transform) is ShrinkPixels:
-        return env.base_env, env.transform.size
-    return env, None
 
 
 def _counters_only(env: TransformedEnv) -> bool:
@@ -295,10 +306,9 @@ class DirectCollector:
         self, env: TransformedEnv, policy: TensorDictModuleBase, steps: int, batches: int | None, device: torch.device
     ) -> None:
         self.env, self.policy, self.steps, self.batches, self.device = env, policy, steps, batches, torch.device(device)
-        counted, frame_size = _layers(env)
-        self.wrapper: GymWrapper = counted.base_env
+        self.wrapper: GymWrapper = env.base_env
         self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
-        self.reads = _GymReads(self.wrapper, frame_size)
+        self.reads = _GymReads(self.wrapper)
         # the policy's action with less work per call, trusted once it gave the policy's own on a first batch
         self.fast, self.fast_checked = self._fast_action(), False
 
@@ -394,16 +404,14 @@ class _GymReads:
     """What the ``GymWrapper``'s ``read_action`` / ``read_reward`` / ``read_obs`` do to a vector
     env's arrays, with the specs looked up once (their per-call lookups cost more than the
     conversions); rewards stay numpy arrays, in the reward spec's dtype and shape. Observations
-    that are not one array (a dict space) go through the wrapper; with ``frame_size``, the
-    rendered pixels become the stored frame as ``ShrinkPixels`` makes it."""
+    that are not one array (a dict space) go through the wrapper."""
 
-    def __init__(self, wrapper: GymWrapper, frame_size: tuple[int, int] | None) -> None:
+    def __init__(self, wrapper: GymWrapper) -> None:
         self.wrapper, self.action_spec, self.reward_spec = wrapper, wrapper.action_spec, wrapper.reward_spec
         self.reward_dtype = torch.empty((), dtype=self.reward_spec.dtype).numpy().dtype
         self.obs_key, self.obs_spec = next(iter(wrapper.observation_spec.items(True, True)))
-        self.frame_size = frame_size
         #: the observations of a row
-        self.keys = [keys.FRAME if k == PIXELS and frame_size else k for k in wrapper.observation_spec.keys()]
+        self.keys = list(wrapper.observation_spec.keys())
 
     def action(self, action: torch.Tensor) -> np.ndarray:
         return self.action_spec.to_numpy(action, safe=False)
@@ -414,10 +422,7 @@ class _GymReads:
     def obs(self, obs: np.ndarray | dict) -> dict:
         if not isinstance(obs, Mapping):
             return {self.obs_key: self.obs_spec.encode(obs, ignore_device=True)}
-        observed = dict(TensorDict(self.wrapper.read_obs(obs), self.wrapper.batch_size).items())
-        if self.frame_size is not None:
-            observed[keys.FRAME] = shrink_frame(observed.pop(PIXELS), self.frame_size)
-        return observed
+        return dict(TensorDict(self.wrapper.read_obs(obs), self.wrapper.batch_size).items())
 
 
 def _stacked(arrays: tuple[np.ndarray, ...]) -> torch.Tensor:
