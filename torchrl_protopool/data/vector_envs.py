@@ -279,10 +279,10 @@ def _counters_only(env: TransformedEnv) -> bool:
 
 class DirectCollector:
     """The ``[n, T]`` batches TorchRL's ``Collector`` gives of a deterministic ``policy`` on
-    ``env``, made by stepping the gymnasium ``SyncVectorEnv`` under it directly: the same rows
-    for what a collection or an evaluation reads, without the Collector's and the env's
-    per-step TensorDict work. Build it with :func:`direct_collector`, which checks that it
-    applies.
+    ``env``, made by stepping the gymnasium envs of the ``SyncVectorEnv`` under it directly
+    (:class:`_SubEnvs`: idle envs are not called): the same rows for what a collection or an
+    evaluation reads, without the Collector's and the env's per-step TensorDict work. Build it
+    with :func:`direct_collector`, which checks that it applies.
 
     Each row holds the observations, the step count, the action, and the next reward, end of
     episode and return (the policy's other outputs are not kept). The actions, observations
@@ -308,6 +308,7 @@ class DirectCollector:
         self.env, self.policy, self.steps, self.batches, self.device = env, policy, steps, batches, torch.device(device)
         self.wrapper: GymWrapper = env.base_env
         self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
+        self.envs = _SubEnvs(self.vector)
         self.reads = _GymReads(self.wrapper)
         # the policy's action with less work per call, trusted once it gave the policy's own on a first batch
         self.fast, self.fast_checked = self._fast_action(), False
@@ -320,10 +321,10 @@ class DirectCollector:
 
     @torch.no_grad()
     def _reset(self) -> tuple[dict, np.ndarray, np.ndarray]:
-        """Reset every env: the observations, step counts and returns so far."""
-        start = self.env.reset()
-        observed = {key: start.get(key) for key in self.reads.keys}
-        return observed, *(start.get(key).numpy() for key in _COUNTERS)
+        """Reset every env (as ``env.reset()`` resets them): the observations, step counts and
+        returns so far."""
+        counters = (self.env.full_observation_spec[key].zero().numpy() for key in _COUNTERS)
+        return self.reads.obs(self.envs.reset()), *counters
 
     @torch.no_grad()
     def _steps(self, state: tuple) -> tuple[list[tuple], tuple]:
@@ -342,14 +343,14 @@ class DirectCollector:
         counts and returns so far (the counters in numpy: a torch op per small tensor costs
         more than the env's step)."""
         action = self._act(observed).to("cpu")
-        obs, reward, terminated, truncated, _ = self.vector.step(self.reads.action(action))
+        obs, reward, terminated, truncated = self.envs.step(self.reads.action(action))
         reward = self.reads.reward(reward)
         done = (terminated | truncated)[:, None]
         total = total + reward  # in the return's dtype, as RewardSum adds
         rows.append((observed, count, action, reward, done, total))
         count = count + 1
         if done.any():
-            obs, _ = self.vector.reset(options={"reset_mask": done[:, 0]})
+            obs = self.envs.reset(done[:, 0])
             count, total = np.where(done, 0, count), np.where(done, total.dtype.type(0), total)
         return self.reads.obs(obs), count, total
 
@@ -398,6 +399,40 @@ class DirectCollector:
     def shutdown(self) -> None:
         """Close the env (as the Collector's ``shutdown`` does)."""
         self.env.close()
+
+
+class _SubEnvs:
+    """What a ``SyncVectorEnv`` of :class:`Budgeted` envs (autoreset disabled) gives when it
+    steps or resets them, stepping only the envs not idle: an idle env's step repeats its last
+    observation, with no reward and no end, so it is not called. No infos are gathered (a
+    :class:`DirectCollector` reads none)."""
+
+    def __init__(self, vector: gymnasium.vector.SyncVectorEnv) -> None:
+        self.envs, self.space, n = vector.envs, vector.single_observation_space, vector.num_envs
+        self.budget: EpisodeBudget = self.envs[0].budget  # shared by every env's Budgeted wrapper
+        self.obs: list = [None] * n
+        self.rewards, self.terminated, self.truncated = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
+
+    def reset(self, mask: np.ndarray | None = None) -> np.ndarray | dict:
+        """Reset every env, or those of ``mask``: the observations of all."""
+        for i in range(len(self.envs)) if mask is None else np.flatnonzero(mask):
+            self.obs[i], _ = self.envs[i].reset()
+            self.rewards[i], self.terminated[i], self.truncated[i] = 0.0, False, False
+        return self._stacked()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray | dict, np.ndarray, np.ndarray, np.ndarray]:
+        """Step the envs not idle by their ``actions``: every env's observation, reward,
+        termination and truncation."""
+        idle = self.budget.idle
+        for i, env in enumerate(self.envs):
+            if i not in idle:
+                self.obs[i], self.rewards[i], self.terminated[i], self.truncated[i], _ = env.step(actions[i])
+        return self._stacked(), self.rewards.copy(), self.terminated.copy(), self.truncated.copy()
+
+    def _stacked(self) -> np.ndarray | dict:
+        return gymnasium.vector.utils.concatenate(
+            self.space, self.obs, gymnasium.vector.utils.create_empty_array(self.space, len(self.obs))
+        )
 
 
 class _GymReads:
