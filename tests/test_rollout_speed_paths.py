@@ -12,7 +12,7 @@ import pytest
 import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from tensordict.nn import TensorDictModule
-from torchrl.envs import ExplorationType, SerialEnv
+from torchrl.envs import ExplorationType, GymWrapper, SerialEnv
 
 from torchrl_protopool import SharedPWNet, collect_teacher_dataset, make_env
 from torchrl_protopool.data import collectors, vector_envs
@@ -93,7 +93,11 @@ def test_direct_collector_applies_only_where_its_rows_are_the_collectors(teacher
     assert direct_collector(outside, teacher.actor, 4, 1, torch.device("cpu")) is None
     serial = SerialEnv(2, functools.partial(counted_env, _LL))
     assert direct_collector(serial, teacher.actor, 4, 1, torch.device("cpu")) is None
-    for made in (env, framed_env, outside, probe):
+    makers = [functools.partial(gymnasium.make, "LunarLander-v3")] * 2
+    users = gymnasium.vector.SyncVectorEnv(makers, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
+    theirs = counted_env(lambda: GymWrapper(users, categorical_action_encoding=True))  # not one of gym_vector_env's
+    assert direct_collector(theirs, teacher.actor, 4, 1, torch.device("cpu")) is None
+    for made in (env, framed_env, outside, theirs, probe):
         made.close()
 
 

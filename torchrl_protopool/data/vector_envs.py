@@ -253,7 +253,9 @@ def direct_collector(
     if not is_counted or not _counters_only(env):
         return None
     wrapper = env.base_env
-    if not isinstance(wrapper._env, gymnasium.vector.SyncVectorEnv) or wrapper.info_dict_reader:
+    vector = wrapper._env
+    ours = isinstance(vector, gymnasium.vector.SyncVectorEnv) and all(type(e) is Budgeted for e in vector.envs)
+    if not ours or wrapper.info_dict_reader:
         return None
     if wrapper.action_keys != [keys.ACTION] or wrapper.reward_keys != [_REWARD]:
         return None
