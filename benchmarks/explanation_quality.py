@@ -125,12 +125,14 @@ def edit_case_study(student: StudentPolicy, dataset: TeacherDataset, env_factory
         edits["refitted"] = edit_student(student, dataset, drop=[top], seed=seed)
     if student.head.assignment_logits is not None:  # the slots may also move to other prototypes
         edits["reassigned"] = edit_student(student, dataset, drop=[top], refit="weights+assignment", seed=seed)
+    if isinstance(student.head.weight, torch.nn.Parameter) and not student.head.pinned.all():  # prototypes free
+        edits["moved"] = edit_student(student, dataset, drop=[top], refit="weights+prototypes", seed=seed)
     policies = {"original": student} | {name: edit.student for name, edit in edits.items()}
     res = evaluate(env_factory, policies, episodes, seed=30_000 + seed, progress=False)
     base = res["original"]["returns"]
     out = {"prototype": top, "usage": usage[top], "original": res["original"]["return_mean"]}
-    out |= {"refitted": None, "reassigned": None}
-    for name in ("refitted", "reassigned"):
+    out |= {"refitted": None, "reassigned": None, "moved": None}
+    for name in ("refitted", "reassigned", "moved"):
         if name in edits:
             out |= {f"{name}_s": edits[name].seconds, f"{name}_held_out": edits[name].held_out}
     scale = max(abs(out["original"]), 1e-8)
@@ -139,6 +141,19 @@ def edit_case_study(student: StudentPolicy, dataset: TeacherDataset, env_factory
         mean = res[name]["return_mean"]
         out[name] = {"return_mean": mean, "difference": mean_se(paired), "ratio": 1 + (mean - out["original"]) / scale}
     return out
+
+
+def edit_again(out: Path, args: argparse.Namespace) -> None:
+    """The edit case study of every row present of ``--teachers`` measured again (its student
+    from ``--work-dir``): the rest of each row is kept."""
+    for path in sorted(p for name in args.teachers for p in (out / "runs" / name).glob("model*/seed*.json")):
+        row = json.loads(path.read_text())
+        dataset, _ = datasets(row["teacher"], args)
+        _, student = trained(row["teacher"], row["model"], row["seed"], args, dataset)
+        _, env_factory = load_named_teacher(row["teacher"])
+        row["edit"] = edit_case_study(student, dataset, env_factory, row["seed"], args.ablation_episodes)
+        path.write_text(json.dumps(row, indent=2))
+        print(f"{path}: edit measured again", flush=True)
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -159,6 +174,8 @@ def summarise(rows: list[dict]) -> list[dict]:
             "refit_s": _edit_mean(mine, "refitted_s"),
             "reassigned_ratio": _edit_mean(mine, "reassigned", "ratio"),
             "reassigned_s": _edit_mean(mine, "reassigned_s"),
+            "moved_ratio": _edit_mean(mine, "moved", "ratio"),
+            "moved_s": _edit_mean(mine, "moved_s"),
         })  # fmt: skip
     return table
 
@@ -180,8 +197,8 @@ def markdown(table: list[dict]) -> str:
         "| teacher | model | seeds | deletion area ratio (named / random) | largest return drop without one prototype "
         "| top prototype unchanged at 1% noise | prototypes for 90% of decisions | prototypes matched across seeds "
         "| most-used prototype dropped: return / unedited | after refitting W (s) | after refitting W and the "
-        "assignment (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "assignment (s) | after refitting W and the other prototypes (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e in table:
         lines.append(
@@ -189,7 +206,8 @@ def markdown(table: list[dict]) -> str:
             f"| {pm(e['largest_drop'], 1)} | {pm(e['top1_unchanged_1pct'], 3)} | {pm(e['needed_90'], 1)} "
             f"| {pm(e['consistency'], 2)} | {pm(e['dropped_ratio'])} "
             f"| {pm(e['refitted_ratio'])} ({pm(e['refit_s'], 1)}) "
-            f"| {pm(e['reassigned_ratio'])} ({pm(e['reassigned_s'], 1)}) |"
+            f"| {pm(e['reassigned_ratio'])} ({pm(e['reassigned_s'], 1)}) "
+            f"| {pm(e['moved_ratio'])} ({pm(e['moved_s'], 1)}) |"
         )
     return "\n".join(lines) + "\n"
 
@@ -232,9 +250,14 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/explanation_quality")
     parser.add_argument("--data-dir", default="/tmp/protopool-explanations/data", help="datasets (not committed)")
     parser.add_argument("--work-dir", default="/tmp/protopool-explanations/students", help="students (not committed)")
+    parser.add_argument(
+        "--edit-only", action="store_true", help="measure only the edit case study again, of the rows present"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
+    if args.edit_only:
+        edit_again(out, args)
     for seed in range(args.seeds):
         for name in args.teachers:
             for model in range(MODELS):

@@ -133,7 +133,7 @@ def test_the_compile_table_is_mean_se_per_mode_and_compares_fidelity():
 
 def _explained(seed: int, ratio: float, refitted: float | None) -> dict:
     edit = {"dropped": {"ratio": 0.5}, "refitted": None if refitted is None else {"ratio": refitted}}
-    edit |= {"refitted_s": 4.0} if refitted is not None else {}
+    edit |= {"refitted_s": 4.0, "moved": {"ratio": refitted + 0.1}, "moved_s": 9.0} if refitted is not None else {}
     return {"teacher": "t", "model_name": "m", "seed": seed, "deletion": {"ratio": {"student": ratio}},
             "ablation": {"ablations": [{"drop_mean": 3.0}, {"drop_mean": 10.0 * (seed + 1)}]},
             "stability": {"top_unchanged": [0.96, 0.8]}, "compactness": {"prototypes_needed": {"0.9": 2 + seed}},
@@ -145,7 +145,8 @@ def test_the_explanation_table_is_mean_se_over_seeds_and_marks_what_was_not_refi
     assert row["seeds"] == 2 and row["deletion_ratio"] == pytest.approx((0.3, 0.1))
     assert row["largest_drop"] == pytest.approx((15.0, 5.0)) and row["consistency"] == (0.75, None)  # seed 1 only
     assert row["refitted_ratio"] == pytest.approx((0.8, 0.1)) and row["reassigned_ratio"] is None
+    assert row["moved_ratio"] == pytest.approx((0.9, 0.1)) and row["moved_s"] == (9.0, 0.0)
     (fixed,) = explanation_quality.summarise([_explained(0, 0.2, None)])
     assert fixed["refitted_ratio"] is None and fixed["refit_s"] is None
     line = explanation_quality.markdown([fixed]).splitlines()[2]
-    assert line.endswith("| 0.500 | – (–) | – (–) |")
+    assert line.endswith("| 0.500 | – (–) | – (–) | – (–) |")

@@ -22,6 +22,7 @@ from torchrl_protopool.modules.prototype_head import EDIT_BUFFERS
 from torchrl_protopool.modules.teacher import action_index
 from torchrl_protopool.runs import write_run
 from torchrl_protopool.training import EditError, edit_student, from_states
+from torchrl_protopool.training.editing import PROTOTYPE_REFIT_EPOCHS
 from torchrl_protopool.training.gate import FidelityGate
 
 #: the demo teacher's LunarLander: N = 4 actions; the students' pool
@@ -158,6 +159,24 @@ def test_a_fixed_slot_keeps_its_prototype_through_an_assignment_refit(trained, d
     assert (weights.fixed_slots >= 0).sum().item() == 1 and weights.assigned_prototypes()[1, 0].item() == proto
 
 
+def test_a_prototype_refit_moves_the_free_prototypes_onto_real_states_and_holds_the_rest(trained, dataset):
+    """After a drop, refit="weights+prototypes" trains the prototypes not dropped or pinned,
+    then pushes them onto training states (each one a dataset row's latent); the slots keep
+    their prototypes, the pinned one its state, and the fidelity lost to the drop comes back."""
+    row = 40
+    result = edit_student(trained, dataset, drop=[0], pin={1: row}, refit="weights+prototypes", epochs=4)
+    head, before = result.student.head, trained.head
+    free = list(range(2, M))
+    assert not torch.equal(head.prototypes[free], before.prototypes[free])  # they trained
+    pushed = head.prototype_index[free]
+    assert (pushed >= 0).all() and torch.equal(head.prototypes[free], dataset.latents(pushed))  # real states
+    assert torch.equal(head.prototypes[1], dataset.latents([row])[0]) and head.prototype_index[1].item() == row
+    assert torch.equal(head.assignment_logits, before.assignment_logits) and 0 not in head.assigned_prototypes()
+    held = result.held_out
+    assert held["refitted"]["val_accuracy"] > held["edited"]["val_accuracy"], held
+    assert len(result.history) == 4
+
+
 def test_checkpoints_written_before_edits_load_with_none(trained, teacher, dataset, tmp_path):
     state = {k: v for k, v in trained.head.state_dict().items() if k.split(".")[-1] not in EDIT_BUFFERS}
     assert len(state) == len(trained.head.state_dict()) - len(EDIT_BUFFERS)
@@ -222,6 +241,10 @@ def test_the_edit_command_writes_a_new_run_and_leaves_the_original_alone(run, da
         assert main(["edit", str(target), "--drop", "1", "--eval-episodes", "0", "--out", str(out)]) == 1
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and fix in err, err
+    moved = ["edit", str(run), "--drop", "1", "--refit", "weights+prototypes", "--eval-episodes", "0"]
+    assert main([*moved, "--out", str(new), "--force"]) == 0
+    record = json.loads((new / "edit.json").read_text())
+    assert record["refit"] == "weights+prototypes" and record["epochs"] == PROTOTYPE_REFIT_EPOCHS
     assert (
         main(["edit", str(run), "--drop", "1", "--eval-episodes", "0", "--epochs", "1", "--out", str(new), "--force"])
         == 0
@@ -241,8 +264,9 @@ def test_the_edit_command_writes_a_new_run_and_leaves_the_original_alone(run, da
         ({"drop": list(range(M))}, "keep at least one"),
         ({"drop": [2], "fix": {(0, 0): 2}}, "fix the slot to a prototype that is kept"),
         ({"pin_nearest": {1: torch.zeros(3)}}, "give one observation of the student's env"),
-        ({"refit": "everything"}, "refit one of weights, weights+assignment, none"),
+        ({"refit": "everything"}, "refit one of weights, weights+assignment, weights+prototypes, none"),
         ({"epochs": 0}, "give epochs >= 1"),
+        ({"refit": "weights+prototypes", "epochs": 1}, "give epochs >= 2"),
     ],
 )
 def test_a_bad_edit_is_one_line_naming_the_fix(trained, dataset, edit, fix):

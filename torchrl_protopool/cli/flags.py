@@ -14,7 +14,7 @@ from torchrl_protopool.objectives import DEFAULT_CLUSTER_COEFFS
 from torchrl_protopool.runs import RUN_FILE
 from torchrl_protopool.teachers import DEMO_TEACHER_ENV
 from torchrl_protopool.training import ClosedLoopGate, DistillConfig, OnlineConfig, SizeSearchConfig
-from torchrl_protopool.training.editing import DEFAULT_REFIT, DEFAULT_REFIT_EPOCHS, REFITS
+from torchrl_protopool.training.editing import DEFAULT_REFIT, DEFAULT_REFIT_EPOCHS, PROTOTYPE_REFIT_EPOCHS, REFITS
 from torchrl_protopool.training.online import KEEP
 
 __all__ = [
@@ -368,9 +368,16 @@ def edit_flags(p: argparse.ArgumentParser) -> None:
         "--refit",
         choices=REFITS,
         default=DEFAULT_REFIT,
-        help="what trains after the edits: W, W and the slot assignment, or nothing",
+        help="what trains after the edits: W, W and the slot assignment, W and the prototypes left free "
+        "(then pushed onto real states), or nothing",
     )
-    p.add_argument("--epochs", type=POSITIVE_INT, default=DEFAULT_REFIT_EPOCHS, help="the refit's epochs")
+    p.add_argument(
+        "--epochs",
+        type=POSITIVE_INT,
+        default=None,
+        help=f"the refit's epochs (default {DEFAULT_REFIT_EPOCHS}; {PROTOTYPE_REFIT_EPOCHS} with --refit "
+        "weights+prototypes, the first half moving the prototypes)",
+    )
     cfg = DistillConfig()
     p.add_argument("--lr", type=POSITIVE_FLOAT, default=cfg.lr)
     p.add_argument("--batch-size", type=POSITIVE_INT, default=cfg.batch_size)

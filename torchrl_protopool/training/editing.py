@@ -35,6 +35,7 @@ from torchrl_protopool.training.validation import HeldOut, greedy_actions
 __all__ = [
     "DEFAULT_REFIT",
     "DEFAULT_REFIT_EPOCHS",
+    "PROTOTYPE_REFIT_EPOCHS",
     "REFITS",
     "EditError",
     "EditResult",
@@ -44,12 +45,15 @@ __all__ = [
     "refit_config",
 ]
 
-Refit = Literal["weights", "weights+assignment", "none"]
-#: what a refit may train after an edit: W; W and the slot assignment; nothing
-REFITS: tuple[str, ...] = ("weights", "weights+assignment", "none")
+Refit = Literal["weights", "weights+assignment", "weights+prototypes", "none"]
+#: what a refit may train after an edit: W; W and the slot assignment; W and the prototypes
+#: the edit left free (then projected onto real training states); nothing
+REFITS: tuple[str, ...] = ("weights", "weights+assignment", "weights+prototypes", "none")
 DEFAULT_REFIT: Refit = "weights"
 #: the refit's epochs: on LunarLander's demo-sized dataset a W refit settles within them
 DEFAULT_REFIT_EPOCHS = 10
+#: a ``"weights+prototypes"`` refit's: as many again, in which the prototypes move first
+PROTOTYPE_REFIT_EPOCHS = 2 * DEFAULT_REFIT_EPOCHS
 #: rows per pass when searching the dataset's observations (bounded memory for any size)
 CHUNK = 16384
 
@@ -102,22 +106,26 @@ def _val(row: dict) -> dict:
     return {k: v for k, v in row.items() if k.startswith("val_")}
 
 
-def refit_config(config: DistillConfig | None, epochs: int, seed: int) -> DistillConfig:
+def refit_config(config: DistillConfig | None, epochs: int, seed: int, refit: Refit = DEFAULT_REFIT) -> DistillConfig:
     """The settings of an edit's refit: ``config``'s (lr, batch size, held-out fraction;
     default :class:`DistillConfig`) for ``epochs`` epochs that are all frozen (prototypes and φ
     fixed, no push), seeded by ``seed``, the Gumbel scale at its maximum from the first epoch
-    (the assignment starts where it is), no collapse guard and no fidelity gate.
+    (the assignment starts where it is), no collapse guard and no fidelity gate. With
+    ``refit="weights+prototypes"`` only the second half of the epochs is frozen: in the first
+    the prototypes move, and they are pushed onto their nearest training states before it.
 
     Examples:
         >>> cfg = refit_config(None, epochs=5, seed=0)
         >>> cfg.freeze_last, cfg.gumbel(0)[0], cfg.gate.enabled
         (5, 1000.0, False)
+        >>> refit_config(None, epochs=20, seed=0, refit="weights+prototypes").freeze_last
+        10
     """
     cfg = config or DistillConfig()
     return dataclasses.replace(
         cfg,
         epochs=epochs,
-        freeze_last=epochs,
+        freeze_last=epochs // 2 if refit == "weights+prototypes" else epochs,
         seed=seed,
         collapse_guard=False,
         gumbel=dataclasses.replace(cfg.gumbel, warmup=0),
@@ -240,6 +248,8 @@ def _check_refit(head: PrototypeHead, refit: str, epochs: int) -> None:
         raise EditError(f"refit={refit!r}: refit one of {', '.join(REFITS)}.")
     if refit != "none" and epochs < 1:
         raise EditError(f"a refit of {epochs} epochs trains nothing: give epochs >= 1, or refit='none'.")
+    if refit == "weights+prototypes" and epochs < 2:
+        raise EditError("refit='weights+prototypes' moves the prototypes for half its epochs: give epochs >= 2.")
     if refit != "none" and not isinstance(head.weight, nn.Parameter):
         raise EditError("this student's W is fixed (PW-Net's W'): there is nothing to refit, use refit='none'.")
     if refit == "weights+assignment" and head.assignment_logits is None:
@@ -249,13 +259,14 @@ def _check_refit(head: PrototypeHead, refit: str, epochs: int) -> None:
 def _refit(
     student: StudentPolicy, dataset: TeacherDataset, config: DistillConfig, refit: str, split: tuple
 ) -> list[dict]:
-    """Train W (and with ``"weights+assignment"`` the assignment logits) of ``student`` on the
-    split's training rows; prototypes and φ stay frozen (every epoch is a frozen one)."""
+    """Train W (and with ``"weights+assignment"`` the assignment logits, with
+    ``"weights+prototypes"`` the prototypes not dropped or pinned, until their push) of
+    ``student`` on the split's training rows; φ stays frozen."""
     head = student.head
     logits = head.assignment_logits
     own_fixed = head.fixed_slots.clone()
-    weights_only = refit == "weights" and logits is not None
-    if weights_only:  # W alone: every slot held where it is, so training sees the acting assignment
+    weights_only = refit != "weights+assignment" and logits is not None  # the assignment held
+    if weights_only:  # every slot held where it is, so training sees the acting assignment
         for (action, slot), prototype in _slots(head.assigned_prototypes()):
             head.fix_slot(action, slot, prototype)
         logits.requires_grad_(False)  # no gradient, and so no weight decay, moves them
@@ -302,7 +313,7 @@ def edit_student(
     pin_nearest: Mapping[int, torch.Tensor] | None = None,
     fix: Mapping[tuple[int, int], int] | None = None,
     refit: Refit = DEFAULT_REFIT,
-    epochs: int = DEFAULT_REFIT_EPOCHS,
+    epochs: int | None = None,
     config: DistillConfig | None = None,
     seed: int = 0,
 ) -> EditResult:
@@ -313,8 +324,11 @@ def edit_student(
     :class:`~torchrl_protopool.Distiller` started from the edited weights (``warm_start``)
     trains W (``"weights"``: every slot held on its prototype meanwhile) or W and the slot
     assignment (``"weights+assignment"``: fixed slots stay fixed) on the training rows of
-    ``dataset``, with the prototypes and φ frozen; it keeps its most faithful epoch on the
-    held-out episodes. The held-out split is the distiller's for ``seed`` and the config's
+    ``dataset``, with the prototypes and φ frozen, or W and the prototypes the edits leave
+    free (``"weights+prototypes"``: the slots held; for the first half of the epochs, then
+    pushed onto their nearest training states, so that they stay real states, and W alone
+    after), which recovers from a drop that W alone cannot make up for; it keeps its most
+    faithful epoch on the held-out episodes. The held-out split is the distiller's for ``seed`` and the config's
     ``val_fraction``: with the seed the student was distilled with, its own held-out episodes.
 
     Args:
@@ -328,7 +342,8 @@ def edit_student(
             observation is nearest this one (:func:`nearest_observation`).
         fix: ``{(action, slot): prototype}``: the slot holds that prototype.
         refit: one of :data:`REFITS`.
-        epochs: the refit's epochs.
+        epochs: the refit's epochs (default :data:`DEFAULT_REFIT_EPOCHS`, or
+            :data:`PROTOTYPE_REFIT_EPOCHS` with ``refit="weights+prototypes"``).
         config: the refit's lr, batch size and held-out fraction (see :func:`refit_config`).
         seed: the refit's seed (its batches, and the held-out split).
 
@@ -350,12 +365,14 @@ def edit_student(
         ['edited', 'original', 'refitted']
     """
     start = time.perf_counter()
+    if epochs is None:
+        epochs = PROTOTYPE_REFIT_EPOCHS if refit == "weights+prototypes" else DEFAULT_REFIT_EPOCHS
     _check_refit(_prototype_head(student), refit, epochs)
     _check_dataset(student, dataset)
     # the copy shares the teacher's frozen encoder: only the head is edited
     edited = copy.deepcopy(student, memo={id(student.encoder): student.encoder})
     nearest = _apply_edits(edited, dataset, drop, pin or {}, pin_nearest or {}, fix or {})
-    cfg = refit_config(config, epochs, seed)
+    cfg = refit_config(config, epochs, seed, refit)
     split = episode_split(dataset, cfg.val_fraction, derive(cfg.seed, "split"))
     held_out = HeldOut(dataset, split[1], module_device(student.head))
     fidelity = {"original": held_out.fidelity(student), "edited": held_out.fidelity(edited)}
