@@ -125,7 +125,7 @@ def edit_case_study(student: StudentPolicy, dataset: TeacherDataset, env_factory
         edits["refitted"] = edit_student(student, dataset, drop=[top], seed=seed)
     if student.head.assignment_logits is not None:  # the slots may also move to other prototypes
         edits["reassigned"] = edit_student(student, dataset, drop=[top], refit="weights+assignment", seed=seed)
-    if isinstance(student.head.weight, torch.nn.Parameter) and not student.head.pinned.all():  # prototypes free
+    if _movable(student):
         edits["moved"] = edit_student(student, dataset, drop=[top], refit="weights+prototypes", seed=seed)
     policies = {"original": student} | {name: edit.student for name, edit in edits.items()}
     res = evaluate(env_factory, policies, episodes, seed=30_000 + seed, progress=False)
@@ -143,13 +143,20 @@ def edit_case_study(student: StudentPolicy, dataset: TeacherDataset, env_factory
     return out
 
 
+def _movable(student: StudentPolicy) -> bool:
+    """Whether a refit can move W and some prototypes (not PW-Net's fixed W', not all pinned)."""
+    return isinstance(student.head.weight, torch.nn.Parameter) and not bool(student.head.pinned.all())
+
+
 def edit_again(out: Path, args: argparse.Namespace) -> None:
     """The edit case study of every row present of ``--teachers`` measured again (its student
-    from ``--work-dir``): the rest of each row is kept."""
+    from ``--work-dir``) where a refit can move prototypes: the rest of each row is kept."""
     for path in sorted(p for name in args.teachers for p in (out / "runs" / name).glob("model*/seed*.json")):
         row = json.loads(path.read_text())
         dataset, _ = datasets(row["teacher"], args)
         _, student = trained(row["teacher"], row["model"], row["seed"], args, dataset)
+        if not _movable(student) or row["edit"].get("moved") is not None:
+            continue
         _, env_factory = load_named_teacher(row["teacher"])
         row["edit"] = edit_case_study(student, dataset, env_factory, row["seed"], args.ablation_episodes)
         path.write_text(json.dumps(row, indent=2))
