@@ -309,8 +309,7 @@ class DirectCollector:
     ) -> None:
         self.env, self.policy, self.steps, self.batches, self.device = env, policy, steps, batches, torch.device(device)
         self.wrapper: GymWrapper = env.base_env
-        self.vector: gymnasium.vector.SyncVectorEnv = self.wrapper._env  # GymWrapper's private field, as above
-        self.envs = _SubEnvs(self.vector)
+        self.envs = _SubEnvs(self.wrapper._env)  # GymWrapper's private field, as above
         self.reads = _GymReads(self.wrapper)
         # the policy's action with less work per call, trusted once it gave the policy's own on a first batch
         self.fast, self.fast_checked = self._fast_action(), False
@@ -387,7 +386,7 @@ class DirectCollector:
 
     def _tensordict(self, observed: dict) -> TensorDictBase:
         """A fresh TensorDict of a row's observations, on the policy's device (the policy writes on it)."""
-        return TensorDict(observed, [self.vector.num_envs], device=self.device)
+        return TensorDict(observed, [len(self.envs.envs)], device=self.device)
 
     def _batch(self, rows: list[tuple]) -> TensorDictBase:
         """``[n, T]`` rows from T steps' ``(observations, step count, action, reward, done, return)``."""

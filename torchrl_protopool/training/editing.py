@@ -265,8 +265,8 @@ def _refit(
     head = student.head
     logits = head.assignment_logits
     own_fixed = head.fixed_slots.clone()
-    weights_only = refit != "weights+assignment" and logits is not None  # the assignment held
-    if weights_only:  # every slot held where it is, so training sees the acting assignment
+    hold_slots = refit != "weights+assignment" and logits is not None
+    if hold_slots:  # every slot held where it is, so training sees the acting assignment
         for (action, slot), prototype in _slots(head.assigned_prototypes()):
             head.fix_slot(action, slot, prototype)
         logits.requires_grad_(False)  # no gradient, and so no weight decay, moves them
@@ -274,7 +274,7 @@ def _refit(
         distiller = Distiller(student, dataset, config, logger=None, progress=False, split=split, warm_start=True)
         return distiller.fit()
     finally:
-        if weights_only:
+        if hold_slots:
             logits.requires_grad_(True)
             for (action, slot), prototype in _slots(own_fixed):
                 head.fix_slot(action, slot, prototype)
