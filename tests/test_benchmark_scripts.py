@@ -8,6 +8,7 @@ import sys
 
 import compile_speed
 import explanation_quality
+import gate_recheck
 import gpu_speed
 import pytest
 import sizing
@@ -110,6 +111,21 @@ def test_the_teacher_matrix_counts_online_rounds_toward_a_warned_teachers_target
     assert "| 0.970 (1) | met / met online |" in teacher_matrix.markdown([entry], [online])
     short_recipe = row | {"recipe": _student(0.5, True, True)}  # below 0.9, never warned
     assert teacher_matrix.targets([short_recipe])["recipe"] == "missed"
+
+
+def test_the_gate_recheck_counts_misjudgements_against_the_longer_measure(tmp_path):
+    """A student the matrix's 10 episodes found fine but the longer measure finds short is a
+    student the gate passed wrongly there, and the recheck says so; gone students are skipped."""
+    judged = _student(0.99, True, True)
+    judged["closed_loop_gate"]["verdict"] = "within"
+    row = {"teacher": "demo", "seed": 1, "teacher_return": 100.0, "recipe": judged}
+    assert gate_recheck.recheck(row, tmp_path, 5) is None  # no student.pt under tmp_path
+    long = {"teacher": "demo", "seed": 1, "episodes": 100, "teacher_return": 100.0,
+            "recipe": judged | {"ratio": 0.85, "matrix_ratio": 0.99, "below_teacher_worst": 7}}  # fmt: skip
+    text = gate_recheck.markdown([long])
+    assert "| demo | 1 | recipe | 0.850 (0.850) | 0.990 | 7 | 1 of 1 |" in text
+    assert "| closed loop | the matrix's 10 episodes | 1 | 0 | 0 | 1 | 0 |" in text
+    assert "| closed loop | 100 episodes | 1 | 1 | 1 | 0 | 0 |" in text
 
 
 def test_the_compile_table_is_mean_se_per_mode_and_compares_fidelity():
