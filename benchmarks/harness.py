@@ -159,9 +159,9 @@ PROTOCOLS: dict[str, Protocol] = {
     # the paper's Car Racing: deterministic teacher data (30 episodes), Table 1's P6-S2, the
     # reference's batch 32; evaluation on the standard reward, or --eval-env protocol=paper
     "carracing-ppo": Protocol(frame_size=(48, 48), shared=(6, 2), grid="4x2,6x2,6x3,8x3"),
-    # the best of Table 2 (15 seeds x 30 episodes): P4-S3 k-means, 263.21 ± 3.72 (docs/benchmarks.md)
+    # the best of Table 2 with the overlapping seed streams (docs/benchmarks.md)
     "lunarlander-td3": Protocol(shared=(4, 3)),
-    # the best of Table 2 (15 seeds x 30 episodes): P12-S3 k-means, 211.22 ± 3.76 (docs/benchmarks.md)
+    # the best of Table 2 with the overlapping seed streams (docs/benchmarks.md)
     "lunarlander-ac": Protocol(shared=(12, 3)),
 }
 
