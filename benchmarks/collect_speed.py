@@ -13,7 +13,8 @@ to bare gymnasium loops running the same teacher network, measured in one proces
    bytes, slower).
 
 Each ratio divides a collection by the bare loops run right after it for as many steps, so a
-busy machine slows both alike; the whole sweep is repeated ``--repeats`` times (mean ± SE).
+busy machine slows both alike; the whole sweep is repeated ``--repeats`` times (mean ± SE, and
+the ratio of the best repeats: the fastest collection over the fastest bare loop).
 
     python benchmarks/collect_speed.py --out benchmarks/results/core
 
@@ -131,12 +132,16 @@ def measure(
 
 
 def summarise(rows: list[dict], rate: str) -> dict:
-    """Mean ± SE over repeats of every ratio in ``rows`` and of their ``rate`` field."""
+    """Mean ± SE over repeats of every ratio in ``rows`` and of their ``rate`` field, and each
+    ratio of the best repeats (``<ratio>_best``: the fastest run over the fastest floor, as
+    ``timeit`` takes the best of its repeats; a machine whose speed drifts from one run to the
+    next slows a repeat, never speeds it up)."""
     mean, se = mean_se([r[rate] for r in rows])
     summary = {"envs": rows[0]["envs"], rate: mean, f"{rate}_se": se}
     for ratio in (r for r in FLOORS if r in rows[0]):
         mean, se = mean_se([r[ratio] for r in rows])
-        summary.update({ratio: mean, f"{ratio}_se": se})
+        best = max(r[rate] for r in rows) / max(r[FLOORS[ratio]] for r in rows)
+        summary.update({ratio: mean, f"{ratio}_se": se, f"{ratio}_best": best})
     return summary
 
 

@@ -174,6 +174,17 @@ def test_the_speed_scripts_write_ratios_to_both_floors(tmp_path):
             assert row["envs"] == 2 and row["ratio"] > 0 and row["ratio_vector"] > 0
 
 
+def test_the_speed_summary_gives_the_ratio_of_the_best_repeats_beside_the_mean():
+    """A repeat the machine slowed lowers the mean of the per-repeat ratios, not the best-of one."""
+    import collect_speed
+
+    rows = [{"envs": 4, "collect_fps": fps, "vector_fps": floor} for fps, floor in ((90, 100), (40, 80))]
+    rows = [r | collect_speed.ratios(r["collect_fps"], r) for r in rows]
+    summary = collect_speed.summarise(rows, "collect_fps")
+    assert summary["ratio_vector"] == pytest.approx((0.9 + 0.5) / 2)
+    assert summary["ratio_vector_best"] == pytest.approx(90 / 100) and "ratio_best" not in summary
+
+
 class _DictCartPole(CartPoleEnv):
     """CartPole observed as a gymnasium ``Dict`` of two boxes (an env, not a wrapper: one
     ``gymnasium.make`` rebuilds from its spec)."""
