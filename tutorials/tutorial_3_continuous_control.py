@@ -14,8 +14,8 @@ seconds to the heuristic pilot that ships with gymnasium's LunarLander, a good l
 
 **The student's size.** The paper's grid on the TD3 teacher (see :doc:`/guide/benchmarks`,
 Table 2) found one slot per action dimension too few (a ``tanh`` output must be driven both
-ways) and three slots better than two; P4-S3 k-means was the best cell (30 episodes, 100
-epochs; its returns are on that page). With this page's small settings
+ways) and every pool of four or more prototypes within a few percent of the teacher (30
+episodes, 100 epochs; its returns are on that page). With this page's small settings
 (20 teacher episodes, 60 epochs, 8 evaluation episodes; about a minute on 2 CPU cores) a
 larger pool, P8-S3, is steadier. The full settings are ``episodes=30``,
 ``DistillConfig()`` (100 epochs) and 30 evaluation episodes per seed.
