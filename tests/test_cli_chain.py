@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -178,3 +179,30 @@ def test_an_output_path_that_is_a_file_is_one_line(tmp_path, capsys):
     assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "taken")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
+
+
+def test_distill_says_a_short_student_once_in_one_line(tmp_path):
+    """The closed-loop verdict and its warning, once each, as the command's own lines: no
+    Python warning with the library's file and source line beside them."""
+    data = tmp_path / "c"
+    assert main(["collect", "--episodes", "2", "--out", str(data)]) == 0
+    cmd = [sys.executable, "-m", "torchrl_protopool.cli", "distill", "--data", str(data), "--out", str(tmp_path / "d")]
+    proc = subprocess.run([*cmd, *TINY, "--eval-episodes", "4", "--max-eval-episodes", "4"], capture_output=True,
+                          text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert not json.loads((tmp_path / "d" / "metrics.json").read_text())["closed_loop_gate"]["passed"]
+    lines = proc.stderr.replace("\r", "\n").splitlines()
+    warned = [line for line in lines if "beyond the 10% allowed" in line]
+    assert len(warned) == 1 and warned[0].startswith("warning: in the env the student returned")
+    assert "LowFidelityWarning" not in proc.stderr and "distill_run(" not in proc.stderr
+
+
+def test_the_package_warnings_show_as_one_line_on_the_command_line():
+    from torchrl_protopool.cli import _one_line_warnings
+    from torchrl_protopool.training import LowFidelityWarning
+
+    with _one_line_warnings():
+        ours = warnings.formatwarning(LowFidelityWarning("too  few\nslots"), LowFidelityWarning, "gate.py", 9)
+        theirs = warnings.formatwarning(UserWarning("x"), UserWarning, "other.py", 3)
+    assert ours == "warning: too few slots\n" and "other.py:3" in theirs
+    assert "gate.py" in warnings.formatwarning(LowFidelityWarning("y"), LowFidelityWarning, "gate.py", 9)  # restored

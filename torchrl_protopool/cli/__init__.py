@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
@@ -120,13 +122,32 @@ def _resume_hint(args: argparse.Namespace) -> str:
     return "nothing was kept; run the command again."
 
 
+@contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    """Show the package's own warnings as one ``warning: …`` line: their messages say what to
+    do, and the file and source line they were raised from mean nothing to a user of the
+    command line. Other packages' warnings keep Python's format."""
+    default = warnings.formatwarning
+
+    def formatted(message, category, filename, lineno, line=None) -> str:
+        if category.__module__.startswith("torchrl_protopool"):
+            return f"warning: {' '.join(str(message).split())}\n"
+        return default(message, category, filename, lineno, line)
+
+    warnings.formatwarning = formatted
+    try:
+        yield
+    finally:
+        warnings.formatwarning = default
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``protopool`` with ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
         args.device = resolve_device(args.device)
-        with run_lock(_written_folder(args)):
+        with _one_line_warnings(), run_lock(_written_folder(args)):
             metrics = args.fn(args)
     except USER_ERRORS as err:
         if args.debug:

@@ -8,6 +8,7 @@ import functools
 import json
 import sys
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,14 @@ from torchrl_protopool.runs import RUN_FILE, RunError, find_data, read_run, requ
 from torchrl_protopool.seeding import derive
 from torchrl_protopool.teachers import load_named_teacher
 from torchrl_protopool.teachers.ppo import ENV_PRESETS, PPOConfig, ppo_teacher_encoder, train_ppo_teacher
-from torchrl_protopool.training import ClosedLoopGate, DistillConfig, OnlineConfig, PushSchedule, SizeSearchConfig
+from torchrl_protopool.training import (
+    ClosedLoopGate,
+    DistillConfig,
+    LowFidelityWarning,
+    OnlineConfig,
+    PushSchedule,
+    SizeSearchConfig,
+)
 from torchrl_protopool.training.config import dataset_fingerprint
 from torchrl_protopool.training.editing import EditResult, edit_student
 from torchrl_protopool.training.sizing import SEARCH_FILE
@@ -174,22 +182,24 @@ def distill_command(args: argparse.Namespace) -> dict | None:
     teacher_spec, weights, data = _distill_inputs(args)
     teacher, env_factory = load_named_teacher(teacher_spec, weights, out_of_bounds=args.out_of_bounds)
     teacher.to(args.device)
-    run = distill_run(
-        args.out,
-        teacher,
-        TeacherDataset.load(data),
-        _distill_config(args),
-        size=_size(args),
-        online=_online(args),
-        env_factory=env_factory,
-        eval_episodes=args.eval_episodes,
-        closed_loop=ClosedLoopGate(max_episodes=args.max_eval_episodes),
-        run_fields={"teacher": teacher_spec, "weights": weights, "data": data},
-        logger=args.logger,
-        device=args.device,
-        compile=args.compile,
-        resume=not args.restart,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LowFidelityWarning)  # _print_run says the verdict, and its message once
+        run = distill_run(
+            args.out,
+            teacher,
+            TeacherDataset.load(data),
+            _distill_config(args),
+            size=_size(args),
+            online=_online(args),
+            env_factory=env_factory,
+            eval_episodes=args.eval_episodes,
+            closed_loop=ClosedLoopGate(max_episodes=args.max_eval_episodes),
+            run_fields={"teacher": teacher_spec, "weights": weights, "data": data},
+            logger=args.logger,
+            device=args.device,
+            compile=args.compile,
+            resume=not args.restart,
+        )
     if run is None:
         return None  # rank 0 evaluates and writes
     _print_run(run.metrics, Path(args.out))
