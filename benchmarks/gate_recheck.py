@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 from ratios import pm
-from teacher_matrix import FINE, KINDS, SHORT, TEACHERS, load, misjudged, sequential
+from teacher_matrix import FINE, KINDS, SHORT, TEACHERS, load, misjudged, misjudged_cells, sequential
 
 from torchrl_protopool.evaluation import evaluate, mean_se
 from torchrl_protopool.modules.policy import StudentPolicy
@@ -84,10 +84,7 @@ def markdown(rows: list[dict]) -> str:
     matrix = [r | {k: r[k] | {"ratio": r[k]["matrix_ratio"]} for k in KINDS if k in r} for r in rows]
     for label, judged in (("the matrix's 10 episodes", matrix), (f"{'/'.join(map(str, episodes))} episodes", rows)):
         for criterion, m in misjudged(judged, sequential).items():
-            lines.append(
-                f"| {criterion.replace('_', ' ')} | {label} | {m['students']} | {m['short']} | {m['short_passed']} "
-                f"| {m['fine']} | {m['fine_flagged']} |"
-            )
+            lines.append(f"| {criterion.replace('_', ' ')} | {label} | {misjudged_cells(m)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -269,11 +269,14 @@ def markdown(table: list[dict], rows: list[dict]) -> str:
         judged.append((", sequential gate", misjudged(rows, sequential)))
     for label, counts in judged:
         for criterion, m in counts.items():
-            lines.append(
-                f"| {criterion.replace('_', ' ')}{label} | {m['students']} | {m['short']} | {m['short_passed']} "
-                f"| {m['fine']} | {m['fine_flagged']} |"
-            )
+            lines.append(f"| {criterion.replace('_', ' ')}{label} | {misjudged_cells(m)} |")
     return "\n".join(lines) + "\n"
+
+
+def misjudged_cells(m: dict) -> str:
+    """One criterion's :func:`misjudged` counts as table cells: students, short, short passed,
+    fine, fine flagged."""
+    return f"{m['students']} | {m['short']} | {m['short_passed']} | {m['fine']} | {m['fine_flagged']}"
 
 
 def write_outputs(table: list[dict], rows: list[dict], out: Path) -> None:
