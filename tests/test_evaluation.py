@@ -38,6 +38,16 @@ def test_evaluate_teacher_and_student(teacher, dataset):
     assert again["returns"] == t["returns"]
 
 
+def test_the_return_ratio_stays_below_one_for_a_worse_student_of_a_negative_teacher():
+    """Acrobot-like returns: a plain quotient would rank the worse student above its teacher."""
+    from torchrl_protopool.evaluation import return_ratio
+
+    assert return_ratio({"return_mean": 150.0}, {"return_mean": 200.0}) == pytest.approx(0.75)
+    assert return_ratio({"return_mean": -500.0}, {"return_mean": -100.0}) == pytest.approx(-3.0)
+    assert return_ratio({"return_mean": -80.0}, {"return_mean": -100.0}) == pytest.approx(1.2)
+    assert return_ratio({"return_mean": 5.0}, {"return_mean": 0.0}) is None
+
+
 def test_evaluating_on_the_wrong_env_is_explained(teacher):
     student = SharedPWNet(teacher, 4, 2)
     with pytest.raises(SpecMismatchError):

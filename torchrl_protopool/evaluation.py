@@ -135,9 +135,12 @@ def evaluate(
 
 
 def return_ratio(student: dict, teacher: dict) -> float | None:
-    """The student's mean return over the teacher's (``None`` where the teacher's is 0)."""
+    """The student's mean return over the teacher's, for a teacher of any sign: ``1 + (student −
+    teacher) / |teacher|``, which is ``student / teacher`` for a positive teacher and stays below
+    1 for a student worse than a teacher whose returns are negative (Acrobot's −500 against −95
+    is −3.2, where a plain quotient gives 5.2); ``None`` where the teacher's is 0."""
     base = teacher["return_mean"]
-    return student["return_mean"] / base if base else None
+    return 1 + (student["return_mean"] - base) / abs(base) if base else None
 
 
 def compare_edit(
